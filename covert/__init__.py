@@ -1,0 +1,1 @@
+"""Covert power allocation, detection, the ground network model, the CU loop and the CLI."""

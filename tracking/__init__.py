@@ -1,0 +1,1 @@
+"""The radar stand-in and the multi-UAV Kalman tracker (filterpy underneath)."""
