@@ -1,0 +1,85 @@
+"""Benchmark the predictors: training time per method (from the shipped checkpoints, as measured
+by `covert train`) and forecast latency of one 10 s forecast (100 steps) from a TrackSet, for
+L = 4, 16, 64 UAVs. Learned models at L != 4 have no shipped checkpoint: their latency is measured
+on a freshly initialised model of the same recipe and size (weights do not change the cost).
+
+    python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from link.swarm import SwarmConfig, init_state, rollout
+from predict.checkpoint import read_checkpoint
+from predict.features import Normaliser
+from predict.learned import RECIPES, LearnedPredictor, build_model
+from predict.registry import LEARNED, default_checkpoint, get_predictor
+from predict.train import _model_config
+from tracking.types import Track, TrackSet
+
+
+def _tracksets(L: int, n: int, seed: int = 5):
+    cfg = SwarmConfig(n_uavs=L)
+    p, v = rollout(cfg, init_state(cfg, [seed]), n + 100)
+    return [TrackSet(k * 100_000_000, tuple(Track(i + 1, 0, p[0, 100 + k, i], v[0, 100 + k, i], np.eye(6), 10.0)
+                                            for i in range(L))) for k in range(n)]
+
+
+def _predictor(name: str, L: int):
+    if name not in LEARNED:
+        return get_predictor(name, L, 3)
+    path = default_checkpoint(name, L, 3)
+    if path.is_file():
+        return get_predictor(name, L, 3)
+    r = RECIPES[name]
+    in_f = (2 if r["use_velocity"] else 1) * 3 * r["feat_steps"]
+    kind, mcfg = _model_config(name, L, 3, in_f, 100)
+    norm = Normaliser(np.zeros(in_f, np.float32), np.ones(in_f, np.float32), np.ones(101, np.float32))
+    return LearnedPredictor(name, build_model(kind, mcfg), norm, 3, L, 100, 0.1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--uavs", default="4,16,64")
+    ap.add_argument("--calls", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    names = list(LEARNED) + ["cv", "ct", "oracle"]
+    print("Training time (shipped checkpoints, L=4, 3D, measured by `covert train`)")
+    print(f"{'method':<16}{'epochs':>8}{'params':>9}{'train s':>10}{'s/epoch':>9}{'best val m2':>13}")
+    for n in LEARNED:
+        p = default_checkpoint(n, 4, 3)
+        if not p.is_file():
+            print(f"{n:<16}{'(no checkpoint)':>30}")
+            continue
+        ck = read_checkpoint(p)
+        print(f"{n:<16}{ck['epochs']:>8}{ck.get('params', 0):>9}{ck.get('train_seconds', 0):>10.0f}"
+              f"{ck.get('train_seconds', 0) / max(1, ck['epochs']):>9.2f}{ck.get('best_val_eps_m2', float('nan')):>13.0f}")
+    Ls = [int(x) for x in args.uavs.split(",")]
+    print(f"\nForecast latency, 10 s horizon (100 steps), median of {args.calls} calls, ms "
+          f"(torch threads {args.threads}; goals: L=4 < 2 ms, L=64 < 20 ms)")
+    print(f"{'method':<16}" + "".join(f"{'L=' + str(L):>10}" for L in Ls))
+    sets = {L: _tracksets(L, args.calls) for L in Ls}
+    for n in names:
+        row = []
+        for L in Ls:
+            pr = _predictor(n, L)
+            for ts in sets[L][:10]:
+                pr.forecast(ts, 100, 0.1)
+            dts = []
+            for ts in sets[L]:
+                t0 = time.perf_counter()
+                pr.forecast(ts, 100, 0.1)
+                dts.append(time.perf_counter() - t0)
+            row.append(1e3 * statistics.median(dts))
+        print(f"{n:<16}" + "".join(f"{x:>10.3f}" for x in row))
+
+
+if __name__ == "__main__":
+    main()

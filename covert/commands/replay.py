@@ -1,0 +1,73 @@
+"""`covert replay LOG --log OUT`: re-run the pipeline from a log's `/mavlink/in`, on the log's clock.
+
+The configuration comes from the log's metadata and the ground nodes from its `/nodes`, so a
+replay of a recorded run reproduces its `/tracks`, `/forecast` and `/power`; the replay runs as
+fast as the machine allows. Power plans are published only with `--publish`.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from covert.commands.run import default_log, run_session
+from covert.config import CUConfig
+from covert.sources import McapReplaySource
+from link.mcap_io import read_log, read_metadata
+
+NAME = "replay"
+HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log_in", metavar="LOG", help="a finished MCAP log (run `covert recover` on a torn one)")
+    parser.add_argument("--log", default=None, metavar="OUT", help="the log to write (default logs/replay-<time>.mcap)")
+    parser.add_argument("--predictor", default=None, help="forecast with another predictor than the recorded run")
+    parser.add_argument("--lambda", dest="lambda_", type=float, default=None, help="another descaling factor")
+    parser.add_argument("--publish", default=None, metavar="CONN", help="also publish the plans to udpout:HOST:PORT")
+    parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def load_run(path):
+    """(CUConfig, Nodes | None) of a recorded run, from its metadata and first /nodes."""
+    from covert.types import Nodes
+    meta = read_metadata(path)
+    if "cu" not in meta:
+        raise ValueError(f"{path}: no CU configuration in the log's metadata (was it written by covert run/demo?)")
+    cu = {k: v for k, v in meta["cu"].items()}
+    nodes = None
+    for m in read_log(path, topics=["/nodes"], order="file"):
+        nodes = Nodes.from_json(m.data)
+        break
+    return CUConfig.from_dict(cu), nodes
+
+
+def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, quiet=True, printer=print) -> dict:
+    cfg, nodes = load_run(path)
+    over = {"publish": publish, "key": None if publish is None else cfg.key}
+    if predictor:
+        over["predictor"] = predictor
+    if lambda_ is not None:
+        over["lambda_"] = lambda_
+    cfg = cfg.with_(**over)
+    t0 = time.perf_counter()
+    source = McapReplaySource(path, cfg.rate_hz)
+    load_s = time.perf_counter() - t0
+    summary = run_session(cfg, source, out, nodes=nodes, plot=plot, quiet=quiet, title="covert replay",
+                          run_meta={"command": "replay", "replay_of": str(path)}, out=printer,
+                          progress_total=len(source._ticks) or None)
+    summary["load_s"] = round(load_s, 3)
+    return summary
+
+
+def run(args) -> int:
+    if not Path(args.log_in).is_file():
+        raise FileNotFoundError(f"no log at {args.log_in!r}")
+    out = Path(args.log) if args.log else default_log("replay")
+    if out.resolve() == Path(args.log_in).resolve():
+        raise ValueError("--log must differ from the log being replayed")
+    s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet)
+    if s.get("speed_x"):
+        print(f"replayed {s['duration_s']:.1f} s of log in {s['wall_s']:.2f} s: {s['speed_x']:.0f}x real time")
+    return 0

@@ -1,0 +1,42 @@
+"""`covert train`: train one predictor on tracked swarm data and write its checkpoint."""
+from __future__ import annotations
+
+NAME = "train"
+HELP = "train a predictor (gkae, gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae) to a checkpoint"
+
+
+def add_arguments(parser) -> None:
+    from predict.learned import RECIPES
+    parser.add_argument("--method", required=True, choices=sorted(RECIPES), help="which predictor")
+    parser.add_argument("--dims", type=int, default=3, choices=(2, 3), help="2D or 3D swarm (default 3)")
+    parser.add_argument("--uavs", type=int, default=4, help="number of UAVs L (default 4)")
+    parser.add_argument("--sigma", type=float, default=5.0, help="radar position noise, m (default 5)")
+    parser.add_argument("--minutes", type=float, default=5.0, help="wall-clock budget incl. data (default 5)")
+    parser.add_argument("--epochs", type=int, default=400, help="epoch cap over all phases (default 400)")
+    parser.add_argument("--train-runs", type=int, default=4000, help="training runs (default 4000)")
+    parser.add_argument("--windows-per-run", type=int, default=8, help="windows cut from each run (default 8)")
+    parser.add_argument("--val-runs", type=int, default=400, help="validation runs (default 400)")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed block 0..9 (train/val seeds from it)")
+    parser.add_argument("--out", required=True, help="checkpoint path (.pt)")
+
+
+def run(args) -> int:
+    import torch
+
+    from predict.checkpoint import save_checkpoint
+    from predict.train import train
+
+    if args.uavs < 1:
+        raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
+    torch.set_num_threads(max(1, args.threads))
+    ckpt = train(args.method, dims=args.dims, n_uavs=args.uavs, sigma_m=args.sigma, minutes=args.minutes,
+                 epochs=args.epochs, seed=args.seed, train_runs=args.train_runs,
+                 windows_per_run=args.windows_per_run, val_runs=args.val_runs, batch_size=args.batch_size,
+                 lr=args.lr, progress=True)
+    path = save_checkpoint(ckpt, args.out)
+    print(f"{args.method}: {ckpt['params']} params, {ckpt['epochs']} epochs {ckpt['epochs_by_phase']}, "
+          f"best val eps_mean {ckpt['best_val_eps_m2']:.0f} m2, {ckpt['train_seconds']:.0f} s -> {path}")
+    return 0

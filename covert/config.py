@@ -1,0 +1,115 @@
+"""The central unit's configuration: one typed dataclass, Table III defaults, read once at start-up.
+
+Precedence: the defaults below, then a TOML file (`--config FILE`, keys named as the fields),
+then command-line flags. The effective configuration is written into every log's metadata
+(`covert.config`), and `covert replay` rebuilds the same pipeline from it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from link.geodesy import Origin
+
+ALLOCATORS = ("fixed", "adaptive")
+
+
+@dataclass(frozen=True)
+class CUConfig:
+    """Everything the CU pipeline needs. Units in the names; defaults from the paper's Table III.
+
+    rate_hz: ticks per second of the source clock. horizon_steps: forecast steps of 1/rate_hz s
+    (100 = 10 s). time_scale: how much faster than real time the source runs (an accelerated
+    simulation); the CU's clock runs that much faster, so the tracker and predictor see sim time.
+    radar_*: the radar stand-in between the receiver and the tracker (sigma 0 and p_detect 1 pass
+    reports through unchanged, for SITL or real vehicles). nodes_*: uniform ground nodes unless
+    nodes_file (CSV id,e_m,n_m[,u_m]) is given. margin_file: a calibrated covert.adaptive.Margin
+    (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
+    which `predictor` has no checkpoint.
+    """
+
+    rate_hz: float = 10.0
+    horizon_steps: int = 100
+    time_scale: float = 1.0
+    origin: str = str(Origin())
+    dims: int = 3
+    area_m: float = 500.0
+    radar_sigma_m: float = 5.0
+    radar_p_detect: float = 1.0
+    radar_seed: int = 0
+    predictor: str = "gkae"
+    fallback_predictor: str = "ct"
+    allocator: str = "fixed"
+    lambda_: float = 0.5
+    margin_file: str | None = None
+    p_max_w: float = 20.0
+    p_det_w: float = 1e-6
+    eta: float = 1.0
+    nodes_n: int = 25
+    nodes_seed: int = 0
+    nodes_file: str | None = None
+    publish: str | None = None
+    key: str | None = None
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.rate_hz > 0, f"rate_hz must be > 0 ticks per second, got {self.rate_hz}"),
+            (int(self.horizon_steps) >= 1, f"horizon_steps must be >= 1, got {self.horizon_steps}"),
+            (self.time_scale > 0, f"time_scale (speedup) must be > 0, got {self.time_scale}"),
+            (self.dims in (2, 3), f"dims must be 2 or 3, got {self.dims}"),
+            (self.radar_sigma_m >= 0, f"radar sigma must be >= 0 m, got {self.radar_sigma_m}"),
+            (0 < self.radar_p_detect <= 1, f"radar p_detect must be in (0, 1], got {self.radar_p_detect}"),
+            (self.allocator in ALLOCATORS, f"allocator {self.allocator!r}: expected one of {ALLOCATORS}"),
+            (0 < self.lambda_ <= 1, f"lambda must be in (0, 1], got {self.lambda_}"),
+            (self.nodes_n >= 1 or self.nodes_file, f"nodes must be >= 1, got {self.nodes_n}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+        Origin.parse(self.origin)  # raises a clear ValueError for a bad origin
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def origin_obj(self) -> Origin:
+        return Origin.parse(self.origin)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        if d.get("key"):
+            d["key"] = "<given>"  # never write a signing key or passphrase into a log
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CUConfig":
+        """From a log's metadata or a TOML table; unknown keys are refused by name."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown configuration key(s) {unknown}; expected some of {sorted(names)}")
+        d = dict(d)
+        if d.get("key") == "<given>":
+            d["key"] = None
+        return cls(**d)
+
+    def with_(self, **kw) -> "CUConfig":
+        return dataclasses.replace(self, **kw)
+
+
+def load_toml(path) -> dict:
+    """The `[cu]` table of a TOML file (or its top level when it has none)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no configuration file at {str(p)!r}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{p}: not valid TOML ({e})") from None
+    table = data.get("cu", data)
+    if "lambda" in table:
+        table["lambda_"] = table.pop("lambda")
+    return table

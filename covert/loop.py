@@ -1,0 +1,253 @@
+"""The central unit: one tick of DESIGN.md's data flow, the same code path live and in replay.
+
+Each tick, for the datagrams a source received since the last one (times on the source's clock):
+decode (link.codec.Decoder) -> radar model (tracking.radar) -> tracker step (tracking.tracker)
+-> forecast (predict.registry) -> allocate (covert.power / covert.adaptive) -> publish
+(covert.publish.PowerPublisher) -> a `Tick` record that the loop hands to every sink.
+
+A changing swarm: the predictor is chosen per tick for the number L of tracked UAVs. A learned
+predictor (gkae, ...) serves L only where `predict.registry` has a checkpoint for that L and the
+dims; otherwise the documented fallback (`CUConfig.fallback_predictor`, default the constant-turn
+baseline `ct`) serves that tick. `Tick.predictor` (and `/forecast`'s "predictor") names which one
+served it. Stages that are not built in this checkout are listed in `CentralUnit.missing` and
+skipped (their topics are then absent from the log), never faked.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Iterable, Protocol
+
+import numpy as np
+
+from covert.config import CUConfig
+from link.codec import Decoder
+
+
+@dataclass(frozen=True, eq=False)
+class Tick:
+    """Everything one tick saw and made. t_ns: tick time (source clock, int ns).
+
+    datagrams: link.connection.Datagram received this tick; reports: decoded PositionReports;
+    observed: what the radar model passed to the tracker; truth: simulation truth dicts (may be
+    empty); tracks: TrackSet | None; forecast: Forecast | None; plan: PowerPlan | None;
+    out_frames: bytes sent to the ground nodes; stats: the `/cu/stats` dict; predictor: the name
+    that served the forecast (None: no forecast this tick).
+    """
+
+    t_ns: int
+    index: int
+    datagrams: tuple
+    reports: tuple
+    observed: tuple
+    truth: tuple
+    tracks: object | None
+    forecast: object | None
+    plan: object | None
+    out_frames: tuple
+    stats: dict
+    predictor: str | None
+
+    @cached_property
+    def records(self) -> list:
+        """The tick as log records, built once and shared by every sink (see covert.sinks)."""
+        from covert.sinks import tick_records
+        return tick_records(self)
+
+
+class Sink(Protocol):
+    """One verb: consume a tick."""
+
+    def write(self, tick: Tick) -> None: ...
+
+
+def _optional(module: str, missing: list[str]):
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        missing.append(f"{module} ({e})")
+        return None
+
+
+class PredictorSelector:
+    """The predictor for L tracked UAVs: `name` where it exists for that L and dims, else `fallback`.
+
+    Instances are cached per (name, L). `label(L)` is what goes in `/forecast` and the summary.
+    """
+
+    def __init__(self, name: str, dims: int, fallback: str = "ct", registry=None, horizon_steps: int = 100):
+        self.registry = registry or importlib.import_module("predict.registry")
+        if name not in self.registry.NAMES:
+            raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(self.registry.NAMES)}")
+        if fallback not in self.registry.PHYSICAL:
+            raise ValueError(f"fallback predictor {fallback!r} must work for any L: expected one of "
+                             f"{', '.join(self.registry.PHYSICAL)}")
+        self.name, self.dims, self.fallback = name, int(dims), fallback
+        self._cache: dict[tuple[str, int], object] = {}
+
+    def choose(self, n_uavs: int) -> str:
+        L = max(1, int(n_uavs))
+        return self.name if self.name in self.registry.available(L, self.dims) else self.fallback
+
+    def get(self, n_uavs: int):
+        """(predictor, label) for L = n_uavs."""
+        L = max(1, int(n_uavs))
+        name = self.choose(L)
+        key = (name, L)
+        if key not in self._cache:
+            self._cache[key] = self.registry.get_predictor(name, n_uavs=L, dims=self.dims)
+        return self._cache[key], name
+
+
+class CentralUnit:
+    """Composes the stages. Build with `CentralUnit.from_config(cfg, nodes)`; push with `tick()`.
+
+    Collaborators are passed in (any may be None: that stage is skipped): radar (`observe`),
+    tracker (`step`), predictors (a PredictorSelector), allocator (`allocate`), publisher
+    (`publish`). `decoder` defaults to `link.codec.Decoder(origin)`.
+    """
+
+    def __init__(self, cfg: CUConfig, nodes=None, *, decoder=None, radar=None, tracker=None, predictors=None,
+                 allocator=None, publisher=None, missing: Iterable[str] = ()):
+        self.cfg = cfg
+        self.nodes = nodes
+        self.decoder = decoder or Decoder(cfg.origin_obj)
+        self.radar, self.tracker, self.predictors = radar, tracker, predictors
+        self.allocator, self.publisher = allocator, publisher
+        self.missing = list(missing)
+        self.counters: Counter = Counter(ticks=0, datagrams=0, positions=0, observed=0, forecasts=0, plans=0,
+                                         out_frames=0, predict_errors=0, publish_errors=0)
+        self.predictor_ticks: Counter = Counter()
+        self._k = 0
+
+    @classmethod
+    def from_config(cls, cfg: CUConfig, nodes=None, publisher=None) -> "CentralUnit":
+        """Every stage this checkout has, configured from `cfg`. `nodes`: covert.types.Nodes."""
+        missing: list[str] = []
+        radar = tracker = predictors = allocator = None
+        rmod = _optional("tracking.radar", missing)
+        if rmod is not None:
+            radar = rmod.RadarModel(rmod.RadarConfig(sigma_m=cfg.radar_sigma_m, p_detect=cfg.radar_p_detect,
+                                                     seed=cfg.radar_seed))
+        tmod = _optional("tracking.tracker", missing)
+        if tmod is not None:
+            tcfg = tmod.TrackerConfig(sigma_m=max(cfg.radar_sigma_m, 0.5))
+            tracker = tmod.KalmanTracker(tcfg)
+        if _optional("predict.registry", missing) is not None:
+            predictors = PredictorSelector(cfg.predictor, cfg.dims, cfg.fallback_predictor)
+        if nodes is not None:
+            if cfg.allocator == "fixed":
+                pmod = _optional("covert.power", missing)
+                if pmod is not None:
+                    allocator = pmod.FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
+            else:
+                amod = _optional("covert.adaptive", missing)
+                if amod is not None:
+                    margin = amod.Margin.load(cfg.margin_file) if cfg.margin_file else None
+                    allocator = amod.AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w,
+                                                       eta=cfg.eta)
+        if publisher is None and cfg.publish:
+            pub = _optional("covert.publish", missing)
+            if pub is not None:
+                key = None
+                if cfg.key:
+                    key = importlib.import_module("link.signing").load_key(cfg.key)
+                publisher = pub.PowerPublisher(cfg.publish, key)
+        return cls(cfg, nodes, radar=radar, tracker=tracker, predictors=predictors, allocator=allocator,
+                   publisher=publisher, missing=missing)
+
+    def tick(self, t_ns: int, datagrams, truth=()) -> Tick:
+        """Run one tick at source time t_ns (int ns) over the datagrams received since the last."""
+        lat: dict[str, float] = {}
+        t_start = c = time.perf_counter()
+
+        def lap(name):
+            nonlocal c
+            now = time.perf_counter()
+            lat[name] = round((now - c) * 1e3, 4)
+            c = now
+
+        reports = []
+        for d in datagrams:
+            reports.extend(self.decoder.feed(d.data, d.t_ns, d.sender))
+        lap("decode_ms")
+        observed = reports
+        if self.radar is not None:
+            observed = self.radar.observe(t_ns, reports)
+        lap("radar_ms")
+        tracks = self.tracker.step(t_ns, observed) if self.tracker is not None else None
+        lap("track_ms")
+        forecast, label = None, None
+        if tracks is not None and self.predictors is not None:
+            forecast, label = self._forecast(tracks)
+        lap("predict_ms")
+        plan = None
+        if forecast is not None and self.allocator is not None and self.nodes is not None:
+            plan = self.allocator.allocate(forecast, self.nodes)
+        lap("allocate_ms")
+        out = ()
+        if plan is not None and self.publisher is not None:
+            out = tuple(self.publisher.publish(plan))
+            self.counters["publish_errors"] = int(self.publisher.stats.get("send_errors", 0))
+        lap("publish_ms")
+        lat["total_ms"] = round((time.perf_counter() - t_start) * 1e3, 4)
+
+        k = self._k
+        self._k += 1
+        cn = self.counters
+        cn["ticks"] += 1
+        cn["datagrams"] += len(datagrams)
+        cn["positions"] += len(reports)
+        cn["observed"] += len(observed)
+        cn["forecasts"] += forecast is not None
+        cn["plans"] += plan is not None
+        cn["out_frames"] += len(out)
+        if label is not None:
+            self.predictor_ticks[label] += 1
+        dec = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
+        stats = {
+            "t_ns": int(t_ns), "tick": k, "datagrams_tick": len(datagrams), "positions_tick": len(reports),
+            "tracks": 0 if tracks is None else len(tracks.tracks), "predictor": label,
+            "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **dec},
+        }
+        return Tick(int(t_ns), k, tuple(datagrams), tuple(reports), tuple(observed), tuple(truth), tracks, forecast,
+                    plan, out, stats, label)
+
+    def _forecast(self, tracks):
+        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
+        pred, label = self.predictors.get(len(tracks.tracks))
+        try:
+            fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
+        except ValueError:
+            if label == self.predictors.fallback:
+                raise
+            # A learned model refused these tracks (e.g. out of its range): the fallback serves,
+            # and the tick's label and counters say so.
+            self.counters["predict_errors"] += 1
+            pred, label = self.predictors.registry.get_predictor(self.predictors.fallback), self.predictors.fallback
+            fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
+        if fc.predictor != label:
+            fc = dataclasses.replace(fc, predictor=label)
+        return fc, label
+
+    def close(self) -> None:
+        if self.publisher is not None:
+            self.publisher.close()
+
+
+def run_loop(source, cu: CentralUnit, sinks=(), progress=None) -> int:
+    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
+    progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run."""
+    n = 0
+    for st in source.ticks():
+        tick = cu.tick(st.t_ns, st.datagrams, st.truth)
+        for s in sinks:
+            s.write(tick)
+        if progress is not None:
+            progress(tick)
+        n += 1
+    return n

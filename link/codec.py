@@ -1,0 +1,345 @@
+"""MAVLink encode/decode as pure functions (no sockets here).
+
+Encoding builds MAVLink2 (or MAVLink1) frames byte for byte as pymavlink does (the tests compare
+against pymavlink's own `pack`). Decoding scans each datagram for frames itself: every candidate
+frame's CRC (with the message's CRC_EXTRA, pymavlink's `mcrf4xx`) is checked before anything is
+trusted, GLOBAL_POSITION_INT and HEARTBEAT payloads are unpacked with `struct` (the tests check
+the result is identical to pymavlink's parser), and nothing is carried from one datagram to the
+next, so a truncated or corrupt datagram can never cost the next good frame.
+
+Unit conversions live in one place, `gpi_to_enu` / `enu_to_gpi`: degE7 <-> deg, mm <-> m,
+cm/s NED <-> m/s ENU, cdeg <-> deg. Velocity axes are the origin's ENU axes; over a few km the
+vehicle's local NED differs from them by < 1e-3 rad, which the vehicle cannot resolve anyway.
+"""
+from __future__ import annotations
+
+import struct
+from collections import Counter
+from functools import lru_cache
+
+import numpy as np
+
+from link.geodesy import EnuFrame, Origin
+from link.mav import mavlink
+from link.types import PositionReport
+
+MSG_HEARTBEAT = 0
+MSG_GLOBAL_POSITION_INT = 33
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+_SIGNED = 0x01  # MAVLink2 incompat flag: 13-byte signature follows the CRC
+_HDR_V1 = struct.Struct("<BBBBBB")  # magic, len, seq, sysid, compid, msgid
+_HDR_V2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
+_CRC = struct.Struct("<H")
+_GPI = struct.Struct("<IiiiihhhH")  # time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
+_HB = struct.Struct("<IBBBBB")  # custom_mode, type, autopilot, base_mode, system_status, mavlink_version
+_GPI_LEN = _GPI.size  # 28
+_MAP = mavlink.mavlink_map
+_crc16 = mavlink.mcrf4xx
+HDG_UNKNOWN = 65535
+
+STAT_KEYS = ("datagrams", "bytes", "frames", "positions", "heartbeats", "other", "rejected",
+             "rejected_bytes", "unknown", "signed", "sysid_collisions", "restarts", "out_of_order")
+
+
+# ----------------------------------------------------------------------------------- encoding
+
+def encode_frame(msgid: int, payload: bytes, sysid: int, compid: int = 1, seq: int = 0,
+                 mavlink_version: int = 2) -> bytes:
+    """Wrap a packed payload in a MAVLink frame (unsigned). MAVLink2 trims trailing zero bytes of
+    the payload (keeping at least one), as the spec and pymavlink do."""
+    if not (0 <= sysid <= 255 and 0 <= compid <= 255):
+        raise ValueError(f"sysid and compid must be in 0..255, got {sysid}, {compid}")
+    extra = _MAP[msgid].crc_extra
+    if mavlink_version == 2:
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:
+            n -= 1
+        payload = payload[:n]
+        hdr = _HDR_V2.pack(MAGIC_V2, n, 0, 0, seq & 0xFF, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+    elif mavlink_version == 1:
+        if msgid > 255:
+            raise ValueError(f"message id {msgid} cannot be sent as MAVLink1 (ids 0..255 only)")
+        hdr = _HDR_V1.pack(MAGIC_V1, len(payload), seq & 0xFF, sysid, compid, msgid)
+    else:
+        raise ValueError(f"mavlink_version must be 1 or 2, got {mavlink_version}")
+    body = hdr[1:] + payload
+    return hdr + payload + _CRC.pack(_crc16(body + bytes((extra,)), 0xFFFF))
+
+
+def encode_heartbeat(sysid: int, compid: int = 1, mav_type: int = mavlink.MAV_TYPE_FIXED_WING,
+                     autopilot: int = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, seq: int = 0,
+                     base_mode: int = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                     custom_mode: int = 0, system_status: int = mavlink.MAV_STATE_ACTIVE,
+                     mavlink_version: int = 2) -> bytes:
+    """HEARTBEAT frame. Defaults: a fixed-wing ArduPilot vehicle, armed and active."""
+    payload = _HB.pack(custom_mode, mav_type, autopilot, base_mode, system_status, 3)
+    return encode_frame(MSG_HEARTBEAT, payload, sysid, compid, seq, mavlink_version)
+
+
+@lru_cache(maxsize=16)
+def enu_frame(origin: Origin) -> EnuFrame:
+    """The (cached) fast ENU <-> WGS84 converter for an origin."""
+    return EnuFrame(origin)
+
+
+def enu_to_gpi(p_enu_m, v_enu_m_s, origin: Origin) -> np.ndarray:
+    """ENU state -> GLOBAL_POSITION_INT integer fields.
+
+    p_enu_m, v_enu_m_s: (..., 3) metres / m/s, ENU about `origin`.
+    Returns int64 (..., 8): lat degE7, lon degE7, alt mm MSL, relative_alt mm (above the origin),
+    vx, vy, vz cm/s NED, hdg cdeg in [0, 36000) (65535 when the horizontal speed is < 1 cm/s).
+    """
+    p = np.asarray(p_enu_m, dtype=float)
+    v = np.asarray(v_enu_m_s, dtype=float)
+    if p.ndim == 0 or p.shape[-1] != 3 or v.shape != p.shape:
+        raise ValueError(f"p_enu_m and v_enu_m_s must both have shape (..., 3), got {p.shape} and {v.shape}")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        raise ValueError("p_enu_m and v_enu_m_s must be finite")
+    fr = enu_frame(origin)
+    flat = p.reshape(-1, 3)
+    geo = np.array([fr.to_geodetic(*row) for row in flat.tolist()]).reshape(p.shape)
+    out = np.empty(p.shape[:-1] + (8,), dtype=np.int64)
+    out[..., 0] = np.rint(geo[..., 0] * 1e7)
+    out[..., 1] = np.rint(geo[..., 1] * 1e7)
+    out[..., 2] = np.rint(geo[..., 2] * 1e3)
+    out[..., 3] = np.rint(p[..., 2] * 1e3)
+    out[..., 4] = np.rint(v[..., 1] * 100.0)  # north
+    out[..., 5] = np.rint(v[..., 0] * 100.0)  # east
+    out[..., 6] = np.rint(-v[..., 2] * 100.0)  # down
+    hdg = np.rint(np.degrees(np.arctan2(v[..., 0], v[..., 1])) * 100.0) % 36000
+    out[..., 7] = np.where(np.hypot(v[..., 0], v[..., 1]) < 0.01, HDG_UNKNOWN, hdg)
+    return out
+
+
+def gpi_to_enu(frame: EnuFrame, lat_e7: int, lon_e7: int, alt_mm: int, vx_cm_s: int, vy_cm_s: int,
+               vz_cm_s: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """GLOBAL_POSITION_INT integers -> ((e, n, u) m, (ve, vn, vu) m/s) ENU about `frame.origin`."""
+    p = frame.to_enu(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+    return p, (vy_cm_s * 0.01, vx_cm_s * 0.01, -vz_cm_s * 0.01)
+
+
+def _gpi_payload(time_boot_ms: int, f) -> bytes:
+    try:
+        return _GPI.pack(int(time_boot_ms) & 0xFFFFFFFF, *(int(x) for x in f))
+    except struct.error as e:
+        raise ValueError(f"state does not fit GLOBAL_POSITION_INT (|v| <= 327 m/s, lat/lon/alt in int32): {e}") from None
+
+
+def encode_global_position_int(sysid: int, time_boot_ms: int, p_enu_m, v_enu_m_s, origin: Origin,
+                               compid: int = 1, seq: int = 0, mavlink_version: int = 2) -> bytes:
+    """GLOBAL_POSITION_INT frame for one vehicle's ENU state (p_enu_m, v_enu_m_s: shape (3,))."""
+    f = enu_to_gpi(p_enu_m, v_enu_m_s, origin)
+    return encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(time_boot_ms, f), sysid, compid, seq, mavlink_version)
+
+
+def encode_global_position_int_batch(sysids, time_boot_ms: int, p_enu_m, v_enu_m_s, origin: Origin,
+                                     seqs, compid: int = 1) -> list[bytes]:
+    """One MAVLink2 GLOBAL_POSITION_INT frame per vehicle; p_enu_m, v_enu_m_s: (L, 3); seqs: (L,).
+    The geodetic conversion is done once for all L vehicles."""
+    f = enu_to_gpi(p_enu_m, v_enu_m_s, origin)
+    sysids, seqs = list(sysids), list(seqs)
+    if f.ndim != 2 or not (len(sysids) == len(seqs) == f.shape[0]):
+        raise ValueError(f"need p_enu_m, v_enu_m_s of shape (L, 3) and L sysids and seqs, got shape "
+                         f"{np.shape(p_enu_m)}, {len(sysids)} sysids, {len(seqs)} seqs")
+    return [encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(time_boot_ms, f[i]), int(s), compid, int(q))
+            for i, (s, q) in enumerate(zip(sysids, seqs))]
+
+
+# ----------------------------------------------------------------------------------- decoding
+
+def _candidate(data: bytes, i: int, n: int):
+    """The frame starting at data[i] (a magic byte), if it is complete and checks out:
+    (frame length, msgid, header length, payload length, version, incompat flags, known).
+    known is False for a complete frame whose msgid this dialect does not know (its CRC cannot
+    be checked). None when there is no complete frame here or its CRC is wrong."""
+    magic = data[i]
+    if magic == MAGIC_V2:
+        if i + 12 > n:
+            return None
+        plen, incompat = data[i + 1], data[i + 2]
+        if incompat & ~_SIGNED:
+            return None  # unknown incompatibility flag: the spec says drop the frame
+        flen = 12 + plen + (13 if incompat & _SIGNED else 0)
+        if i + flen > n:
+            return None
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        hlen, version = 10, 2
+    else:
+        if i + 8 > n:
+            return None
+        plen = data[i + 1]
+        flen = 8 + plen
+        if i + flen > n:
+            return None
+        msgid = data[i + 5]
+        hlen, version, incompat = 6, 1, 0
+    cls = _MAP.get(msgid)
+    if cls is None:
+        return (flen, msgid, hlen, plen, version, incompat, False)
+    crc_at = i + hlen + plen
+    crc = _crc16(data[i + 1:crc_at] + bytes((cls.crc_extra,)), 0xFFFF)
+    if crc != (data[crc_at] | (data[crc_at + 1] << 8)):
+        return None
+    return (flen, msgid, hlen, plen, version, incompat, True)
+
+
+def _needed(data: bytes, i: int, n: int) -> int:
+    """Bytes the frame starting at data[i] claims (12 when its header is not complete yet)."""
+    if data[i] == MAGIC_V2:
+        if i + 3 > n:
+            return 12
+        return 12 + data[i + 1] + (13 if data[i + 2] & _SIGNED else 0)
+    return 8 if i + 2 > n else 8 + data[i + 1]
+
+
+def _next_magic(data: bytes, start: int, n: int) -> int:
+    a, b = data.find(b"\xfd", start, n), data.find(b"\xfe", start, n)
+    if a < 0:
+        return n if b < 0 else b
+    return a if b < 0 or a < b else b
+
+
+def _known_inside(data: bytes, i: int, end: int, n: int) -> bool:
+    """Whether a valid frame of a known message starts inside data[i+1:end]."""
+    j = _next_magic(data, i + 1, end)
+    while j < end:
+        c = _candidate(data, j, n)
+        if c is not None and c[6]:
+            return True
+        j = _next_magic(data, j + 1, end)
+    return False
+
+
+def _scan(data: bytes, n: int):
+    """Yield (start, candidate) for each frame in data[:n] and (start, None) for the start of
+    each run of bytes that is no frame, in order."""
+    i, in_junk = 0, False
+    while i < n:
+        b = data[i]
+        c = _candidate(data, i, n) if (b == MAGIC_V2 or b == MAGIC_V1) else None
+        if c is not None and not c[6] and _known_inside(data, i, i + c[0], n):
+            c = None  # looks like an unknown frame but hides a valid one: garbage
+        if c is None:
+            if not in_junk:
+                yield i, None
+                in_junk = True
+            i = _next_magic(data, i + 1, n)
+            continue
+        in_junk = False
+        yield i, c
+        i += c[0]
+
+
+def complete_prefix(buf: bytes) -> int:
+    """For a byte stream (TCP, serial): the length of the prefix of `buf` that can be decoded now.
+    The rest starts at a magic byte whose frame has not fully arrived yet and is kept for the next
+    read; a false magic byte only delays what follows it until its claimed length has arrived."""
+    n = len(buf)
+    events = list(_scan(buf, n)) + [(n, ())]
+    for (i, c), (end, _) in zip(events, events[1:]):
+        if c is None:  # a run of junk bytes [i, end): does a frame start in it that is still arriving?
+            j = i
+            while j < end:
+                if buf[j] in (MAGIC_V1, MAGIC_V2) and j + _needed(buf, j, n) > n:
+                    return j
+                j = _next_magic(buf, j + 1, end)
+    return n
+
+
+class Decoder:
+    """Datagram bytes -> PositionReports, robust to any input.
+
+    `feed(data, t_ns, sender)` scans one datagram (or one stream read holding whole frames): valid
+    frames are counted and decoded, every other run of bytes is counted as one `rejected` region,
+    frames with an unknown message id are skipped and counted as `unknown` (only when no valid
+    frame starts inside them, so garbage that looks like one costs no good frame). Nothing is
+    carried across calls: each datagram is parsed afresh. Per sender, the decoder only keeps who
+    owns which sysid.
+
+    stats (a Counter): datagrams, bytes, frames (valid frames, any message), positions,
+    heartbeats, other, rejected, rejected_bytes, unknown, signed (signed MAVLink2 frames; the
+    signature is not verified here), sysid_collisions (a frame whose sysid last came from a
+    different sender), restarts (time_boot_ms went back more than `restart_tolerance_ms`),
+    out_of_order (went back by less).
+    """
+
+    def __init__(self, origin: Origin = Origin(), restart_tolerance_ms: int = 1000):
+        self.origin = origin
+        self.frame = enu_frame(origin)
+        self.restart_tolerance_ms = int(restart_tolerance_ms)
+        self.stats: Counter = Counter({k: 0 for k in STAT_KEYS})
+        self.owner: dict[int, object] = {}  # sysid -> sender it last came from
+        self.last_boot_ms: dict[int, int] = {}  # sysid -> last time_boot_ms
+        self.vehicles: dict[int, tuple[int, int]] = {}  # sysid -> (mav_type, autopilot) from HEARTBEAT
+
+    def feed(self, data: bytes, t_ns: int, sender=None) -> list[PositionReport]:
+        """Decode one datagram received at CU time t_ns (int ns) from `sender`."""
+        data = bytes(data)
+        st = self.stats
+        st["datagrams"] += 1
+        n = len(data)
+        st["bytes"] += n
+        out: list[PositionReport] = []
+        junk = -1
+        for i, c in _scan(data, n):
+            if junk >= 0:
+                st["rejected"] += 1
+                st["rejected_bytes"] += i - junk
+                junk = -1
+            if c is None:
+                junk = i
+                continue
+            flen, msgid, hlen, plen, version, incompat, known = c
+            if not known:
+                st["unknown"] += 1
+                continue
+            st["frames"] += 1
+            if incompat:
+                st["signed"] += 1
+            rep = self._message(data, i, flen, msgid, hlen, plen, version, t_ns, sender)
+            if rep is not None:
+                out.append(rep)
+        if junk >= 0:
+            st["rejected"] += 1
+            st["rejected_bytes"] += n - junk
+        return out
+
+    def _message(self, data, i, flen, msgid, hlen, plen, version, t_ns, sender):
+        sysid = data[i + 5] if version == 2 else data[i + 3]
+        compid = data[i + 6] if version == 2 else data[i + 4]
+        st = self.stats
+        prev = self.owner.get(sysid, sender)
+        if prev != sender:
+            st["sysid_collisions"] += 1
+        self.owner[sysid] = sender
+        p0 = i + hlen
+        if msgid == MSG_HEARTBEAT:
+            st["heartbeats"] += 1
+            pl = data[p0:p0 + plen] + bytes(_HB.size - plen) if plen < _HB.size else data[p0:p0 + _HB.size]
+            hb = _HB.unpack(pl)
+            self.vehicles[sysid] = (hb[1], hb[2])
+            return None
+        if msgid != MSG_GLOBAL_POSITION_INT:
+            st["other"] += 1
+            return None
+        st["positions"] += 1
+        pl = data[p0:p0 + plen] + bytes(_GPI_LEN - plen) if plen < _GPI_LEN else data[p0:p0 + _GPI_LEN]
+        tb, lat, lon, alt, rel, vx, vy, vz, hdg = _GPI.unpack(pl)
+        last = self.last_boot_ms.get(sysid)
+        if last is not None and tb < last:
+            st["restarts" if last - tb > self.restart_tolerance_ms else "out_of_order"] += 1
+        self.last_boot_ms[sysid] = tb
+        p, v = gpi_to_enu(self.frame, lat, lon, alt, vx, vy, vz)
+        return PositionReport(
+            sysid=sysid, compid=compid, t_ns=int(t_ns), time_boot_ms=tb,
+            lat_deg=lat * 1e-7, lon_deg=lon * 1e-7, alt_m=alt * 1e-3, relative_alt_m=rel * 1e-3,
+            p_enu_m=np.array(p), v_enu_m_s=np.array(v),
+            hdg_deg=None if hdg == HDG_UNKNOWN else hdg * 0.01,
+            raw=data[i:i + flen], mavlink_version=version,
+        )
+
+
+def decode(data: bytes, t_ns: int, origin: Origin = Origin()) -> list[PositionReport]:
+    """One-shot pure decode of a buffer (a fresh Decoder)."""
+    return Decoder(origin).feed(data, t_ns)

@@ -1,0 +1,346 @@
+"""Sockets and connection strings: MAVLink bytes in and out, exactly as they cross the wire.
+
+Connection strings follow pymavlink's forms:
+
+    udpin:HOST:PORT   listen for UDP datagrams on HOST:PORT (what a ground station does)
+    udp:HOST:PORT     the same as udpin for a receiver (pymavlink's meaning); for a sender it
+                      means "send to HOST:PORT" (MAVProxy's --out=udp: meaning)
+    udpout:HOST:PORT  send to HOST:PORT; a receiver sends a GCS HEARTBEAT there once a second so
+                      the peer learns where to reply, and reads what comes back
+    tcp:HOST:PORT     connect to a TCP server
+    tcpin:HOST:PORT   listen for TCP clients
+    PATH.tlog         a telemetry log (8-byte big-endian µs timestamp before each frame)
+
+The UDP and TCP code uses its own sockets (not pymavlink's), so every datagram comes back as it
+was received, with its sender's address and the CU's receive time: that is what the CU records on
+/mavlink/in and what `link.codec.Decoder` parses. TCP and tlog streams are cut at frame
+boundaries (`link.codec.complete_prefix`) so a frame split across reads is never lost.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import time
+from dataclasses import dataclass
+
+from link.codec import MAGIC_V1, MAGIC_V2, complete_prefix, encode_heartbeat
+from link.mav import GCS_COMPID, GCS_SYSID, mavlink
+
+ACCEPTED_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or PATH.tlog"
+RCVBUF_BYTES = 8 * 1024 * 1024  # asked for; Linux caps it at net.core.rmem_max (x2)
+_TLOG_TS = struct.Struct(">Q")
+
+
+@dataclass(frozen=True)
+class Datagram:
+    """Bytes as received. t_ns: CU receive time (int ns; the recorded time for a tlog).
+    sender: (host, port) for UDP/TCP, the file path for a tlog, None when unknown."""
+
+    t_ns: int
+    data: bytes
+    sender: tuple | str | None
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    kind: str  # udpin | udpout | udp | tcp | tcpin | tlog
+    host: str = ""
+    port: int = 0
+    path: str = ""
+
+
+def parse_connection_string(conn: str) -> Endpoint:
+    """Parse a connection string; ValueError (one line, naming the accepted forms) if it is bad."""
+    if not isinstance(conn, str) or not conn.strip():
+        raise ValueError(f"bad connection string {conn!r}: expected {ACCEPTED_FORMS}")
+    text = conn.strip()
+    if text.lower().endswith(".tlog"):
+        return Endpoint("tlog", path=text)
+    kind, sep, rest = text.partition(":")
+    kind = kind.lower()
+    if not sep or kind not in ("udpin", "udpout", "udp", "tcp", "tcpin"):
+        raise ValueError(f"bad connection string {conn!r}: expected {ACCEPTED_FORMS}")
+    host, sep, port_s = rest.rpartition(":")
+    try:
+        port = int(port_s)
+        if not sep or not host or not 0 <= port <= 65535:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"bad connection string {conn!r}: expected {ACCEPTED_FORMS} (PORT in 0..65535)") from None
+    return Endpoint(kind, host.strip("[]"), port)
+
+
+def check_connection_string(conn: str) -> str:
+    """Return `conn` normalised if it is a connection string this module opens, else ValueError."""
+    ep = parse_connection_string(conn)
+    return ep.path if ep.kind == "tlog" else f"{ep.kind}:{ep.host}:{ep.port}"
+
+
+def _udp_socket() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    return s
+
+
+class _Stream:
+    """Reassembles one byte stream into chunks of whole frames."""
+
+    def __init__(self):
+        self.buf = b""
+
+    def push(self, data: bytes) -> bytes:
+        self.buf += data
+        k = complete_prefix(self.buf)
+        if k == 0 and len(self.buf) > 4096:  # cannot happen with real frames; never grow unbounded
+            k = len(self.buf)
+        out, self.buf = self.buf[:k], self.buf[k:]
+        return out
+
+
+class MavlinkReceiver:
+    """Receive MAVLink bytes from any connection string; `recv(timeout_s)` returns what arrived.
+
+    `address` is the bound (host, port) for udpin/tcpin (useful with port 0).
+    """
+
+    def __init__(self, conn: str, max_batch: int = 4096):
+        self.endpoint = parse_connection_string(conn)
+        self.max_batch = max_batch
+        self.eof = False
+        self._sock: socket.socket | None = None
+        self._clients: dict[socket.socket, tuple[tuple, _Stream]] = {}
+        self._file = None
+        self._hb_at = 0.0
+        self._hb_seq = 0
+        try:
+            self._open(self.endpoint)
+        except OSError as e:
+            self.close()
+            raise ValueError(f"cannot open {conn!r} for receiving: {e.strerror or e}") from e
+        self.address = self._sock.getsockname() if self._sock is not None else None
+
+    def _open(self, ep: Endpoint) -> None:
+        if ep.kind in ("udpin", "udp"):
+            self._sock = _udp_socket()
+            self._sock.bind((ep.host, ep.port))
+        elif ep.kind == "udpout":
+            self._sock = _udp_socket()
+            self._sock.bind(("0.0.0.0", 0))
+            self._heartbeat()
+        elif ep.kind == "tcp":
+            self._sock = socket.create_connection((ep.host, ep.port), timeout=5.0)
+            self._clients[self._sock] = ((ep.host, ep.port), _Stream())
+        elif ep.kind == "tcpin":
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._sock.bind((ep.host, ep.port))
+            self._sock.listen(8)
+        else:
+            self._file = open(ep.path, "rb")
+            self._tlog = b""
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self._hb_at >= 1.0:
+            self._hb_at = now
+            hb = encode_heartbeat(GCS_SYSID, GCS_COMPID, mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                  self._hb_seq, base_mode=0, system_status=mavlink.MAV_STATE_ACTIVE)
+            self._hb_seq = (self._hb_seq + 1) & 0xFF
+            self._sock.sendto(hb, (self.endpoint.host, self.endpoint.port))
+
+    def recv(self, timeout_s: float = 0.1) -> list[Datagram]:
+        """Drain what is waiting (up to max_batch datagrams); wait up to timeout_s for the first."""
+        if self._file is not None:
+            return self._read_tlog()
+        if self.endpoint.kind == "udpout":
+            self._heartbeat()
+        if self.endpoint.kind in ("udpin", "udp", "udpout"):
+            return self._recv_udp(timeout_s)
+        return self._recv_tcp(timeout_s)
+
+    def _recv_udp(self, timeout_s: float) -> list[Datagram]:
+        s = self._sock
+        out: list[Datagram] = []
+        r, _, _ = select.select([s], [], [], max(0.0, timeout_s))
+        if not r:
+            return out
+        s.setblocking(False)
+        try:
+            while len(out) < self.max_batch:
+                try:
+                    data, addr = s.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                out.append(Datagram(time.time_ns(), data, addr))
+        finally:
+            s.setblocking(True)
+        return out
+
+    def _recv_tcp(self, timeout_s: float) -> list[Datagram]:
+        socks = list(self._clients) + ([self._sock] if self.endpoint.kind == "tcpin" else [])
+        if not socks:
+            self.eof = True
+            return []
+        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        out: list[Datagram] = []
+        for s in r:
+            if s is self._sock and self.endpoint.kind == "tcpin":
+                c, addr = s.accept()
+                self._clients[c] = (addr, _Stream())
+                continue
+            addr, stream = self._clients[s]
+            try:
+                data = s.recv(65536)
+            except ConnectionError:
+                data = b""
+            if not data:
+                if stream.buf:
+                    out.append(Datagram(time.time_ns(), stream.buf, addr))
+                del self._clients[s]
+                s.close()
+                continue
+            chunk = stream.push(data)
+            if chunk:
+                out.append(Datagram(time.time_ns(), chunk, addr))
+        if self.endpoint.kind == "tcp" and not self._clients:
+            self.eof = True
+        return out
+
+    def _read_tlog(self) -> list[Datagram]:
+        out: list[Datagram] = []
+        path = self.endpoint.path
+        while len(out) < self.max_batch:
+            if len(self._tlog) < 8 + 280:
+                more = self._file.read(1 << 16)
+                self._tlog += more
+            buf = self._tlog
+            if len(buf) < 9:
+                if buf and not self.eof:
+                    out.append(Datagram(0, buf, path))
+                self._tlog = b""
+                self.eof = True
+                break
+            (ts_us,) = _TLOG_TS.unpack_from(buf, 0)
+            b = buf[8]
+            if b == MAGIC_V2 and len(buf) >= 11:
+                flen = 12 + buf[9] + (13 if buf[10] & 1 else 0)
+            elif b == MAGIC_V1:
+                flen = 8 + buf[9]
+            else:  # not a frame where one should be: hand the bytes to the decoder as junk, resync
+                j = min([k for k in (buf.find(b"\xfd", 9), buf.find(b"\xfe", 9)) if k >= 0] or [len(buf)])
+                cut = max(9, j - 8)
+                out.append(Datagram(0, buf[8:cut], path))
+                self._tlog = buf[cut:]
+                continue
+            out.append(Datagram(ts_us * 1000, buf[8:8 + flen], path))
+            self._tlog = buf[8 + flen:]
+        return out
+
+    def close(self) -> None:
+        for c in list(self._clients):
+            c.close()
+        self._clients.clear()
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> "MavlinkReceiver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MavlinkSender:
+    """Send MAVLink bytes to any connection string. `stats`: sent, bytes, dropped (frames that had
+    no one to go to: udpin before any peer was heard, tcpin before a client connected)."""
+
+    def __init__(self, conn: str, connect_timeout_s: float = 5.0):
+        self.endpoint = ep = parse_connection_string(conn)
+        self.stats = {"sent": 0, "bytes": 0, "dropped": 0}
+        self._sock: socket.socket | None = None
+        self._file = None
+        self._peers: list[tuple] = []
+        self._clients: list[socket.socket] = []
+        try:
+            self._open(ep, connect_timeout_s)
+        except OSError as e:
+            self.close()
+            raise ValueError(f"cannot open {conn!r} for sending: {e.strerror or e}") from e
+        self.address = self._sock.getsockname() if self._sock is not None else None
+
+    def _open(self, ep: Endpoint, connect_timeout_s: float) -> None:
+        if ep.kind in ("udpout", "udp"):
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, RCVBUF_BYTES)
+            self._sock.bind(("0.0.0.0", 0))  # a fixed source port from the start: one sender, one address
+            self._peers = [(ep.host, ep.port)]
+        elif ep.kind == "udpin":
+            self._sock = _udp_socket()
+            self._sock.bind((ep.host, ep.port))
+        elif ep.kind == "tcp":
+            self._sock = socket.create_connection((ep.host, ep.port), timeout=connect_timeout_s)
+            self._clients = [self._sock]
+        elif ep.kind == "tcpin":
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._sock.bind((ep.host, ep.port))
+            self._sock.listen(8)
+        else:
+            self._file = open(ep.path, "wb")
+
+    def _poll(self) -> None:
+        """udpin: learn peers from what they send us; tcpin: accept new clients. Never blocks."""
+        if self.endpoint.kind not in ("udpin", "tcpin"):
+            return
+        while select.select([self._sock], [], [], 0)[0]:
+            if self.endpoint.kind == "udpin":
+                _, addr = self._sock.recvfrom(65535)
+                if addr not in self._peers:
+                    self._peers.append(addr)
+            else:
+                c, _ = self._sock.accept()
+                c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._clients.append(c)
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram (UDP), write to every client (TCP) or append one tlog record."""
+        if self._file is not None:
+            self._file.write(_TLOG_TS.pack(time.time_ns() // 1000) + data)
+        else:
+            self._poll()
+            if not self._peers and not self._clients:
+                self.stats["dropped"] += 1
+                return
+            for addr in self._peers:
+                self._sock.sendto(data, addr)
+            for c in list(self._clients):
+                try:
+                    c.sendall(data)
+                except OSError:
+                    self._clients.remove(c)
+                    c.close()
+        self.stats["sent"] += 1
+        self.stats["bytes"] += len(data)
+
+    def close(self) -> None:
+        for c in self._clients:
+            if c is not self._sock:
+                c.close()
+        self._clients = []
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> "MavlinkSender":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,294 @@
+"""MCAP recording, reading and recovery: the log contract of DESIGN.md.
+
+Every log the CU writes holds JSON channels (message encoding `json`, schema encoding
+`jsonschema`) and raw-byte channels (`/mavlink/in`, `/mavlink/out`: message encoding
+`mavlink`, no schema). Raw datagrams keep their sender: each sender gets its own channel on the
+topic, with the sender in the channel metadata, so a replay parses each sender's bytes with its
+own parser exactly as the live run did.
+
+Crash safety: a chunk is closed before it would pass `chunk_size` bytes (uncompressed), and the
+recorder flushes (`Writer.flush()`: ends the chunk, writes it out) once `flush_interval_s` of wall
+time has passed since the last flush, checked at every write. A writer killed with SIGKILL thus
+loses at most the last `flush_interval_s` of messages plus the time to the next write; `recover`
+salvages every complete chunk of such a file.
+
+Times are integer nanoseconds (log time = publish time = the record's `t_ns`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from link.records import RawRecord
+
+RAW_ENCODING = "mavlink"
+"""Message encoding of the raw-byte topics (custom: Foxglove lists them but cannot decode)."""
+CONFIG_METADATA = "covert.config"
+"""Name of the metadata record that holds the effective configuration."""
+PROFILE = "covert"
+_MSG_OVERHEAD_B = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log/publish time
+_REG_OVERHEAD_B = 64  # a schema or channel record's fixed fields and length prefixes, rounded up
+
+
+def _sender_text(sender) -> str:
+    if sender is None:
+        return ""
+    if isinstance(sender, (tuple, list)):
+        return ":".join(str(x) for x in sender)
+    return str(sender)
+
+
+def _sender_from_text(text: str):
+    """Inverse of `_sender_text` for ('host', port) tuples; other strings come back unchanged."""
+    if not text:
+        return None
+    host, sep, port = text.rpartition(":")
+    if sep and port.isdigit():
+        return (host, int(port))
+    return text
+
+
+class McapRecorder:
+    """Writes records to an MCAP file. Use as a context manager; `close()` always finishes the file.
+
+    path: the .mcap file (its folder is created). metadata: the effective configuration, a dict of
+    JSON-serialisable values, stored as the `covert.config` metadata record (each value JSON-encoded).
+    chunk_size: bytes of uncompressed messages per chunk at most (default 256 KiB).
+    flush_interval_s: wall-clock seconds between flushes (default 1 s).
+    """
+
+    def __init__(self, path, metadata: dict | None = None, chunk_size: int = 256 * 1024,
+                 flush_interval_s: float = 1.0, compression: str = "zstd"):
+        if chunk_size < 1024:
+            raise ValueError(f"chunk_size must be at least 1024 bytes, got {chunk_size}")
+        if not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0 seconds, got {flush_interval_s}")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in comp:
+            raise ValueError(f"compression {compression!r} unknown: expected one of {sorted(comp)}")
+        self.path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(self.path))
+        try:
+            os.makedirs(folder, exist_ok=True)
+            self._file = open(self.path, "wb")
+        except OSError as e:
+            raise ValueError(f"cannot write the log {self.path!r}: {e.strerror or e}") from None
+        self.chunk_size = int(chunk_size)
+        self.flush_interval_s = float(flush_interval_s)
+        # The writer's own threshold is a backstop; `_pending_b` closes chunks before it binds.
+        self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=comp[compression])
+        self._writer.start(profile=PROFILE, library="covert-cu link.mcap_io")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._pending_b = 0
+        self._seq = 0
+        self._last_flush = time.monotonic()
+        self.counts: dict[str, int] = {}
+        self.flushes = 0
+        self._closed = False
+        if metadata:
+            self._writer.add_metadata(CONFIG_METADATA, {str(k): json.dumps(v, default=str) for k, v in metadata.items()})
+
+    # -- context manager -------------------------------------------------------------------
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- writing ---------------------------------------------------------------------------
+    def write(self, record, t_ns: int | None = None, sender=None) -> None:
+        """Write a `RawRecord` (raw bytes, its own `t_ns` unless given) or any `Record` (JSON)."""
+        if isinstance(record, RawRecord):
+            self.write_raw(record.topic, record.data, record.t_ns if t_ns is None else t_ns, sender)
+            return
+        if t_ns is None:
+            t_ns = getattr(record, "t_ns", None)
+            if t_ns is None:
+                raise ValueError(f"record on {record.topic!r} has no t_ns: pass t_ns (integer ns)")
+        self.write_json(record.topic, record.schema_name, record.json_schema, record.to_json(), t_ns)
+
+    def write_json(self, topic: str, schema_name: str, json_schema: dict, payload: dict, t_ns: int) -> None:
+        """One JSON message on `topic` with the named JSON schema."""
+        data = json.dumps(payload, separators=(",", ":")).encode()
+        cid = self._channels.get((topic, ""))
+        if cid is None:
+            schema_b = b"" if schema_name in self._schemas else json.dumps(json_schema).encode()
+            self._make_room(len(data) + len(schema_b) + len(schema_name) + len(topic) + 2 * _REG_OVERHEAD_B)
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._writer.register_schema(schema_name, "jsonschema", schema_b)
+                self._schemas[schema_name] = sid
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._channels[(topic, "")] = cid
+            self._pending_b += len(schema_b) + len(schema_name) + len(topic) + 2 * _REG_OVERHEAD_B
+        self._add(cid, topic, data, t_ns)
+
+    def write_raw(self, topic: str, data: bytes, t_ns: int, sender=None) -> None:
+        """Raw bytes on `topic` (no schema); `sender` ('host', port) or a string goes in the channel."""
+        s = _sender_text(sender)
+        cid = self._channels.get((topic, s))
+        if cid is None:
+            self._make_room(len(data) + len(topic) + len(s) + 2 * _REG_OVERHEAD_B)
+            cid = self._writer.register_channel(topic, RAW_ENCODING, 0, {"sender": s} if s else {})
+            self._channels[(topic, s)] = cid
+            self._pending_b += len(topic) + len(s) + 2 * _REG_OVERHEAD_B
+        self._add(cid, topic, bytes(data), t_ns)
+
+    def _make_room(self, size: int) -> None:
+        if self._pending_b and self._pending_b + size > self.chunk_size:
+            self.flush()
+
+    def _add(self, cid: int, topic: str, data: bytes, t_ns: int) -> None:
+        if self._closed:
+            raise ValueError(f"the log {self.path!r} is closed")
+        size = len(data) + _MSG_OVERHEAD_B
+        self._make_room(size)
+        t = int(t_ns)
+        self._seq += 1
+        self._writer.add_message(cid, t, data, t, self._seq & 0xFFFFFFFF)  # sequence: write order
+        self._pending_b += size
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """End the chunk in progress and push everything to the file (no fsync)."""
+        self._writer.flush()
+        self._pending_b = 0
+        self._last_flush = time.monotonic()
+        self.flushes += 1
+
+    def close(self) -> None:
+        """Finish the file (summary, index); always closes the file, even if finishing fails."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    """One message read back. data: a dict for JSON topics, bytes for raw ones.
+    sender: the raw datagram's sender (('host', port), a string, or None).
+    sequence: the order the recorder wrote it in (1, 2, ...; 0 for logs from other writers)."""
+
+    topic: str
+    t_ns: int
+    data: Any
+    sender: Any = None
+    sequence: int = 0
+
+
+def _decode(channel: Channel, message: Message) -> LogMessage:
+    if channel.message_encoding == "json":
+        data = json.loads(message.data)
+    else:
+        data = bytes(message.data)
+    return LogMessage(channel.topic, int(message.log_time), data, _sender_from_text(channel.metadata.get("sender", "")),
+                      int(message.sequence))
+
+
+def _open_for_reading(path):
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no log at {path!r}")
+    return open(path, "rb")
+
+
+def read_log(path, topics=None, order: str = "log_time") -> Iterator[LogMessage]:
+    """Every message of a finished log, optionally only `topics` (an iterable of topic names).
+
+    order: "log_time" (sorted by log time) or "file" (the order the recorder wrote them, which
+    for a CU log is the order the live sinks saw them). Raises ValueError for a file that is not
+    a finished MCAP (run `covert recover` on a log whose writer was killed)."""
+    if order not in ("log_time", "file"):
+        raise ValueError(f"order {order!r}: expected 'log_time' or 'file'")
+    with _open_for_reading(path) as f:
+        try:
+            reader = make_reader(f)
+            it = reader.iter_messages(topics=list(topics) if topics is not None else None,
+                                      log_time_order=order == "log_time")
+            for _schema, channel, message in it:
+                yield _decode(channel, message)
+        except (McapError, struct.error, EOFError, OSError) as e:
+            raise ValueError(f"{path!r} is not a complete MCAP log ({type(e).__name__}: {e}); "
+                             f"try `covert recover {path}`") from None
+
+
+def read_metadata(path) -> dict:
+    """The effective configuration stored in a log (`covert.config`), values JSON-decoded."""
+    with _open_for_reading(path) as f:
+        try:
+            for md in make_reader(f).iter_metadata():
+                if md.name == CONFIG_METADATA:
+                    return {k: json.loads(v) for k, v in md.metadata.items()}
+        except (McapError, struct.error, EOFError, OSError) as e:
+            raise ValueError(f"{path!r} is not a complete MCAP log ({e})") from None
+    return {}
+
+
+def recover(src, dst) -> dict:
+    """Copy every complete chunk of a possibly torn MCAP file `src` into a finished file `dst`.
+
+    Reads the file as a stream (what `mcap.reader.NonSeekingReader` does underneath) up to the
+    first incomplete or corrupt record. Returns counts: `messages`, `per_topic`, `metadata`,
+    `truncated` (True when a torn tail was dropped), `first_t_ns` / `last_t_ns`.
+    """
+    if os.path.abspath(os.fspath(src)) == os.path.abspath(os.fspath(dst)):
+        raise ValueError("recover: the output must be a different file from the input")
+    counts = {"messages": 0, "per_topic": {}, "metadata": 0, "truncated": False, "first_t_ns": None,
+              "last_t_ns": None, "error": None}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    new_schema: dict[int, int] = {}
+    new_channel: dict[int, int] = {}
+    with _open_for_reading(src) as f, open(os.fspath(dst), "wb") as out:
+        w = Writer(out, chunk_size=256 * 1024)
+        w.start(profile=PROFILE, library="covert-cu link.mcap_io recover")
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, rec.metadata)
+                    counts["metadata"] += 1
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        continue  # impossible in a file we wrote: channels precede their messages
+                    if ch.id not in new_channel:
+                        sid = 0
+                        if ch.schema_id:
+                            if ch.schema_id not in new_schema:
+                                s = schemas[ch.schema_id]
+                                new_schema[ch.schema_id] = w.register_schema(s.name, s.encoding, s.data)
+                            sid = new_schema[ch.schema_id]
+                        new_channel[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+                    w.add_message(new_channel[ch.id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                    counts["messages"] += 1
+                    counts["per_topic"][ch.topic] = counts["per_topic"].get(ch.topic, 0) + 1
+                    t = int(rec.log_time)
+                    counts["first_t_ns"] = t if counts["first_t_ns"] is None else min(t, counts["first_t_ns"])
+                    counts["last_t_ns"] = t if counts["last_t_ns"] is None else max(t, counts["last_t_ns"])
+        except Exception as e:  # noqa: BLE001 -- a torn tail fails in many ways (EndOfFile, struct, zstd, CRC); counted, reported
+            counts["truncated"] = True
+            counts["error"] = f"{type(e).__name__}: {e}"
+        finally:
+            w.finish()
+    return counts

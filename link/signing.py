@@ -1,0 +1,184 @@
+"""MAVLink2 message signing: keys, a sender that keeps its timestamp on the wall clock, and a
+verifier without pymavlink 2.4.50's lock-out flaw.
+
+Wire facts (MAVLink2 signing spec): a signed frame has bit 0 of `incompat_flags` set and ends with
+a 13-byte block `link_id (u8) | timestamp (u48, little-endian) | signature (6 bytes)`, where the
+timestamp counts 10 µs units since 2015-01-01 00:00:00 UTC and the signature is the first 6 bytes
+of sha256(secret_key + frame[:-6]) (the whole frame up to and including the timestamp).
+
+pymavlink's own `check_signature` stores the stream's timestamp *before* it compares the
+signature, so a single forged frame stamped an hour in the future makes every genuine frame for
+that hour look like a replay. `SigningVerifier.verify` compares the signature first and advances
+the stream's timestamp only for an authentic frame.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+from link.mav import mavlink
+
+KEY_LEN = 32
+SIGNATURE_BLOCK_LEN = 13
+IFLAG_SIGNED = 0x01
+#: Unix time of the MAVLink signing epoch (2015-01-01 00:00:00 UTC), s.
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+#: Signing timestamp units per second (one unit = 10 µs).
+SIGNING_TICKS_PER_S = 100_000
+
+#: Verdicts returned by `SigningVerifier.verify` (also the names of its counters).
+OK = "ok"
+UNSIGNED = "unsigned"
+BAD_SIGNATURE = "bad_signature"
+REPLAYED = "replayed"
+STALE = "stale"
+MALFORMED = "malformed"
+VERDICTS = (OK, UNSIGNED, BAD_SIGNATURE, REPLAYED, STALE, MALFORMED)
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink signing timestamp (10 µs units since 2015-01-01 UTC) for a Unix time in seconds."""
+    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S))
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key MAVProxy derives from a passphrase (`signing setup PASS`): sha256(passphrase)."""
+    if not isinstance(passphrase, str) or not passphrase:
+        raise ValueError("signing passphrase must be a non-empty string")
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def load_key_file(path: str | os.PathLike) -> bytes:
+    """Read a 32-byte signing key from a file: either exactly 32 raw bytes, or 64 hex digits
+    (surrounding whitespace allowed). Raises FileNotFoundError or ValueError saying what was found."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"signing key file {str(p)!r} does not exist")
+    raw = p.read_bytes()
+    if len(raw) == KEY_LEN:
+        return raw
+    text = raw.strip()
+    if len(text) == 2 * KEY_LEN:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(
+        f"signing key file {str(p)!r} holds {len(raw)} bytes; expected 32 raw bytes or 64 hex digits"
+    )
+
+
+def load_key(path_or_passphrase: str | os.PathLike | bytes) -> bytes:
+    """A signing key from a key file (if the argument names an existing file, or is a Path), from
+    32 raw bytes (returned as is), or else from a passphrase (sha256, as MAVProxy).
+
+    A string that looks like a path (contains a path separator or ends in `.key`) but names no file
+    raises FileNotFoundError rather than silently becoming a passphrase."""
+    if isinstance(path_or_passphrase, (bytes, bytearray)):
+        if len(path_or_passphrase) != KEY_LEN:
+            raise ValueError(f"signing key must be {KEY_LEN} bytes, got {len(path_or_passphrase)}")
+        return bytes(path_or_passphrase)
+    if isinstance(path_or_passphrase, os.PathLike):
+        return load_key_file(path_or_passphrase)
+    if not isinstance(path_or_passphrase, str):
+        raise ValueError(f"signing key must be a file path, a passphrase or 32 bytes, got {type(path_or_passphrase).__name__}")
+    s = path_or_passphrase
+    if os.path.isfile(s):
+        return load_key_file(s)
+    if os.sep in s or "/" in s or s.endswith(".key"):
+        raise FileNotFoundError(f"signing key file {s!r} does not exist")
+    return key_from_passphrase(s)
+
+
+def check_key(key: bytes) -> bytes:
+    """Return `key` as bytes, raising ValueError unless it is exactly 32 bytes."""
+    if not isinstance(key, (bytes, bytearray)) or len(key) != KEY_LEN:
+        n = len(key) if isinstance(key, (bytes, bytearray)) else type(key).__name__
+        raise ValueError(f"signing key must be {KEY_LEN} bytes, got {n}")
+    return bytes(key)
+
+
+def signed_mav(key: bytes | None, src_system: int, src_component: int, link_id: int = 0,
+               clock: Callable[[], float] = time.time) -> "mavlink.MAVLink":
+    """A pymavlink encoder (no file) that signs every frame it packs with `key` (unsigned if None).
+    Call `bump_timestamp` before each burst so the timestamp follows the wall clock."""
+    mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+    if key is not None:
+        mav.signing.secret_key = check_key(key)
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = int(link_id) & 0xFF
+        bump_timestamp(mav, clock)
+    return mav
+
+
+def bump_timestamp(mav: "mavlink.MAVLink", clock: Callable[[], float] = time.time) -> int:
+    """Advance the encoder's signing timestamp to the wall clock if it is behind (it only moves
+    10 µs per frame by itself, so a receiver that restarts would soon reject it as stale).
+    Never moves it backwards. Returns the new timestamp."""
+    mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp(clock()))
+    return mav.signing.timestamp
+
+
+def frame_signature_fields(frame: bytes) -> tuple[int, int, int, int] | None:
+    """(sysid, compid, link_id, timestamp) of a signed MAVLink2 frame, or None if not signed."""
+    if len(frame) < 12 + SIGNATURE_BLOCK_LEN or frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & IFLAG_SIGNED:
+        return None
+    return frame[5], frame[6], frame[-13], int.from_bytes(frame[-12:-6], "little")
+
+
+class SigningVerifier:
+    """Checks MAVLink2 signatures, one monotonic timestamp per stream (link_id, sysid, compid).
+
+    `verify(frame)` returns one of `VERDICTS` and counts it in `stats`:
+    - `unsigned`: a MAVLink1 frame, or a MAVLink2 frame without the signed flag;
+    - `malformed`: the length does not match the header's payload length plus the signature block;
+    - `bad_signature`: wrong key or altered bytes (stream state untouched);
+    - `replayed`: authentic, but its timestamp is not newer than the stream's last one;
+    - `stale`: authentic, first frame of a stream, but older than `new_stream_window_s` before
+      the local clock (a recorded frame replayed to a freshly started receiver);
+    - `ok`: authentic and fresh; only then does the stream's timestamp advance.
+    """
+
+    def __init__(self, key: bytes, new_stream_window_s: float = 60.0,
+                 clock: Callable[[], float] = time.time):
+        self._key = check_key(key)
+        if not new_stream_window_s >= 0:
+            raise ValueError(f"new_stream_window_s must be >= 0 s, got {new_stream_window_s}")
+        self._window = int(new_stream_window_s * SIGNING_TICKS_PER_S)
+        self._clock = clock
+        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.stats: Counter = Counter({v: 0 for v in VERDICTS})
+
+    def signature_ok(self, frame: bytes) -> bool:
+        """True if the frame's 6-byte signature matches the key (no freshness check, no state)."""
+        digest = hashlib.sha256(self._key + bytes(frame[:-6])).digest()[:6]
+        return hmac.compare_digest(digest, bytes(frame[-6:]))
+
+    def verify(self, frame: bytes) -> str:
+        verdict = self._verify(bytes(frame))
+        self.stats[verdict] += 1
+        return verdict
+
+    def _verify(self, frame: bytes) -> str:
+        if len(frame) < 3 or frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & IFLAG_SIGNED:
+            return UNSIGNED
+        if len(frame) != 10 + frame[1] + 2 + SIGNATURE_BLOCK_LEN:
+            return MALFORMED
+        # Authenticity first: a forged frame must not touch any state.
+        if not self.signature_ok(frame):
+            return BAD_SIGNATURE
+        sysid, compid, link_id, ts = frame_signature_fields(frame)
+        stream = (link_id, sysid, compid)
+        last = self.stream_timestamps.get(stream)
+        if last is not None:
+            if ts <= last:
+                return REPLAYED
+        elif ts + self._window < signing_timestamp(self._clock()):
+            return STALE
+        self.stream_timestamps[stream] = ts
+        return OK

@@ -1,0 +1,60 @@
+"""One place that builds any predictor by name.
+
+Physical (always available): cv, ct; evaluation only: oracle. Learned (need a checkpoint made by
+`covert train`): gkae, gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae. Shipped
+checkpoints live in predict/checkpoints/<name>_L<L>_<dims>d.pt.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from link.swarm import SwarmConfig
+
+PHYSICAL = ("cv", "ct", "oracle")
+LEARNED = ("gkae", "gkae_paper", "gkae_positions", "rnn", "gru", "lstm", "bilstm", "lstm_ae")
+NAMES = LEARNED + PHYSICAL
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def default_checkpoint(name: str, n_uavs: int, dims: int) -> Path:
+    """Where the shipped checkpoint of `name` for L UAVs in `dims` D lives (it may not exist)."""
+    return CHECKPOINT_DIR / f"{name}_L{int(n_uavs)}_{int(dims)}d.pt"
+
+
+def available(n_uavs: int = 4, dims: int = 3) -> list[str]:
+    """Names that `get_predictor` can build for this L and dims without training anything."""
+    return [n for n in LEARNED if default_checkpoint(n, n_uavs, dims).is_file()] + list(PHYSICAL)
+
+
+def get_predictor(name: str, n_uavs: int = 4, dims: int = 3, checkpoint=None, swarm_cfg: SwarmConfig | None = None):
+    """Build predictor `name` for L = n_uavs UAVs in `dims` (2 | 3) dimensions.
+
+    checkpoint: path of a learned model's checkpoint (default: the shipped one). A checkpoint made
+    for other dims or another L raises ValueError. swarm_cfg: the dynamics the oracle re-simulates
+    (default: Table III with this L and dims).
+    """
+    if dims not in (2, 3):
+        raise ValueError(f"dims must be 2 or 3, got {dims}")
+    if n_uavs < 1:
+        raise ValueError(f"n_uavs must be >= 1, got {n_uavs}")
+    if name == "cv":
+        from predict.physical import ConstantVelocityPredictor
+        return ConstantVelocityPredictor()
+    if name == "ct":
+        from predict.physical import ConstantTurnPredictor
+        return ConstantTurnPredictor()
+    if name == "oracle":
+        from predict.oracle import OraclePredictor
+        return OraclePredictor(swarm_cfg or SwarmConfig(n_uavs=n_uavs, dims=dims))
+    if name in LEARNED:
+        from predict.checkpoint import load_predictor
+        path = Path(checkpoint) if checkpoint is not None else default_checkpoint(name, n_uavs, dims)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no checkpoint for {name} with L={n_uavs}, dims={dims} at {path}; "
+                f"make one with `covert train --method {name} --uavs {n_uavs} --dims {dims} --out {path}`")
+        pred = load_predictor(path, n_uavs=n_uavs, dims=dims)
+        if pred.method != name:
+            raise ValueError(f"checkpoint {path} holds method {pred.method!r}, not {name!r}")
+        return pred
+    raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(NAMES)}")

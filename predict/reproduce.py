@@ -1,0 +1,165 @@
+"""`covert reproduce predictors`: this project's Table IV and Fig. 4 on held-out test runs.
+
+Every method with a checkpoint for (L, dims) (or retrained with --retrain) plus cv, ct and the
+oracle is evaluated on the same N test runs (seeds from predict.data.split_seeds('test', N, S)),
+fed tracked states at σ. Prints the table, writes the JSON and the PNGs:
+  fig4b_error_vs_dt.png   ε_pred against Δt with 95% CI bands, every method
+  fig4c_error_vs_L.png    GKAE (and cv, oracle) ε_mean against L, for the L in --uavs
+  trajectories_3d.png     predicted against true trajectories of one test run
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from link.swarm import SwarmConfig
+from predict.data import make_eval_set, split_seeds
+from predict.metrics import summarise
+from predict.registry import LEARNED, PHYSICAL, available, default_checkpoint, get_predictor
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--dims", type=int, default=3, choices=(2, 3))
+    parser.add_argument("--uavs", default="4", help="L, or a comma list such as 2,4,7,10 (Table IV uses 4 if listed, else the first)")
+    parser.add_argument("--sigma", type=float, default=5.0, help="radar noise of the tracked inputs, m")
+    parser.add_argument("--runs", type=int, default=400, help="held-out test runs (default 400)")
+    parser.add_argument("--seed", type=int, default=0, help="test seed block 0..9")
+    parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument("--plots", default=None, help="write PNG figures into this folder")
+    parser.add_argument("--methods", default=None, help="comma list to restrict the methods")
+    parser.add_argument("--retrain", action="store_true", help="train missing (or all) learned methods afresh")
+    parser.add_argument("--retrain-minutes", type=float, default=3.0, help="budget per retrained method")
+    parser.add_argument("--checkpoint-dir", default=None, help="where --retrain writes (default: PLOTS/checkpoints or ./checkpoints)")
+
+
+def _parse_uavs(s: str) -> list[int]:
+    try:
+        out = [int(x) for x in str(s).split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--uavs must be an int or a comma list of ints, got {s!r}") from None
+    if not out or min(out) < 1:
+        raise ValueError(f"--uavs needs UAV counts >= 1, got {s!r}")
+    return out
+
+
+def _predictors(L, dims, methods, args, ckpt_dir):
+    preds = {}
+    for name in LEARNED:
+        if methods and name not in methods:
+            continue
+        path = default_checkpoint(name, L, dims)
+        if args.retrain:
+            from predict.checkpoint import save_checkpoint
+            from predict.train import train
+            path = Path(ckpt_dir) / f"{name}_L{L}_{dims}d.pt"
+            print(f"retraining {name} for L={L}, {dims}D ({args.retrain_minutes} min) -> {path}")
+            save_checkpoint(train(name, dims, L, args.sigma, args.retrain_minutes, 400, progress=True), path)
+        elif not path.is_file():
+            print(f"skipping {name} for L={L}, {dims}D: no checkpoint at {path} (use --retrain)")
+            continue
+        preds[name] = get_predictor(name, L, dims, checkpoint=path)
+    for name in PHYSICAL:
+        if not methods or name in methods:
+            preds[name] = get_predictor(name, L, dims)
+    return preds
+
+
+def evaluate(L, dims, sigma, runs, seed, methods, args, ckpt_dir, keep_predictions=False):
+    cfg = SwarmConfig(n_uavs=L, dims=dims)
+    test = make_eval_set(cfg, split_seeds("test", runs, seed), sigma, progress=True)
+    res, preds_out = {}, {}
+    for name, pred in _predictors(L, dims, methods, args, ckpt_dir).items():
+        p = pred.predict_batch(test.hist_p, test.hist_v, 100)
+        s = summarise(p, test.future_p, dims, cfg.dt_s)
+        s["params"] = int(getattr(pred, "params", 0))
+        s["epochs"] = int(getattr(pred, "epochs", 0))
+        res[name] = s
+        if keep_predictions:
+            preds_out[name] = p
+    return res, test, preds_out
+
+
+def _print_table(res, L, dims, sigma, runs):
+    cv = res.get("cv", {}).get("eps_mean_m2")
+    orc = res.get("oracle", {}).get("eps_mean_m2")
+    print(f"\nTable IV (this project): L={L}, {dims}D, tracked inputs sigma={sigma} m, {runs} held-out runs")
+    print(f"{'method':<15}{'epochs':>7}{'params':>8}{'eps_mean m2':>20}{'eps_norm (/500^2)':>24}{'x CV':>7}{'x oracle':>9}")
+    for name, s in sorted(res.items(), key=lambda kv: kv[1]["eps_mean_m2"]):
+        r_cv = f"{s['eps_mean_m2'] / cv:.2f}" if cv else "-"
+        r_or = f"{s['eps_mean_m2'] / orc:.2f}" if orc else "-"
+        print(f"{name:<15}{s['epochs']:>7}{s['params']:>8}{s['eps_mean_m2']:>12.0f} ± {s['ci95_m2']:<5.0f}"
+              f"{s['eps_mean_norm']:>15.4f} ± {s['ci95_norm']:<6.4f}{r_cv:>7}{r_or:>9}")
+
+
+def _plots(res, by_L, test, preds, dims, outdir):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, s in sorted(res.items(), key=lambda kv: -kv[1]["eps_mean_m2"]):
+        t, e, c = np.array(s["dt_s"]), np.array(s["eps_by_dt_m2"]), np.array(s["ci95_by_dt_m2"])
+        ax.plot(t, e, marker="o", ms=3, label=name)
+        ax.fill_between(t, e - c, e + c, alpha=0.2)
+    ax.set(xlabel="Δt (s)", ylabel="ε_pred (m²)", yscale="log", title="Prediction error against Δt (95% CI)")
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout(); fig.savefig(outdir / "fig4b_error_vs_dt.png", dpi=120); plt.close(fig)  # noqa: E702
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name in ("gkae", "cv", "oracle"):
+        Ls = [L for L in sorted(by_L) if name in by_L[L]]
+        if Ls:
+            ax.errorbar(Ls, [by_L[L][name]["eps_mean_m2"] for L in Ls], [by_L[L][name]["ci95_m2"] for L in Ls],
+                        marker="o", capsize=3, label=name)
+    ax.set(xlabel="number of UAVs L", ylabel="ε_mean (m²)", title="Prediction error against L")
+    ax.legend()
+    fig.tight_layout(); fig.savefig(outdir / "fig4c_error_vs_L.png", dpi=120); plt.close(fig)  # noqa: E702
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    b = 0
+    for i in range(test.future_p.shape[1]):
+        tr = np.concatenate([test.true_p0[b, i][None], test.future_p[b, i]])
+        ax.plot(tr[:, 0], tr[:, 1], tr[:, 2], "k-", lw=2, label="truth" if i == 0 else None)
+        for name, style in (("gkae", "r--"), ("cv", "b:"), ("oracle", "g-.")):
+            if name in preds:
+                pp = preds[name][b, i]
+                ax.plot(pp[:, 0], pp[:, 1], pp[:, 2], style, lw=1.2, label=name if i == 0 else None)
+    ax.set(xlabel="E (m)", ylabel="N (m)", zlabel="U (m)", title=f"10 s forecasts vs truth (test seed {int(test.seeds[b])})")
+    ax.legend()
+    fig.tight_layout(); fig.savefig(outdir / "trajectories_3d.png", dpi=120); plt.close(fig)  # noqa: E702
+
+
+def run(args) -> int:
+    Ls = _parse_uavs(args.uavs)
+    if args.runs < 2:
+        raise ValueError(f"--runs must be >= 2, got {args.runs}")
+    methods = set(args.methods.split(",")) if args.methods else None
+    if methods and not methods <= set(LEARNED + PHYSICAL):
+        raise ValueError(f"unknown methods {sorted(methods - set(LEARNED + PHYSICAL))}")
+    ckpt_dir = args.checkpoint_dir or (Path(args.plots) / "checkpoints" if args.plots else Path("checkpoints"))
+    L_main = 4 if 4 in Ls else Ls[0]
+    by_L = {}
+    res, test, preds = evaluate(L_main, args.dims, args.sigma, args.runs, args.seed, methods, args, ckpt_dir, True)
+    by_L[L_main] = res
+    _print_table(res, L_main, args.dims, args.sigma, args.runs)
+    for L in Ls:
+        if L == L_main:
+            continue
+        m = {"gkae", "cv", "oracle"} & (methods or {"gkae", "cv", "oracle"})
+        by_L[L], _, _ = evaluate(L, args.dims, args.sigma, args.runs, args.seed, m, args, ckpt_dir)
+        print(f"L={L}: " + ", ".join(f"{k} {v['eps_mean_m2']:.0f} m2" for k, v in by_L[L].items()))
+    out = {"dims": args.dims, "n_uavs": L_main, "sigma_m": args.sigma, "runs": args.runs, "seed": args.seed,
+           "test_seeds": [int(test.seeds[0]), int(test.seeds[-1])], "tracker": test.tracker,
+           "available": available(L_main, args.dims), "methods": res,
+           "by_uavs": {str(L): {k: {"eps_mean_m2": v["eps_mean_m2"], "ci95_m2": v["ci95_m2"]} for k, v in r.items()}
+                       for L, r in by_L.items()}}
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+        print(f"wrote {args.json}")
+    if args.plots:
+        _plots(res, by_L, test, preds, args.dims, args.plots)
+        print(f"wrote figures to {args.plots}")
+    return 0

@@ -1,0 +1,150 @@
+"""link.connection over real sockets and files: UDP, TCP, tlog, and connection-string errors."""
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from link.codec import Decoder, encode_global_position_int, encode_heartbeat
+from link.connection import (ACCEPTED_FORMS, Datagram, MavlinkReceiver, MavlinkSender, check_connection_string,
+                             parse_connection_string)
+from link.mav import mavutil
+from tests.conftest import free_tcp_port
+
+
+def _frames(origin, n, rng):
+    return [encode_global_position_int(k % 7 + 1, 100 * k, rng.uniform(0, 500, 3), rng.uniform(-20, 20, 3), origin,
+                                       seq=k % 256) for k in range(n)]
+
+
+def _drain(rx, want, deadline_s=5.0):
+    out, t_end = [], time.monotonic() + deadline_s
+    while len(out) < want and time.monotonic() < t_end:
+        out += rx.recv(0.05)
+    return out
+
+
+def test_udp_datagrams_arrive_whole_with_sender_and_time(origin, rng):
+    frames = _frames(origin, 200, rng)
+    with MavlinkReceiver("udpin:127.0.0.1:0") as rx:
+        port = rx.address[1]
+        with MavlinkSender(f"udpout:127.0.0.1:{port}") as tx:
+            t0 = time.time_ns()
+            for f in frames:
+                tx.send(f)
+            got = _drain(rx, len(frames))
+            assert all(isinstance(d, Datagram) for d in got)
+            assert [d.data for d in got] == frames
+            assert {d.sender for d in got} == {("127.0.0.1", tx.address[1])} and tx.address[1] > 0
+            assert all(t0 <= d.t_ns <= time.time_ns() for d in got)
+            assert tx.stats["sent"] == len(frames)
+
+
+def test_udpout_receiver_announces_itself_and_udpin_sender_replies(origin, rng):
+    frames = _frames(origin, 20, rng)
+    with MavlinkSender("udpin:127.0.0.1:0") as tx:
+        tx.send(frames[0])  # nobody heard yet: dropped and counted
+        assert tx.stats["dropped"] == 1
+        with MavlinkReceiver(f"udpout:127.0.0.1:{tx.address[1]}") as rx:  # sends a GCS HEARTBEAT
+            time.sleep(0.05)
+            for f in frames:
+                tx.send(f)
+            got = _drain(rx, len(frames))
+            assert [d.data for d in got] == frames
+
+
+@pytest.mark.parametrize("receiver_listens", [True, False])
+def test_tcp_stream_split_anywhere_loses_no_frame(origin, rng, receiver_listens):
+    frames = _frames(origin, 150, rng)
+    stream = b"".join(frames)
+    cuts = np.unique(rng.integers(1, len(stream), 120))
+    port = free_tcp_port()
+    if receiver_listens:
+        rx = MavlinkReceiver(f"tcpin:127.0.0.1:{port}")
+        tx = MavlinkSender(f"tcp:127.0.0.1:{port}")
+    else:
+        tx = MavlinkSender(f"tcpin:127.0.0.1:{port}")
+        rx = MavlinkReceiver(f"tcp:127.0.0.1:{port}")
+    dec, reps = Decoder(origin), []
+    try:
+        rx.recv(0.1)
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(stream)]):
+            tx.send(stream[a:b])
+            reps += [r for d in rx.recv(0.0) for r in dec.feed(d.data, d.t_ns, d.sender)]
+        t_end = time.monotonic() + 5
+        while len(reps) < len(frames) and time.monotonic() < t_end:
+            reps += [r for d in rx.recv(0.05) for r in dec.feed(d.data, d.t_ns, d.sender)]
+    finally:
+        tx.close()
+        rx.close()
+    assert [r.raw for r in reps] == frames
+    assert dec.stats["rejected"] == 0
+
+
+def test_tlog_written_here_reads_back_here_and_in_pymavlink(tmp_path, origin, rng):
+    path = str(tmp_path / "run.tlog")
+    frames = _frames(origin, 50, rng) + [encode_heartbeat(1)]
+    with MavlinkSender(path) as tx:
+        for f in frames:
+            tx.send(f)
+    with MavlinkReceiver(path) as rx:
+        got = []
+        while not rx.eof:
+            got += rx.recv()
+    assert [d.data for d in got] == frames
+    assert all(d.sender == path and d.t_ns > 0 for d in got)
+    m = mavutil.mavlink_connection(path)
+    n = 0
+    while m.recv_match(type="GLOBAL_POSITION_INT") is not None:
+        n += 1
+    assert n == 50
+
+
+def test_corrupt_tlog_is_counted_not_fatal(tmp_path, origin, rng):
+    path = tmp_path / "bad.tlog"
+    frames = _frames(origin, 30, rng)
+    with MavlinkSender(str(path)) as tx:
+        for f in frames:
+            tx.send(f)
+    raw = bytearray(path.read_bytes())
+    raw[8 + 3 * (8 + len(frames[0])) + 8] = 0x00  # a frame's magic byte destroyed
+    path.write_bytes(bytes(raw) + b"\x00\x01\x02")
+    dec, reps = Decoder(origin), []
+    with MavlinkReceiver(str(path)) as rx:
+        while not rx.eof:
+            reps += [r for d in rx.recv() for r in dec.feed(d.data, d.t_ns, d.sender)]
+    assert len(reps) >= 28
+    assert dec.stats["rejected"] >= 1
+
+
+@pytest.mark.parametrize("bad", ["", "udp:127.0.0.1", "serial:/dev/ttyUSB0", "udpin:0.0.0.0:70000", "log.bin",
+                                 "tcp::14550", "udpin:host:port", "14550"])
+def test_bad_connection_string_is_one_line_naming_forms(bad):
+    with pytest.raises(ValueError) as e:
+        check_connection_string(bad)
+    msg = str(e.value)
+    assert "\n" not in msg and ACCEPTED_FORMS in msg and repr(bad) in msg
+    with pytest.raises(ValueError):
+        MavlinkReceiver(bad)
+    with pytest.raises(ValueError):
+        MavlinkSender(bad)
+
+
+def test_good_connection_strings_normalise():
+    assert check_connection_string("UDPIN:0.0.0.0:14550") == "udpin:0.0.0.0:14550"
+    assert check_connection_string("tcp:localhost:5760") == "tcp:localhost:5760"
+    assert parse_connection_string("flight.tlog").kind == "tlog"
+    assert parse_connection_string("udp:[::1]:14550").host == "::1"
+
+
+def test_unopenable_endpoint_is_a_value_error(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        with pytest.raises(ValueError, match="cannot open"):
+            MavlinkReceiver(f"tcpin:127.0.0.1:{port}")
+    with pytest.raises(ValueError, match="cannot open"):
+        MavlinkReceiver(str(tmp_path / "missing.tlog"))

@@ -1,0 +1,75 @@
+"""Tracker tuning: one frozen dataclass shared by the live tracker and the batch tracker.
+
+The defaults suit the paper's fixed-wing swarm (Table III): 20 m/s, turn limit 18 deg/s
+(pi/100 rad per 0.1 s step), constant altitude, radar noise sigma = 5 m at 10 Hz.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Motion model, IMM and track-management settings. Units are in the names.
+
+    Motion model (tracking/motion.py): state [x, y, speed, heading, turn_rate, z, vz] (ENU m,
+    m/s, rad, rad/s, m, m/s). Three IMM modes: a free coordinated turn (turn rate a random
+    walk) and two turns held at +/- omega_max_rad_s.
+
+    Track management (tracking/tracker.py): a track starts on a UAV's first report with a
+    constant-velocity filter, switches to the IMM after `init_reports` reports, is 'coasting'
+    once silent for `coast_after_s` and is deleted once silent for `delete_after_s`.
+    """
+
+    sigma_m: float = 5.0                  # measurement noise std per axis, m
+    omega_max_rad_s: float = math.pi / 10  # turn limit, rad/s (18 deg/s)
+    q_speed_m2_s3: float = 1e-3           # speed random walk intensity, (m/s)^2/s
+    q_heading_rad2_s: float = 1e-5        # heading white noise intensity, rad^2/s
+    q_pos_m2_s: float = 1e-3              # horizontal position white noise, m^2/s
+    tau_omega_free_s: float = 0.3         # free-mode turn rate: Gauss-Markov time constant, s
+    sigma_omega_free_rad_s: float = 0.1   # ... and its stationary std, rad/s
+    sigma_omega_sat_rad_s: float = 0.003  # turn-rate spread in the saturated modes, rad/s
+    q_vz_m2_s3: float = 1e-3              # vertical white-noise acceleration, (m/s)^2/s
+    tau_sat_s: float = 7.0                # mean time in a saturated turn, s
+    tau_free_s: float = 1.7               # mean time in the free mode, s
+    p_flip: float = 0.7                   # share of leaving a saturated turn straight into the opposite one
+    init_reports: int = 10                # reports in the constant-velocity start-up phase
+    q_cv_m2_s3: float = 40.0              # start-up CV white-noise acceleration, (m/s)^2/s
+    init_speed_std_m_s: float = 30.0      # start-up velocity std per axis, m/s
+    speed_prior_m_s: float | None = 20.0  # nominal airspeed fused at the CV -> IMM switch (None: off)
+    speed_prior_std_m_s: float = 3.0      # its std, m/s
+    coast_after_s: float = 0.25           # silent this long: status 'coasting'
+    delete_after_s: float = 3.0           # silent this long: the track is deleted
+    gate_chi2: float = 16.27              # chi^2(3) 99.9% gate for anonymous reports
+    confirm_hits: int = 4                 # anonymous tracks: hits needed to confirm ...
+    confirm_window: int = 5               # ... within this many of their first reports
+    max_speed_m_s: float = 40.0           # anonymous-report association speed bound, m/s
+
+    def __post_init__(self) -> None:
+        positive = ["sigma_m", "omega_max_rad_s", "tau_sat_s", "tau_free_s", "q_cv_m2_s3",
+                    "init_speed_std_m_s", "speed_prior_std_m_s", "coast_after_s",
+                    "delete_after_s", "gate_chi2", "max_speed_m_s", "sigma_omega_sat_rad_s",
+                    "tau_omega_free_s", "sigma_omega_free_rad_s"]
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrackerConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        nonneg = ["q_speed_m2_s3", "q_heading_rad2_s", "q_pos_m2_s", "q_vz_m2_s3"]
+        for name in nonneg:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.p_flip <= 1.0:
+            raise ValueError(f"TrackerConfig.p_flip must be in [0, 1], got {self.p_flip!r}")
+        if self.init_reports < 2:
+            raise ValueError(f"TrackerConfig.init_reports must be >= 2, got {self.init_reports!r}")
+        if self.speed_prior_m_s is not None and not self.speed_prior_m_s > 0:
+            raise ValueError(f"TrackerConfig.speed_prior_m_s must be > 0 or None, got {self.speed_prior_m_s!r}")
+        if not 1 <= self.confirm_hits <= self.confirm_window:
+            raise ValueError("TrackerConfig needs 1 <= confirm_hits <= confirm_window, got "
+                             f"{self.confirm_hits} and {self.confirm_window}")
+        if self.delete_after_s < self.coast_after_s:
+            raise ValueError(f"TrackerConfig.delete_after_s ({self.delete_after_s}) must be >= "
+                             f"coast_after_s ({self.coast_after_s})")
+
+    def with_(self, **kw) -> "TrackerConfig":
+        return replace(self, **kw)

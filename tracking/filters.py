@@ -1,0 +1,175 @@
+"""A bank of independent track filters, vectorised in numpy over filters.
+
+Each filter starts as a constant-velocity (CV) Kalman filter and, after `init_reports`
+reports, becomes a 3-mode IMM of coordinated-turn EKFs (tracking/motion.py):
+  mode 0: free turn (turn rate a random walk), mode 1: held at +omega_max, mode 2: at -omega_max.
+The measurement is the ENU position (linear, so the EKF update is the Kalman update, Joseph
+form). The algebra follows filterpy's IMMEstimator / KalmanFilter step for step; the tests
+check it against them (tracking/reference.py).
+
+Arrays: filters are rows 0..capacity-1; every method takes an index array `idx` (n,) of
+the filters it acts on, with z (n, 3) in m and dt (n,) in s.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from tracking import motion as mo
+from tracking.config import TrackerConfig
+
+N_MODES = 3
+_HIDX = np.array([mo.X, mo.Y, mo.Z])          # measured CT entries
+_LOG2PI = np.log(2.0 * np.pi)
+
+
+def mode_transition(cfg: TrackerConfig, dt_s) -> np.ndarray:
+    """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times."""
+    dt = np.asarray(dt_s, float)
+    stay_sat = np.exp(-dt / cfg.tau_sat_s)
+    stay_free = np.exp(-dt / cfg.tau_free_s)
+    T = np.zeros(dt.shape + (N_MODES, N_MODES))
+    T[..., 0, 0] = stay_free
+    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_free)
+    for i, o in ((1, 2), (2, 1)):
+        T[..., i, i] = stay_sat
+        T[..., i, 0] = (1.0 - stay_sat) * (1.0 - cfg.p_flip)
+        T[..., i, o] = (1.0 - stay_sat) * cfg.p_flip
+    return T
+
+
+def _sym(P):
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _inv_det(S):
+    """Inverse and determinant of symmetric positive-definite (..., m, m), m <= 3 closed form."""
+    m = S.shape[-1]
+    if m == 1:
+        return 1.0 / S, S[..., 0, 0]
+    if m != 3:
+        return np.linalg.inv(S), np.linalg.det(S)
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    d, e, f = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    inv = np.stack([A, B, C, B, D, E, C, E, F], axis=-1).reshape(S.shape) / det[..., None, None]
+    return inv, det
+
+
+def kalman_update(x, P, z, R, hidx):
+    """Kalman update with H selecting the entries `hidx`. x (..., n), P (..., n, n),
+    z (..., m), R (m, m). Returns x, P and the log-likelihood (...) of the innovation.
+
+    P = P - K S Kᵀ equals filterpy's Joseph form (I - KH) P (I - KH)ᵀ + K R Kᵀ for the optimal
+    gain; P is symmetrised after it."""
+    y = z - x[..., hidx]                               # y = z - H x
+    PHt = P[..., :, hidx]                              # P Hᵀ
+    Sm = PHt[..., hidx, :] + R                         # S = H P Hᵀ + R
+    Si, det = _inv_det(Sm)
+    K = PHt @ Si                                       # K = P Hᵀ S⁻¹
+    x = x + (K @ y[..., None])[..., 0]                 # x = x + K y
+    P = P - K @ np.swapaxes(PHt, -1, -2)               # P = P - K H P
+    Siy = (Si @ y[..., None])[..., 0]
+    maha = np.sum(y * Siy, axis=-1)
+    loglik = -0.5 * (maha + np.log(det) + len(hidx) * _LOG2PI)
+    return x, _sym(P), loglik
+
+
+def imm_predict(cfg: TrackerConfig, x, P, mu, dt):
+    """IMM mixing and per-mode prediction. x (n, M, 7), P (n, M, 7, 7), mu (n, M), dt (n,).
+    Returns the predicted x, P and cbar (n, M), the predicted mode probabilities."""
+    T = mode_transition(cfg, dt)                                   # (n, M, M)
+    cbar = np.einsum("ni,nij->nj", mu, T)                          # cbar = mu T
+    om = T * mu[:, :, None] / np.maximum(cbar[:, None, :], 1e-300)  # omega[i, j]
+    x0, P0 = _mix(om, x, P)
+    x1, P1 = mode_turn_rates(cfg, x0, P0, dt)
+    xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 7), (n, M, 7, 7)
+    Q = ct_mode_noise(cfg, dt)
+    Pn = F @ P1 @ np.swapaxes(F, -1, -2) + Q                       # P = F P Fᵀ + Q
+    return xn, _sym(Pn), cbar
+
+
+def ct_mode_noise(cfg: TrackerConfig, dt):
+    """Q (n, M, 7, 7): the free mode's, then the held modes' process noise."""
+    Q = mo.ct_process_noise(cfg, dt)
+    return np.stack([Q, Q, Q], axis=1)
+
+
+def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt):
+    """Each mode's turn-rate stage on the mixed states (n, M, ...): mode 0 relaxes towards
+    0 (Gauss-Markov), modes 1 and 2 hold +/- omega_max."""
+    x1, P1 = x0.copy(), P0.copy()
+    x1[:, 0], P1[:, 0] = mo.relax_turn_rate(x0[:, 0], P0[:, 0], dt, cfg.tau_omega_free_s,
+                                            cfg.sigma_omega_free_rad_s)
+    for m, w in ((1, cfg.omega_max_rad_s), (2, -cfg.omega_max_rad_s)):
+        x1[:, m], P1[:, m] = mo.hold_turn_rate(x0[:, m], P0[:, m], w, cfg.sigma_omega_sat_rad_s)
+    return x1, P1
+
+
+def imm_update(cfg: TrackerConfig, x, P, cbar, z):
+    """Per-mode update and mode probabilities. z (n, 3). Returns x, P, mu."""
+    R = cfg.sigma_m ** 2 * np.eye(3)
+    x, P, ll = kalman_update(x, P, z[:, None, :], R, _HIDX)        # ll (n, M)
+    lw = np.log(np.maximum(cbar, 1e-300)) + ll                     # mu ∝ cbar * likelihood
+    lw -= lw.max(axis=1, keepdims=True)
+    mu = np.exp(lw)
+    return x, P, mu / mu.sum(axis=1, keepdims=True)
+
+
+def _mix(w, x, P):
+    """Moment matching: x0_j = sum_i w_ij x_i, P0_j = sum_i w_ij (P_i + (x_i - x0_j)(x_i - x0_j)ᵀ).
+    w (n, M, J), x (n, M, d), P (n, M, d, d) -> (n, J, d), (n, J, d, d)."""
+    n, M, d = x.shape
+    wT = np.swapaxes(w, 1, 2)                                      # (n, J, M)
+    r = x[:, :1, :]                                                # reference, for precision
+    xr = x - r
+    x0r = wT @ xr                                                  # (n, J, d)
+    second = P + xr[..., :, None] * xr[..., None, :]               # P_i + xr xrᵀ
+    P0 = (wT @ second.reshape(n, M, d * d)).reshape(n, -1, d, d)
+    P0 -= x0r[..., :, None] * x0r[..., None, :]
+    return x0r + r, _sym(P0)
+
+
+def imm_combine(x, P, mu):
+    """Moment-matched IMM estimate: x (n, 7), P (n, 7, 7)."""
+    xc, Pc = _mix(mu[:, :, None], x, P)
+    return xc[:, 0], Pc[:, 0]
+
+
+def cv_start(cfg: TrackerConfig, z):
+    """CV state and covariance from first reports z (n, 3): velocity unknown."""
+    n = z.shape[0]
+    x = np.zeros((n, mo.NX_CV))
+    x[:, :3] = z
+    P = np.zeros((n, mo.NX_CV, mo.NX_CV))
+    P[:, [0, 1, 2], [0, 1, 2]] = cfg.sigma_m ** 2
+    P[:, [3, 4, 5], [3, 4, 5]] = cfg.init_speed_std_m_s ** 2
+    return x, P
+
+
+def cv_predict(cfg: TrackerConfig, x, P, dt):
+    F = mo.cv_transition(dt, dt.shape)
+    Q = mo.cv_process_noise(cfg.q_cv_m2_s3, dt, dt.shape)
+    return np.einsum("nij,nj->ni", F, x), _sym(F @ P @ np.swapaxes(F, -1, -2) + Q)
+
+
+def cv_update(cfg: TrackerConfig, x, P, z):
+    R = cfg.sigma_m ** 2 * np.eye(3)
+    x, P, _ = kalman_update(x, P, z, R, np.arange(3))
+    return x, P
+
+
+def imm_start(cfg: TrackerConfig, xcv, Pcv):
+    """Switch CV filters to the IMM: every mode starts from the converted CV state (speed
+    prior fused as a pseudo-measurement when configured); mode probabilities 1/3 each."""
+    x, P = mo.cv_to_ct(xcv, Pcv, cfg.omega_max_rad_s ** 2)
+    if cfg.speed_prior_m_s is not None:
+        n = x.shape[0]
+        z = np.full((n, 1), cfg.speed_prior_m_s)
+        R = np.array([[cfg.speed_prior_std_m_s ** 2]])
+        x, P, _ = kalman_update(x, P, z, R, np.array([mo.S]))
+    xm = np.repeat(x[:, None, :], N_MODES, axis=1)
+    Pm = np.repeat(P[:, None, :, :], N_MODES, axis=1)
+    mu = np.full((x.shape[0], N_MODES), 1.0 / N_MODES)
+    return xm, Pm, mu

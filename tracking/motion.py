@@ -1,0 +1,151 @@
+"""Motion models, vectorised over any leading batch shape.
+
+Coordinated-turn (CT) state, 7 entries: [x, y, s, phi, omega, z, vz]
+  x, y, z: ENU position (m); s: horizontal speed (m/s); phi: heading, the angle of the
+  horizontal velocity from east, counter-clockwise (rad, kept continuous, never wrapped, so
+  the IMM's weighted sums stay valid); omega: turn rate (rad/s); vz: vertical velocity (m/s).
+Constant-velocity (CV) state, 6 entries: [x, y, z, vx, vy, vz] (the start-up filter).
+Track output: [p, v], 6 entries, ENU m and m/s.
+
+Every function takes arrays shaped (..., n) / (..., n, n) and time steps dt_s shaped (...)
+or a scalar, and returns new arrays (nothing is modified in place).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+X, Y, S, PHI, W, Z, VZ = range(7)
+NX = 7
+NX_CV = 6
+SMALL_A = 1e-4  # |omega * dt| below this uses the series forms (exact to ~1e-17)
+
+
+def _turn_factors(a):
+    """c1 = sin(a)/a, c2 = (1 - cos a)/a and their derivatives in a, safe at a = 0."""
+    a = np.asarray(a, float)
+    small = np.abs(a) < SMALL_A
+    a_safe = np.where(small, 1.0, a)
+    sa, ca = np.sin(a_safe), np.cos(a_safe)
+    c1 = np.where(small, 1.0 - a * a / 6.0, sa / a_safe)
+    c2 = np.where(small, a / 2.0 - a ** 3 / 24.0, (1.0 - ca) / a_safe)
+    d1 = np.where(small, -a / 3.0, (a_safe * ca - sa) / a_safe ** 2)
+    d2 = np.where(small, 0.5 - a * a / 8.0, (a_safe * sa - (1.0 - ca)) / a_safe ** 2)
+    return c1, c2, d1, d2
+
+
+def ct_transition(x, dt_s):
+    """Exact coordinated-turn propagation over dt_s. x: (..., 7). Returns (x_new, F) with
+    F = d x_new / d x, shape (..., 7, 7)."""
+    x = np.asarray(x, float)
+    dt = np.broadcast_to(np.asarray(dt_s, float), x.shape[:-1])
+    s, phi, w = x[..., S], x[..., PHI], x[..., W]
+    c1, c2, d1, d2 = _turn_factors(w * dt)
+    cp, sp = np.cos(phi), np.sin(phi)
+    gx = cp * c1 - sp * c2  # displacement per unit arc length, east
+    gy = sp * c1 + cp * c2  # ... north
+    xn = x.copy()
+    xn[..., X] += s * dt * gx
+    xn[..., Y] += s * dt * gy
+    xn[..., PHI] += w * dt
+    xn[..., Z] += x[..., VZ] * dt
+    F = np.broadcast_to(np.eye(NX), x.shape[:-1] + (NX, NX)).copy()
+    F[..., X, S] = dt * gx
+    F[..., Y, S] = dt * gy
+    F[..., X, PHI] = -s * dt * gy
+    F[..., Y, PHI] = s * dt * gx
+    F[..., X, W] = s * dt * dt * (cp * d1 - sp * d2)
+    F[..., Y, W] = s * dt * dt * (sp * d1 + cp * d2)
+    F[..., PHI, W] = dt
+    F[..., Z, VZ] = dt
+    return xn, F
+
+
+def ct_process_noise(cfg, dt_s):
+    """Q (..., 7, 7) for one CT step of dt_s (the turn-rate noise comes in the mode stages)."""
+    dt = np.asarray(dt_s, float)
+    Q = np.zeros(dt.shape + (NX, NX))
+    Q[..., X, X] = Q[..., Y, Y] = cfg.q_pos_m2_s * dt
+    Q[..., S, S] = cfg.q_speed_m2_s3 * dt
+    Q[..., PHI, PHI] = cfg.q_heading_rad2_s * dt
+    qz = cfg.q_vz_m2_s3
+    Q[..., Z, Z] = qz * dt ** 3 / 3.0
+    Q[..., Z, VZ] = Q[..., VZ, Z] = qz * dt ** 2 / 2.0
+    Q[..., VZ, VZ] = qz * dt
+    return Q
+
+
+def hold_turn_rate(x, P, omega_rad_s, sigma_rad_s):
+    """Set the turn rate to omega (a saturated-turn mode): omega := omega with variance
+    sigma^2 and no correlation with the rest. x: (..., 7), P: (..., 7, 7)."""
+    x = np.array(x, float)
+    P = np.array(P, float)
+    x[..., W] = omega_rad_s
+    P[..., W, :] = 0.0
+    P[..., :, W] = 0.0
+    P[..., W, W] = sigma_rad_s ** 2
+    return x, P
+
+
+def relax_turn_rate(x, P, dt_s, tau_s, sigma_rad_s):
+    """The free mode's turn rate: first-order Gauss-Markov towards 0 over dt_s,
+    omega := a omega with a = exp(-dt/tau), variance a^2 var + sigma^2 (1 - a^2)."""
+    x = np.array(x, float)
+    P = np.array(P, float)
+    a = np.exp(-np.asarray(dt_s, float) / tau_s)
+    x[..., W] *= a
+    P[..., W, :] *= a[..., None]
+    P[..., :, W] *= a[..., None]
+    P[..., W, W] += sigma_rad_s ** 2 * (1.0 - a * a)
+    return x, P
+
+
+def cv_transition(dt_s, shape=()):
+    """F (..., 6, 6) of the constant-velocity model over dt_s."""
+    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
+    F = np.broadcast_to(np.eye(NX_CV), dt.shape + (NX_CV, NX_CV)).copy()
+    for k in range(3):
+        F[..., k, 3 + k] = dt
+    return F
+
+
+def cv_process_noise(q, dt_s, shape=()):
+    """Q (..., 6, 6) of the CV model: white-noise acceleration of intensity q per axis."""
+    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
+    Q = np.zeros(dt.shape + (NX_CV, NX_CV))
+    for k in range(3):
+        Q[..., k, k] = q * dt ** 3 / 3.0
+        Q[..., k, 3 + k] = Q[..., 3 + k, k] = q * dt ** 2 / 2.0
+        Q[..., 3 + k, 3 + k] = q * dt
+    return Q
+
+
+def ct_to_pv(x, P):
+    """CT state -> [p, v] (..., 6) and its covariance J P J^T (..., 6, 6)."""
+    x = np.asarray(x, float)
+    s, phi = x[..., S], x[..., PHI]
+    cp, sp = np.cos(phi), np.sin(phi)
+    pv = np.stack([x[..., X], x[..., Y], x[..., Z], s * cp, s * sp, x[..., VZ]], axis=-1)
+    J = np.zeros(x.shape[:-1] + (6, NX))
+    J[..., 0, X] = J[..., 1, Y] = J[..., 2, Z] = J[..., 5, VZ] = 1.0
+    J[..., 3, S], J[..., 3, PHI] = cp, -s * sp
+    J[..., 4, S], J[..., 4, PHI] = sp, s * cp
+    C = J @ P @ np.swapaxes(J, -1, -2)
+    return pv, 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+def cv_to_ct(xcv, Pcv, omega_var):
+    """CV state [p, v] -> CT state with omega = 0 (variance omega_var), covariance by the
+    Jacobian of (speed, heading) in (vx, vy). Shapes (..., 6), (..., 6, 6) -> (..., 7), (..., 7, 7)."""
+    xcv = np.asarray(xcv, float)
+    vx, vy = xcv[..., 3], xcv[..., 4]
+    s = np.maximum(np.hypot(vx, vy), 1e-6)
+    x = np.zeros(xcv.shape[:-1] + (NX,))
+    x[..., X], x[..., Y], x[..., Z] = xcv[..., 0], xcv[..., 1], xcv[..., 2]
+    x[..., S], x[..., PHI], x[..., VZ] = s, np.arctan2(vy, vx), xcv[..., 5]
+    J = np.zeros(xcv.shape[:-1] + (NX, NX_CV))
+    J[..., X, 0] = J[..., Y, 1] = J[..., Z, 2] = J[..., VZ, 5] = 1.0
+    J[..., S, 3], J[..., S, 4] = vx / s, vy / s
+    J[..., PHI, 3], J[..., PHI, 4] = -vy / s ** 2, vx / s ** 2
+    P = J @ Pcv @ np.swapaxes(J, -1, -2)
+    P[..., W, W] = omega_var
+    return x, 0.5 * (P + np.swapaxes(P, -1, -2))
