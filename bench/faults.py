@@ -201,6 +201,45 @@ def fallback_latency(trials: int, quiet_s: float = 1.0) -> dict:
             "since_last_accept_median_s": float(np.median([fb["since_last_accept_s"] for fb in fbs]))}
 
 
+SCENARIOS = [
+    dict(name="30% loss", loss=0.3, seed=1),
+    dict(name="30% duplicates", duplicate=0.3, seed=2),
+    dict(name="30% reordered", reorder=0.3, seed=3),
+    dict(name="sender restart at 5 s", restart_at_s=5.0),
+    dict(name="UAV 2 gone 4-9 s", vanish=(2, 4.0, 9.0)),
+    dict(name="spoofed sysid 2", spoof_sysid=2),
+    dict(name="all of the above but spoof", loss=0.3, duplicate=0.2, reorder=0.2, restart_at_s=4.0,
+         vanish=(3, 5.0, 9.0), seed=5),
+]
+
+
+def cu_scenarios(duration_s: float, publish: str | None = None, scenarios=None) -> list[dict]:
+    from covert.config import CUConfig
+    from covert.loop import CentralUnit
+    from covert.types import Nodes
+    from link.faults import Scenario, run_scenario
+
+    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, publish=publish, key="bench" if publish else None)
+    rows = []
+    for d in tqdm(SCENARIOS if scenarios is None else scenarios, desc="CU fault scenarios", leave=False):
+        sc = Scenario(duration_s=duration_s, **d)
+        cu = CentralUnit.from_config(cfg, Nodes.uniform(5, 500.0, 0))
+        run = run_scenario(sc, cu.tick)
+        cu.close()
+        last = run.ticks[-1]
+        err = {tr.uav: float(np.linalg.norm(tr.p_enu_m - run.truth_p_m[-1][tr.uav - 1])) for tr in last.tracks.tracks}
+        honest = {u: e for u, e in err.items() if u != sc.spoof_sysid}
+        st = cu.decoder.stats
+        rows.append({"name": sc.name, "ticks": len(run.ticks), "sent": run.sent["positions"] + run.sent["heartbeats"],
+                     "dropped": run.relay["dropped"], "dup": run.relay["duplicated"], "reord": run.relay["reordered"],
+                     "spoofed": run.sent["spoofed"], "received": sum(len(t.datagrams) for t in run.ticks),
+                     "decoded": st["frames"], "restarts": st["restarts"], "ooo": st["out_of_order"],
+                     "collisions": st["sysid_collisions"], "deleted": cu.tracker.stats["deleted"],
+                     "tracks": sorted(err), "err_m": max(honest.values()) if honest else float("nan"),
+                     "plans": cu.counters["plans"], "publish_errors": cu.counters["publish_errors"]})
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--datagrams", type=int, default=100_000)
@@ -209,6 +248,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--skip-cu", action="store_true")
     ap.add_argument("--skip-node", action="store_true")
+    ap.add_argument("--skip-scenarios", action="store_true")
+    ap.add_argument("--scenario-s", type=float, default=15.0, help="simulated seconds per CU fault scenario")
     args = ap.parse_args(argv)
 
     r = fuzz_decoder(args.datagrams, args.seed, args.every)
@@ -249,6 +290,28 @@ def main(argv=None) -> int:
             ("last CU frame -> fallback event, median", f"{f['median_s']:.3f} s"),
             ("last CU frame -> fallback event, max", f"{f['max_s']:.3f} s"),
             ("last accepted frame -> fallback (node clock), median", f"{f['since_last_accept_median_s']:.3f} s"),
+        ])
+    if not args.skip_scenarios:
+        rows = cu_scenarios(args.scenario_s)
+        print("\n5. CU under faults (real UDP through a fault-injecting relay; 3 UAVs, 10 Hz, "
+              f"{args.scenario_s:g} s each; radar pass-through, cv predictor, 5 nodes)")
+        head = ("scenario", "ticks", "sent", "drop", "dup", "reord", "spoof", "rx", "decoded", "restarts",
+                "out-of-order", "collisions", "tracks deleted", "tracks at end", "max err m", "plans")
+        keys = ("name", "ticks", "sent", "dropped", "dup", "reord", "spoofed", "received", "decoded", "restarts",
+                "ooo", "collisions", "deleted", "tracks", "err_m", "plans")
+        cells = [[str(h) for h in head]] + [[f"{r[k]:.2f}" if k == "err_m" else str(r[k]) for k in keys] for r in rows]
+        widths = [max(len(c[i]) for c in cells) for i in range(len(head))]
+        for j, c in enumerate(cells):
+            print("  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(c, widths))))
+            if j == 0:
+                print("-" * (sum(widths) + 2 * len(widths)))
+        print("(max err: the largest distance from a true position of any UAV not spoofed, at the last tick)")
+        port = free_udp_port()
+        (u,) = cu_scenarios(4.0, publish=f"udpout:127.0.0.1:{port}", scenarios=SCENARIOS[:1])
+        table("6. unreachable publish destination (nothing listens on the port)", [
+            ("CU ticks run", u["ticks"]),
+            ("plans made", u["plans"]),
+            ("failed sends counted (CU carries on, one loud warning per 10 s)", u["publish_errors"]),
         ])
     return 0
 

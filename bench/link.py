@@ -111,7 +111,9 @@ def bench_swarm(repeats: int) -> list[tuple[str, str, float, str]]:
         s = init_state(cfg, range(B))
         for _ in range(3):
             s = step(cfg, s)
-        n = 200 if B * L * L < 1e6 else 20
+        t = time.perf_counter()
+        s = step(cfg, s)
+        n = max(3, min(200, int(0.2 / max(1e-6, time.perf_counter() - t))))  # about 0.2 s a repeat
         times = []
         for _ in range(repeats):
             t = time.perf_counter()

@@ -236,22 +236,30 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
     return out
 
 
-def choose_alpha(scores, target: float = 0.01, confidence: float | None = 0.95) -> float:
-    """The smallest α leaving few enough validation runs detected (module docstring)."""
+def allowed_detections(n: int, target: float = 0.01, confidence: float | None = 0.95) -> int:
+    """How many of n calibration runs may stay detected (-1: not even zero is enough).
+
+    confidence given: the largest c whose one-sided Clopper-Pearson bound at `confidence` is
+    <= target; None: split conformal, n - ceil((n + 1)(1 - target)).
+    """
     if not 0.0 < target < 1.0:
         raise ValueError(f"target P_det must be in (0, 1), got {target}")
-    s = np.sort(np.asarray(scores, float))[::-1]  # descending
-    n = s.size
-    if n == 0:
+    if n <= 0:
         raise ValueError("no validation runs to calibrate on")
     if confidence is None:
-        c = n - int(np.ceil((n + 1) * (1 - target)))  # runs allowed above the quantile
-    else:
-        if not 0.0 < confidence < 1.0:
-            raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-        c = -1
-        while c + 1 < n and clopper_pearson_upper(c + 1, n, confidence) <= target:
-            c += 1
+        return n - int(np.ceil((n + 1) * (1 - target)))
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    c = -1
+    while c + 1 < n and clopper_pearson_upper(c + 1, n, confidence) <= target:
+        c += 1
+    return c
+
+
+def choose_alpha(scores, target: float = 0.01, confidence: float | None = 0.95) -> float:
+    """The smallest α leaving few enough validation runs detected (module docstring)."""
+    s = np.sort(np.asarray(scores, float).ravel())[::-1]  # descending
+    c = allowed_detections(s.size, target, confidence)
     if c < 0:
         return float(s[0]) * 1.0001 + 1e-9  # too few runs for the target: above every score
     return float(s[c]) * 1.0001 + 1e-12  # just above the (c+1)-th largest: c runs stay detected
@@ -266,3 +274,50 @@ def calibrate(pred_p, true_p, nodes_p, target: float = 0.01, confidence: float |
     alpha = choose_alpha(scores, target, confidence)
     return Margin(dt_s, alpha * s_h, alpha * s_z, alpha, target, confidence, quantile,
                   int(np.shape(pred_p)[0]), predictor)
+
+
+class Calibrator:
+    """Validation runs kept for calibrating margins at several targets (the frontier).
+
+    pred_p, true_p: (B, L, H, 3) forecast and true positions of validation runs; nodes_p:
+    (B, N, 3). For each candidate error quantile q it computes the per-step scales and the runs'
+    scores once; `margin(target)` then picks, over the q's, the calibrated margin that leaves
+    the validation nodes the most power (mean used fraction) -- a choice among a few shapes made
+    on validation runs only.
+    """
+
+    def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99), dt_s: float = 0.1,
+                 grid_s: float = 0.1, predictor: str = "", p_max_w: float = P_MAX_W,
+                 p_det_w: float = P_DET_W, eta: float = ETA):
+        from covert.power import safe_power_w
+
+        self.pred_p = check_positions(pred_p, "predicted positions")
+        self.nodes_p = np.asarray(nodes_p, float)
+        self.dt_s, self.grid_s, self.predictor = dt_s, grid_s, predictor
+        self.power = (p_max_w, p_det_w, eta)
+        self.true_w = safe_power_w(self.nodes_p, true_p, *self.power)
+        self.shapes = {}
+        for q in quantiles:
+            s_h, s_z = error_scales(self.pred_p, true_p, q)
+            self.shapes[q] = (s_h, s_z, run_scores(self.pred_p, true_p, self.nodes_p, s_h, s_z, dt_s, grid_s,
+                                                   *self.power))
+
+    def margin_for(self, q: float, target: float, confidence: float | None = 0.95) -> Margin:
+        s_h, s_z, scores = self.shapes[q]
+        a = choose_alpha(scores, target, confidence)
+        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores), self.predictor)
+
+    def val_fraction(self, m: Margin) -> float:
+        from covert.detection import power_fraction
+
+        tx = AdaptiveAllocator(m, *self.power).transmit_w(self.pred_p, self.nodes_p, self.dt_s)
+        return float(power_fraction(tx, self.true_w).mean())
+
+    def margin(self, target: float = 0.01, confidence: float | None = 0.95) -> Margin:
+        best = None
+        for q in self.shapes:
+            m = self.margin_for(q, target, confidence)
+            f = self.val_fraction(m)
+            if best is None or f > best[0]:
+                best = (f, m)
+        return best[1]

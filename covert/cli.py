@@ -13,6 +13,13 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad options are one line (with a pointer to --help), not argparse's usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def _modules():
     mods = []
     for info in sorted(pkgutil.iter_modules(_commands.__path__), key=lambda i: i.name):
@@ -25,7 +32,7 @@ def _modules():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="covert",
         description="Ground central unit for predictive covert communication under UAV surveillance.",
     )

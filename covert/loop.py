@@ -209,6 +209,10 @@ class CentralUnit:
         if label is not None:
             self.predictor_ticks[label] += 1
         dec = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
+        for prefix, stage in (("radar", self.radar), ("tracker", self.tracker)):
+            st = getattr(stage, "stats", None)
+            if isinstance(st, dict):
+                dec.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
         stats = {
             "t_ns": int(t_ns), "tick": k, "datagrams_tick": len(datagrams), "positions_tick": len(reports),
             "tracks": 0 if tracks is None else len(tracks.tracks), "predictor": label,

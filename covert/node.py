@@ -44,7 +44,7 @@ class NodeConfig:
     of a stream may be (s)."""
 
     node_id: int
-    key: bytes
+    key: bytes = field(repr=False)  # never printed or logged
     sysid: int | None = None
     sysid_base: int = 100
     safe_min_w: float = 0.0

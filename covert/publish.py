@@ -122,6 +122,9 @@ class PowerPublisher:
         self.last_error: str | None = None
         self._dest = open_destination(conn) if conn is not None else None
         self._routes = {int(n): open_destination(c) for n, c in (routes or {}).items()}
+        if self._key is None and (self._dest is not None or self._routes):
+            self._warn("WARNING: publishing power limits UNSIGNED (no key given); ground nodes that "
+                       "verify signatures, as `covert node` does, will reject every one")
 
     # --- frames -----------------------------------------------------------------------------
     def frames_for(self, plan) -> list[tuple[int, bytes]]:

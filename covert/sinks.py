@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from link.foxglove import location_fix
 
 TRUTH_SCHEMA = {
@@ -44,6 +46,25 @@ def truth_payload(d: dict) -> dict:
     return {k: d[k] for k in keep if k in d}
 
 
+def round_significant(a, digits: int = 6) -> np.ndarray:
+    """Round each element to `digits` significant digits (vectorised; as float(f"{x:.6g}"))."""
+    a = np.asarray(a, dtype=np.float64)
+    m = np.abs(a)
+    e = np.floor(np.log10(np.where((m > 0) & np.isfinite(m), m, 1.0)))
+    s = 10.0 ** (digits - 1 - e)
+    return np.round(a * s) / s
+
+
+def plan_payload(plan) -> dict:
+    """`/power` payload: the same keys and values as `PowerPlan.to_json()` (limits to 6
+    significant digits), built with numpy instead of a Python loop over N x H elements, so that
+    recording a 25 x 100 plan costs ~0.1 ms instead of ~1 ms (tests/covert/test_loop.py checks
+    the two agree)."""
+    return {"t_ns": int(plan.t_ns), "lambda": None if plan.lambda_ is None else float(plan.lambda_),
+            "allocator": plan.allocator, "dt_s": float(plan.dt_s), "node": list(plan.node),
+            "power_w": round_significant(plan.power_w)}
+
+
 def tick_records(tick) -> list[LogRec]:
     """The tick as records in log order: raw datagrams, truth, fixes, tracks, forecast, power,
     frames out, stats."""
@@ -52,9 +73,12 @@ def tick_records(tick) -> list[LogRec]:
     for r in tick.reports:
         fx = location_fix(r)
         out.append(LogRec(fx.topic, fx.t_ns, fx.payload, fx.schema_name, fx.json_schema))
-    for rec in (tick.tracks, tick.forecast, tick.plan):
+    for rec in (tick.tracks, tick.forecast):
         if rec is not None:
             out.append(LogRec(rec.topic, tick.t_ns, rec.to_json(), rec.schema_name, rec.json_schema))
+    if tick.plan is not None:
+        p = tick.plan
+        out.append(LogRec(p.topic, tick.t_ns, plan_payload(p), p.schema_name, p.json_schema))
     out += [LogRec("/mavlink/out", tick.t_ns, bytes(f)) for f in tick.out_frames]
     out.append(LogRec("/cu/stats", tick.t_ns, tick.stats, "covert.CuStats", STATS_SCHEMA))
     return out

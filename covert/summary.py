@@ -28,50 +28,78 @@ REF_MAX_GAP_S = 0.5  # reference samples further apart than this are not interpo
 
 
 class _Ref:
-    """Per-UAV reference positions (truth or tracks) over time, for interpolation."""
+    """Reference positions (truth or tracks) over time, for interpolation: a buffer of frames
+    (t_ns, every UAV's position or NaN where a UAV was absent), trimmed as scoring moves on."""
 
     def __init__(self, keep_s: float):
         self.keep_ns = int(keep_s * 1e9)
-        self.t: dict[int, deque] = {}
-        self.p: dict[int, deque] = {}
+        self.col: dict[int, int] = {}  # sysid -> column
+        self._t = np.zeros(64, np.int64)
+        self._p = np.full((64, 4, 3), np.nan)
+        self._a = 0  # first live frame
+        self._n = 0  # one past the last frame
         self.latest_ns: int | None = None
 
     def add(self, t_ns: int, uavs, p) -> None:
-        for u, x in zip(uavs, p):
-            self.t.setdefault(int(u), deque()).append(int(t_ns))
-            self.p.setdefault(int(u), deque()).append(np.asarray(x, float))
+        p = np.asarray(p, float).reshape(-1, 3)
+        for u in uavs:
+            if int(u) not in self.col:
+                self.col[int(u)] = len(self.col)
+        if len(self.col) > self._p.shape[1]:
+            grown = np.full((self._p.shape[0], max(2 * self._p.shape[1], len(self.col)), 3), np.nan)
+            grown[:, :self._p.shape[1]] = self._p
+            self._p = grown
+        if self._n == len(self._t):  # full: drop trimmed frames, grow if still needed
+            live = self._n - self._a
+            cap = max(64, 2 * live) if live > len(self._t) // 2 else len(self._t)
+            t, pp = np.zeros(cap, np.int64), np.full((cap,) + self._p.shape[1:], np.nan)
+            t[:live], pp[:live] = self._t[self._a:self._n], self._p[self._a:self._n]
+            self._t, self._p, self._a, self._n = t, pp, 0, live
+        row = self._p[self._n]
+        row[:] = np.nan
+        if len(uavs):
+            row[[self.col[int(u)] for u in uavs]] = p
+        self._t[self._n] = int(t_ns)
+        self._n += 1
         self.latest_ns = t_ns if self.latest_ns is None else max(self.latest_ns, t_ns)
 
     def trim(self, before_ns: int) -> None:
-        for u in list(self.t):
-            tq, pq = self.t[u], self.p[u]
-            while len(tq) > 2 and tq[1] < before_ns:
-                tq.popleft()
-                pq.popleft()
+        """Forget frames older than `before_ns`, keeping the last one before it (to interpolate from)."""
+        k = int(np.searchsorted(self._t[self._a:self._n], before_ns, side="left"))
+        self._a = min(self._a + max(k - 1, 0), self._n)
 
     def uavs(self) -> list[int]:
-        return sorted(self.t)
+        return sorted(self.col)
 
-    def at(self, uav: int, t_ns: np.ndarray) -> np.ndarray:
-        """(K, 3) positions at times t_ns (K,); NaN where not bracketed by samples <= max gap apart."""
+    def at_many(self, uavs, t_ns) -> np.ndarray:
+        """(len(uavs), K, 3) positions at times t_ns (K,); NaN where a UAV is absent or the time is
+        not bracketed by two frames at most REF_MAX_GAP_S apart (or hit exactly)."""
         q = np.asarray(t_ns, np.int64)
-        out = np.full((len(q), 3), np.nan)
-        if not self.t.get(uav):
+        out = np.full((len(uavs), len(q), 3), np.nan)
+        ts = self._t[self._a:self._n]
+        if len(ts) == 0 or len(uavs) == 0:
             return out
-        ts = np.fromiter(self.t[uav], np.int64)
-        ps = np.array(self.p[uav])
-        i0 = np.searchsorted(ts, q, side="right") - 1  # last sample at or before q
-        i1 = i0 + 1
-        has0 = i0 >= 0
+        cols = np.array([self.col.get(int(u), -1) for u in uavs])
+        known = cols >= 0
+        if not known.any():
+            return out
+        ps = self._p[self._a:self._n][:, cols[known]]  # (T, U', 3)
+        i0 = np.searchsorted(ts, q, side="right") - 1
         c0 = np.clip(i0, 0, len(ts) - 1)
-        c1 = np.clip(i1, 0, len(ts) - 1)
-        exact = has0 & (ts[c0] == q)
-        between = has0 & (i1 < len(ts)) & ((ts[c1] - ts[c0]) <= REF_MAX_GAP_S * 1e9)
-        w = ((q - ts[c0]) / np.maximum(ts[c1] - ts[c0], 1)).astype(float)[:, None]
-        interp = ps[c0] * (1 - w) + ps[c1] * w
-        out[between] = interp[between]
-        out[exact] = ps[c0][exact]
+        c1 = np.clip(i0 + 1, 0, len(ts) - 1)
+        exact = (i0 >= 0) & (ts[c0] == q)
+        between = (i0 >= 0) & (i0 + 1 < len(ts)) & ((ts[c1] - ts[c0]) <= REF_MAX_GAP_S * 1e9)
+        w = ((q - ts[c0]) / np.maximum(ts[c1] - ts[c0], 1)).astype(float)[None, :, None]
+        p0 = ps[c0].transpose(1, 0, 2)  # (U', K, 3)
+        p1 = ps[c1].transpose(1, 0, 2)
+        val = np.where(exact[None, :, None], p0, p0 * (1 - w) + p1 * w)
+        val[:, ~(exact | between)] = np.nan
+        out[known] = val
         return out
+
+    def at(self, uav: int, t_ns) -> np.ndarray:
+        """(K, 3) positions of one UAV at times t_ns (K,) (see at_many)."""
+        return self.at_many([uav], t_ns)[0]
 
 
 class _Scorer:
@@ -92,8 +120,11 @@ class _Scorer:
         self.frac_n = 0
 
     def push(self, kind: str, t_ns: int, payload: dict, nodes) -> None:
-        h = len(payload["power_w"][0]) if kind == "power" else (
-            np.asarray(payload["p_enu_m"]).reshape(len(payload["uav"]), -1, 3).shape[1])
+        if kind == "power":
+            pw = payload["power_w"]
+            h = len(pw[0]) if len(pw) else 0
+        else:
+            h = len(payload["p_enu_m"][0]) if len(payload["uav"]) else 0  # (L, H, 3)
         t_end = t_ns + int(round(h * float(payload.get("dt_s", 0.1)) * 1e9))
         self.pending.append((t_end, kind, t_ns, payload, nodes))
 
@@ -113,21 +144,17 @@ class _Scorer:
         return t_ns + np.round(np.arange(1, h + 1) * dt_s * 1e9).astype(np.int64)
 
     def _forecast(self, t_ns, d) -> None:
-        uav = d["uav"]
+        uav = list(d["uav"])
         if not uav:
             return
         p = np.asarray(d["p_enu_m"], float).reshape(len(uav), -1, 3)
         H = p.shape[1]
         times = self._times(t_ns, H, float(d["dt_s"]))
-        errs = []
-        for i, u in enumerate(uav):
-            true = self.ref.at(int(u), times)
-            if np.isnan(true).any():
-                continue  # the UAV left the reference (vanished) within the horizon
-            errs.append(np.sum((p[i] - true) ** 2, axis=-1))
-        if not errs:
+        true = self.ref.at_many(uav, times)  # (L, H, 3)
+        ok = ~np.isnan(true).any(axis=(1, 2))  # a UAV that left the reference within the horizon is not scored
+        if not ok.any():
             return
-        e = np.mean(errs, axis=0)  # (H,) mean over UAVs
+        e = np.sum((p[ok] - true[ok]) ** 2, axis=-1).mean(axis=0)  # (H,) mean over UAVs
         self.eps_sum += float(e.mean())
         self.eps_n += 1
         if self.eps_by_step is None or len(self.eps_by_step) != H:
@@ -143,10 +170,9 @@ class _Scorer:
         pos = np.array([nodes[i] for i in ids])
         H, dt_s = tx.shape[1], float(d.get("dt_s", 0.1))
         times = self._times(t_ns, H, dt_s)
-        up = [self.ref.at(u, times) for u in self.ref.uavs()]
-        if not up:
+        if not self.ref.col:
             return
-        up = np.stack(up)  # (L, H, 3)
+        up = self.ref.at_many(self.ref.uavs(), times)  # (L, H, 3)
         up = np.where(np.isnan(up), 1e12, up)  # a UAV absent at a step cannot detect anyone then
         true_w = safe_power_w(pos, up, self.cfg.get("p_max_w", 20.0), self.cfg.get("p_det_w", 1e-6),
                               self.cfg.get("eta", 1.0))
@@ -216,16 +242,20 @@ class SummaryAccumulator:
             self._tracks(t_ns, payload)
         elif topic == "/forecast":
             self.vs_truth.push("forecast", t_ns, payload, None)
-            self.vs_tracks.push("forecast", t_ns, payload, None)
-            if self.keep_paths and payload["uav"] and (self._last_kept_fc_ns is None or
-                                                       t_ns - self._last_kept_fc_ns >= 10e9):
+            if not self.counts["/truth"]:  # with truth in the log, tracks are not the reference
+                self.vs_tracks.push("forecast", t_ns, payload, None)
+            mature = self.t_first_track is not None and t_ns - self.t_first_track >= self.warmup_ns
+            if self.keep_paths and mature and len(payload["uav"]) and (self._last_kept_fc_ns is None or
+                                                                  t_ns - self._last_kept_fc_ns >= 10e9):
                 self.forecasts_kept.append(payload)
                 self._last_kept_fc_ns = t_ns
         elif topic == "/power":
             self.vs_truth.push("power", t_ns, payload, self.nodes)
-            self.vs_tracks.push("power", t_ns, payload, self.nodes)
+            if not self.counts["/truth"]:
+                self.vs_tracks.push("power", t_ns, payload, self.nodes)
             self.last_power = payload
-            now_w = [row[0] for row in payload["power_w"]] if payload["power_w"] and payload["power_w"][0] else []
+            pw = np.asarray(payload["power_w"], float)
+            now_w = pw[:, 0] if pw.ndim == 2 and pw.shape[1] else []
             for i, w in zip(payload["node"], now_w):
                 self.power_sum_w[int(i)] = self.power_sum_w.get(int(i), 0.0) + float(w)
             self.power_n += 1
@@ -271,11 +301,10 @@ class SummaryAccumulator:
         lt = self.truth_ref.latest_ns
         while self.track_pending and lt is not None and self.track_pending[0][0] <= lt:
             t_ns, uavs, p = self.track_pending.popleft()
-            for u, x in zip(uavs, p):
-                true = self.truth_ref.at(u, np.array([t_ns]))[0]
-                if not np.isnan(true).any():
-                    self.trk_se += float(np.sum((x - true) ** 2))
-                    self.trk_n += 1
+            true = self.truth_ref.at_many(uavs, np.array([t_ns]))[:, 0]  # (L, 3)
+            ok = ~np.isnan(true).any(axis=1)  # anonymous tracks and UAVs without truth are not scored
+            self.trk_se += float(np.sum((p[ok] - true[ok]) ** 2))
+            self.trk_n += int(ok.sum())
         if self.track_pending and lt is not None:
             self.truth_ref.trim(self.track_pending[0][0] - int(1e9))
         elif lt is not None:

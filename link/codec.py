@@ -13,6 +13,7 @@ vehicle's local NED differs from them by < 1e-3 rad, which the vehicle cannot re
 """
 from __future__ import annotations
 
+import math
 import struct
 from collections import Counter
 from functools import lru_cache
@@ -50,7 +51,10 @@ def encode_frame(msgid: int, payload: bytes, sysid: int, compid: int = 1, seq: i
     the payload (keeping at least one), as the spec and pymavlink do."""
     if not (0 <= sysid <= 255 and 0 <= compid <= 255):
         raise ValueError(f"sysid and compid must be in 0..255, got {sysid}, {compid}")
-    extra = _MAP[msgid].crc_extra
+    cls = _MAP.get(msgid)
+    if cls is None:
+        raise ValueError(f"message id {msgid} is not in the MAVLink dialect (pymavlink 'all')")
+    extra = cls.crc_extra
     if mavlink_version == 2:
         n = len(payload)
         while n > 1 and payload[n - 1] == 0:
@@ -112,6 +116,16 @@ def enu_to_gpi(p_enu_m, v_enu_m_s, origin: Origin) -> np.ndarray:
     return out
 
 
+def _enu_to_gpi_scalar(e, n, u, ve, vn, vu, origin: Origin) -> tuple[int, ...]:
+    """`enu_to_gpi` for one state in plain floats (the same roundings; tested equal)."""
+    if not all(map(math.isfinite, (e, n, u, ve, vn, vu))):
+        raise ValueError("p_enu_m and v_enu_m_s must be finite")
+    lat, lon, alt = enu_frame(origin).to_geodetic(e, n, u)
+    hdg = HDG_UNKNOWN if math.hypot(ve, vn) < 0.01 else round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000
+    return (round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), round(u * 1e3),
+            round(vn * 100.0), round(ve * 100.0), round(-vu * 100.0), hdg)
+
+
 def gpi_to_enu(frame: EnuFrame, lat_e7: int, lon_e7: int, alt_mm: int, vx_cm_s: int, vy_cm_s: int,
                vz_cm_s: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """GLOBAL_POSITION_INT integers -> ((e, n, u) m, (ve, vn, vu) m/s) ENU about `frame.origin`."""
@@ -129,21 +143,28 @@ def _gpi_payload(time_boot_ms: int, f) -> bytes:
 def encode_global_position_int(sysid: int, time_boot_ms: int, p_enu_m, v_enu_m_s, origin: Origin,
                                compid: int = 1, seq: int = 0, mavlink_version: int = 2) -> bytes:
     """GLOBAL_POSITION_INT frame for one vehicle's ENU state (p_enu_m, v_enu_m_s: shape (3,))."""
-    f = enu_to_gpi(p_enu_m, v_enu_m_s, origin)
+    try:
+        (e, n, u), (ve, vn, vu) = ((float(x) for x in p_enu_m), (float(x) for x in v_enu_m_s))
+    except (TypeError, ValueError):
+        raise ValueError(f"p_enu_m and v_enu_m_s must both have shape (3,), got {np.shape(p_enu_m)} and "
+                         f"{np.shape(v_enu_m_s)}") from None
+    f = _enu_to_gpi_scalar(e, n, u, ve, vn, vu, origin)
     return encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(time_boot_ms, f), sysid, compid, seq, mavlink_version)
 
 
 def encode_global_position_int_batch(sysids, time_boot_ms: int, p_enu_m, v_enu_m_s, origin: Origin,
                                      seqs, compid: int = 1) -> list[bytes]:
-    """One MAVLink2 GLOBAL_POSITION_INT frame per vehicle; p_enu_m, v_enu_m_s: (L, 3); seqs: (L,).
-    The geodetic conversion is done once for all L vehicles."""
-    f = enu_to_gpi(p_enu_m, v_enu_m_s, origin)
+    """One MAVLink2 GLOBAL_POSITION_INT frame per vehicle; p_enu_m, v_enu_m_s: (L, 3); sysids, seqs: (L,)."""
+    p = np.asarray(p_enu_m, dtype=float)
+    v = np.asarray(v_enu_m_s, dtype=float)
     sysids, seqs = list(sysids), list(seqs)
-    if f.ndim != 2 or not (len(sysids) == len(seqs) == f.shape[0]):
-        raise ValueError(f"need p_enu_m, v_enu_m_s of shape (L, 3) and L sysids and seqs, got shape "
-                         f"{np.shape(p_enu_m)}, {len(sysids)} sysids, {len(seqs)} seqs")
-    return [encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(time_boot_ms, f[i]), int(s), compid, int(q))
-            for i, (s, q) in enumerate(zip(sysids, seqs))]
+    if p.ndim != 2 or p.shape[1] != 3 or v.shape != p.shape or not (len(sysids) == len(seqs) == p.shape[0]):
+        raise ValueError(f"need p_enu_m, v_enu_m_s of shape (L, 3) and L sysids and seqs, got shapes "
+                         f"{p.shape}, {v.shape}, {len(sysids)} sysids, {len(seqs)} seqs")
+    tb = int(time_boot_ms)
+    return [encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(tb, _enu_to_gpi_scalar(*pi, *vi, origin)),
+                         int(s), compid, int(q))
+            for pi, vi, s, q in zip(p.tolist(), v.tolist(), sysids, seqs)]
 
 
 # ----------------------------------------------------------------------------------- decoding

@@ -31,6 +31,28 @@ from mcap.writer import CompressionType, Writer
 
 from link.records import RawRecord
 
+try:  # orjson: ~10x faster JSON for the per-tick float arrays, numpy arrays serialised directly
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - the stdlib does the same, slower
+    _orjson = None
+
+
+def _np_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+
+def dumps_json(payload) -> bytes:
+    """Compact JSON bytes of a payload (dicts, lists, numbers, strings, numpy arrays/scalars)."""
+    if _orjson is not None:
+        return _orjson.dumps(payload, option=_orjson.OPT_SERIALIZE_NUMPY | _orjson.OPT_NON_STR_KEYS)
+    return json.dumps(payload, separators=(",", ":"), default=_np_default).encode()
+
+
+def loads_json(data: bytes):
+    return _orjson.loads(data) if _orjson is not None else json.loads(data)
+
 RAW_ENCODING = "mavlink"
 """Message encoding of the raw-byte topics (custom: Foxglove lists them but cannot decode)."""
 CONFIG_METADATA = "covert.config"
@@ -120,7 +142,7 @@ class McapRecorder:
 
     def write_json(self, topic: str, schema_name: str, json_schema: dict, payload: dict, t_ns: int) -> None:
         """One JSON message on `topic` with the named JSON schema."""
-        data = json.dumps(payload, separators=(",", ":")).encode()
+        data = dumps_json(payload)
         cid = self._channels.get((topic, ""))
         if cid is None:
             schema_b = b"" if schema_name in self._schemas else json.dumps(json_schema).encode()
@@ -195,7 +217,7 @@ class LogMessage:
 
 def _decode(channel: Channel, message: Message) -> LogMessage:
     if channel.message_encoding == "json":
-        data = json.loads(message.data)
+        data = loads_json(message.data)
     else:
         data = bytes(message.data)
     return LogMessage(channel.topic, int(message.log_time), data, _sender_from_text(channel.metadata.get("sender", "")),

@@ -88,17 +88,20 @@ def desired_velocity(cfg: SwarmConfig, p: np.ndarray, v: np.ndarray) -> np.ndarr
     p, v: (B, L, 3). Zones are tested in order: repulsion, else orientation, else attraction.
     """
     k = 3 if cfg.dims == 3 else 2
-    d = p[:, :, None, :] - p[:, None, :, :]  # (B, L, L, 3): u_i - u_j
-    dist = np.sqrt(np.sum(d[..., :k] ** 2, axis=-1))  # (B, L, L)
+    d = p[:, :, None, :k] - p[:, None, :, :k]  # (B, L, L, k): u_i - u_j
+    dist = np.sqrt(np.sum(d**2, axis=-1))  # (B, L, L)
     L = p.shape[1]
     not_self = ~np.eye(L, dtype=bool)[None]
     rep = (dist < cfg.r_rep_m) & not_self
     ori = (~rep) & (dist < cfg.r_ori_m) & not_self
     att = (~rep) & (~ori) & (dist < cfg.r_att_m) & not_self
-    f_rep = np.einsum("bij,bijk->bik", rep.astype(float), d)
-    f_ori = np.einsum("bij,bjk->bik", ori.astype(float), v)
-    f_att = -np.einsum("bij,bijk->bik", att.astype(float), d)
-    return v + f_rep + f_ori + f_att
+    # sum_j m_ij (u_i - u_j) = u_i * sum_j m_ij - (m @ u)_i: a matmul, not a (B, L, L, 3) reduction.
+    w = rep.astype(float) - att.astype(float)  # +1 repulsion, -1 attraction
+    f_rep_att = p * w.sum(axis=-1, keepdims=True) - w @ p
+    f_ori = ori.astype(float) @ v
+    if cfg.dims == 2:
+        f_rep_att[..., 2] = 0.0
+    return v + f_rep_att + f_ori
 
 
 def step(cfg: SwarmConfig, state: SwarmState, out: SwarmState | None = None) -> SwarmState:

@@ -56,9 +56,10 @@ class _Budget:
 def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, minutes: float = 5.0,
           epochs: int = 400, seed: int = 0, train_runs: int = 4000, windows_per_run: int = 8,
           val_runs: int = 400, horizon_steps: int = 100, batch_size: int = 256, lr: float = 2e-3,
-          tau: int = 10, progress: bool = True, swarm_cfg: SwarmConfig | None = None) -> dict:
+          tau: int = 10, progress: bool = True, swarm_cfg: SwarmConfig | None = None, logs=()) -> dict:
     """Train `method`; return the checkpoint dict (see predict.checkpoint). Stops at `epochs` or
-    `minutes` (data generation included), whichever comes first."""
+    `minutes` (data generation included), whichever comes first. `logs`: recorded CU logs (MCAP
+    with /tracks and /truth) whose windows are added to the simulated training set."""
     if method not in RECIPES:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(RECIPES)}")
     if dims not in (2, 3):
@@ -76,6 +77,12 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
     tr_seeds, va_seeds = split_seeds("train", train_runs, seed), split_seeds("val", val_runs, seed)
     train_set = make_eval_set(cfg, tr_seeds, sigma_m, horizon_steps, WINDOW_STEPS, windows_per_run=windows_per_run,
                               track_future_steps=tau if is_gkae else 0, progress=progress)
+    for log in logs:
+        from predict.logdata import concat_sets, eval_set_from_log
+        extra = eval_set_from_log(log, dims, horizon_steps, WINDOW_STEPS, track_future_steps=tau if is_gkae else 0)
+        if extra.hist_p.shape[2] != n_uavs:
+            raise ValueError(f"log {log} has {extra.hist_p.shape[2]} UAVs, training is for L={n_uavs}")
+        train_set = concat_sets(train_set, extra)
     val_set = make_eval_set(cfg, va_seeds, sigma_m, horizon_steps, WINDOW_STEPS)
     dt = cfg.dt_s
     # --- normalisation from the training set only
@@ -135,20 +142,22 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
         seq_p = np.concatenate([train_set.hist_p, train_set.track_future_p], 1)  # (N, W+tau, L, 3)
         seq_v = np.concatenate([train_set.hist_v, train_set.track_future_v], 1)
         from predict.features import adjacency
+        # node features and adjacency of the tracked graphs at t + Δt, Δt = 0..tau: (N, tau+1, L, F)
+        fut_x = torch.from_numpy(np.stack([norm.norm(node_features(
+            seq_p[:, d:d + WINDOW_STEPS], seq_v[:, d:d + WINDOW_STEPS], dims, r["feat_steps"], r["use_velocity"]))
+            for d in range(tau + 1)], 1))
+        fut_a = torch.from_numpy(np.stack([adjacency(seq_p[:, d:d + WINDOW_STEPS], dims, 500.0)
+                                           for d in range(tau + 1)], 1))
+        del seq_p, seq_v
         kparams = list(model.koopman_encoder.parameters()) + [model.K] + list(model.koopman_decoder.parameters())
         opt = torch.optim.Adam(kparams, lr=lr)
         bud = _Budget(fr[1] * remaining, max(1, round(fr[1] * epochs)))
         while bud.more(ep_by_phase[1]):
             for idx in batches():
-                ii = idx.numpy()
                 with torch.no_grad():
-                    hs = []
-                    for dlt in range(tau + 1):
-                        e = WINDOW_STEPS + dlt
-                        hp, hv = seq_p[ii, e - WINDOW_STEPS:e], seq_v[ii, e - WINDOW_STEPS:e]
-                        f = norm.norm(node_features(hp, hv, dims, r["feat_steps"], r["use_velocity"]))
-                        hs.append(model.embed(torch.from_numpy(f), torch.from_numpy(adjacency(hp, dims, 500.0))))
-                    hs = torch.stack(hs, 1)  # (b, tau+1, L·G)
+                    xb, ab = fut_x[idx], fut_a[idx]  # (b, tau+1, L, F), (b, tau+1, L, L)
+                    b_, t_ = xb.shape[:2]
+                    hs = model.embed(xb.flatten(0, 1), ab.flatten(0, 1)).view(b_, t_, -1)  # (b, tau+1, L·G)
                 zs = model.advance(model.koopman_encoder(hs[:, 0]), tau)  # (b, tau+1, M)
                 hhat = model.koopman_decoder(zs)
                 l_rec = torch.mean((hhat[:, 0] - hs[:, 0]) ** 2)
@@ -158,15 +167,20 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
             ep_by_phase[1] += 1
             if bar:
                 bar.update(1); bar.set_postfix(phase="2 L_rec+L_pred", loss=f"{loss.item():.4f}")  # noqa: E702
-        del seq_p, seq_v
+        del fut_x, fut_a
     # --- phase 3 (GKAE) / the only phase (baselines): forecast error over the horizon
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     n3 = max(1, round(fr[2] * epochs))
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n3, eta_min=lr * 0.05)
-    bud = _Budget(max(1.0, minutes * 60.0 - (time.monotonic() - t_start) - 2.0), n3)
+    secs3 = max(1.0, minutes * 60.0 - (time.monotonic() - t_start) - 2.0)
+    bud = _Budget(secs3, n3)
+    t3 = time.monotonic()
     stride = 5
     while bud.more(ep_by_phase[2]):
         for idx in batches():
+            # cosine decay over the phase, on whichever runs out first: epochs or time
+            frac = min(1.0, max(ep_by_phase[2] / n3, (time.monotonic() - t3) / secs3))
+            for g in opt.param_groups:
+                g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * frac)))
             steps = np.arange(1 + rng.integers(stride), horizon_steps + 1, stride)
             y = pred.model_outputs(tuple(t[idx] for t in inputs_all), horizon_steps, steps)  # (b, S, L, d)
             tgt = y_all[idx][:, :, steps].transpose(1, 2)  # (b, S, L, d)
@@ -175,7 +189,6 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
             opt.zero_grad(); loss.backward()  # noqa: E702
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
-        sched.step()
         ep_by_phase[2] += 1
         v = evaluate()
         if bar:
@@ -193,7 +206,8 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
         "data": {"dims": dims, "n_uavs": n_uavs, "sigma_m": float(sigma_m), "seed": int(seed),
                  "train_seeds": [int(tr_seeds[0]), int(tr_seeds[-1])], "val_seeds": [int(va_seeds[0]), int(va_seeds[-1])],
                  "windows_per_run": int(windows_per_run), "window_steps": WINDOW_STEPS, "t0_range_s": [5.0, 50.0],
-                 "tracker": train_set.tracker, "swarm_config": asdict(cfg), "n_train_samples": int(N)},
+                 "tracker": train_set.tracker, "swarm_config": asdict(cfg), "n_train_samples": int(N),
+                 "logs": [str(x) for x in logs]},
         "horizon_steps": int(horizon_steps),
         "dt_s": float(dt),
         "epochs": int(sum(ep_by_phase)),

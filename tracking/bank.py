@@ -99,11 +99,13 @@ class NumpyBank:
         imm = ~cv
         if imm.any():
             s = slots[imm]
-            x, P, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt[imm])
+            x, P, w = self.x[s], self.P[s], self.mu[s]
             moved = dt[imm] > 0   # dt = 0: the posterior itself
-            x = np.where(moved[:, None, None], x, self.x[s])
-            P = np.where(moved[:, None, None, None], P, self.P[s])
-            w = np.where(moved[:, None], cbar, self.mu[s])
+            if moved.any():
+                xp, Pp, cbar = fl.imm_predict(cfg, x, P, w, dt[imm])
+                x = np.where(moved[:, None, None], xp, x)
+                P = np.where(moved[:, None, None, None], Pp, P)
+                w = np.where(moved[:, None], cbar, w)
             xc, Pc = fl.imm_combine(x, P, w)
             pv[imm], C[imm] = mo.ct_to_pv(xc, Pc)
         return pv, C

@@ -14,8 +14,8 @@ class TrackerConfig:
     """Motion model, IMM and track-management settings. Units are in the names.
 
     Motion model (tracking/motion.py): state [x, y, speed, heading, turn_rate, z, vz] (ENU m,
-    m/s, rad, rad/s, m, m/s). Three IMM modes: a free coordinated turn (turn rate a random
-    walk) and two turns held at +/- omega_max_rad_s.
+    m/s, rad, rad/s, m, m/s). Three IMM modes: a free coordinated turn (turn rate a first-order
+    Gauss-Markov process towards 0) and two turns held at +/- omega_max_rad_s.
 
     Track management (tracking/tracker.py): a track starts on a UAV's first report with a
     constant-velocity filter, switches to the IMM after `init_reports` reports, is 'coasting'
@@ -30,7 +30,7 @@ class TrackerConfig:
     tau_omega_free_s: float = 0.3         # free-mode turn rate: Gauss-Markov time constant, s
     sigma_omega_free_rad_s: float = 0.1   # ... and its stationary std, rad/s
     sigma_omega_sat_rad_s: float = 0.003  # turn-rate spread in the saturated modes, rad/s
-    q_vz_m2_s3: float = 1e-3              # vertical white-noise acceleration, (m/s)^2/s
+    q_vz_m2_s3: float = 1e-4              # vertical white-noise acceleration, (m/s)^2/s (altitude held)
     tau_sat_s: float = 7.0                # mean time in a saturated turn, s
     tau_free_s: float = 1.7               # mean time in the free mode, s
     p_flip: float = 0.7                   # share of leaving a saturated turn straight into the opposite one
@@ -43,8 +43,9 @@ class TrackerConfig:
     delete_after_s: float = 3.0           # silent this long: the track is deleted
     gate_chi2: float = 16.27              # chi^2(3) 99.9% gate for anonymous reports
     confirm_hits: int = 4                 # anonymous tracks: hits needed to confirm ...
-    confirm_window: int = 5               # ... within this many of their first reports
-    max_speed_m_s: float = 40.0           # anonymous-report association speed bound, m/s
+    confirm_window: int = 5               # ... within this many of their first steps; a confirmed
+    keep_hits: int = 2                    # anonymous track is dropped with fewer hits in its last window
+    max_speed_m_s: float = 40.0           # anonymous tracks: a report farther than this speed allows is not theirs
 
     def __post_init__(self) -> None:
         positive = ["sigma_m", "omega_max_rad_s", "tau_sat_s", "tau_free_s", "q_cv_m2_s3",
@@ -67,6 +68,8 @@ class TrackerConfig:
         if not 1 <= self.confirm_hits <= self.confirm_window:
             raise ValueError("TrackerConfig needs 1 <= confirm_hits <= confirm_window, got "
                              f"{self.confirm_hits} and {self.confirm_window}")
+        if not 0 <= self.keep_hits <= self.confirm_window:
+            raise ValueError(f"TrackerConfig.keep_hits must be in [0, confirm_window], got {self.keep_hits}")
         if self.delete_after_s < self.coast_after_s:
             raise ValueError(f"TrackerConfig.delete_after_s ({self.delete_after_s}) must be >= "
                              f"coast_after_s ({self.coast_after_s})")

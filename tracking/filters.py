@@ -2,7 +2,7 @@
 
 Each filter starts as a constant-velocity (CV) Kalman filter and, after `init_reports`
 reports, becomes a 3-mode IMM of coordinated-turn EKFs (tracking/motion.py):
-  mode 0: free turn (turn rate a random walk), mode 1: held at +omega_max, mode 2: at -omega_max.
+  mode 0: free turn (turn rate Gauss-Markov towards 0), mode 1: held at +omega_max, mode 2: at -omega_max.
 The measurement is the ENU position (linear, so the EKF update is the Kalman update, Joseph
 form). The algebra follows filterpy's IMMEstimator / KalmanFilter step for step; the tests
 check it against them (tracking/reference.py).

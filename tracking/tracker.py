@@ -19,6 +19,7 @@ Status: 'tentative' (start-up CV phase, or unconfirmed anonymous), 'confirmed', 
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -70,7 +71,7 @@ class KalmanTracker:
             z = np.asarray(r.p_enu_m, float).reshape(3)
         except (AttributeError, TypeError, ValueError):
             return None
-        if sysid < 0 or not np.all(np.isfinite(z)) or t < 0:
+        if sysid < 0 or t < 0 or not (math.isfinite(z[0]) and math.isfinite(z[1]) and math.isfinite(z[2])):
             return None
         return z
 
@@ -136,6 +137,12 @@ class KalmanTracker:
                 S = C[:, :3, :3] + R
                 m2 = np.einsum("ni,ni->n", d, np.linalg.solve(S, d[:, :, None])[:, :, 0])
                 inside = m2 <= self.cfg.gate_chi2
+                # anonymous tracks also need the jump to be flyable (their gates grow while they coast)
+                anon = np.array([r.uav < 0 for r in recs])
+                if anon.any():
+                    reach = self.cfg.max_speed_m_s * np.array([(t - r.last_ns) * 1e-9 for r in recs])
+                    reach += 4.0 * np.sqrt(3.0) * self.cfg.sigma_m
+                    inside &= ~anon | (np.linalg.norm(d, axis=1) <= reach)
                 if inside.any():
                     best = int(np.argmin(np.where(inside, m2, np.inf)))
                     rec = recs[best]
@@ -152,15 +159,24 @@ class KalmanTracker:
             self.stats["anon_started"] += 1
         return hit
 
-    def _manage_anonymous(self, hit: set, new_ids: set) -> None:
+    def _manage_anonymous(self, hit: set) -> None:
         cfg = self.cfg
         for uav in [u for u in self.tracks if u < 0]:
             rec = self.tracks[uav]
-            if rec.confirmed:
-                continue
             rec.steps_seen.append(1 if uav in hit else 0)
+            if rec.confirmed:
+                recent = rec.steps_seen = rec.steps_seen[-cfg.confirm_window:]
+                if len(recent) == cfg.confirm_window and sum(recent) < cfg.keep_hits:
+                    self._delete(uav)
+                    self.stats["anon_dropped"] += 1
+                continue
             hits, n = sum(rec.steps_seen), len(rec.steps_seen)
             if hits >= cfg.confirm_hits:
+                pv, _ = self.bank.estimate([rec.slot], [0.0])
+                if np.linalg.norm(pv[0, 3:]) > cfg.max_speed_m_s:   # clutter strung together
+                    self._delete(uav)
+                    self.stats["anon_dropped"] += 1
+                    continue
                 rec.confirmed = True
                 self.stats["anon_confirmed"] += 1
             elif n - hits > cfg.confirm_window - cfg.confirm_hits:
@@ -189,9 +205,7 @@ class KalmanTracker:
         anon.sort(key=lambda it: it[0])
         self.stats["anonymous"] += len(anon)
         self._apply_identified(ident)
-        before = set(self.tracks)
-        hit = self._apply_anonymous(anon)
-        self._manage_anonymous(hit, set(self.tracks) - before)
+        self._manage_anonymous(self._apply_anonymous(anon))
         for uav in [u for u, r in self.tracks.items()
                     if (t_ns - r.last_ns) * 1e-9 > self.cfg.delete_after_s]:
             self._delete(uav)

@@ -14,7 +14,6 @@ from pathlib import Path
 
 from covert.config import ALLOCATORS, CUConfig, load_toml
 from covert.loop import CentralUnit, run_loop
-from covert.plots import plot_run
 from covert.sinks import LogRec, McapSink, SummarySink, nodes_record, summary_record
 from covert.summary import SummaryAccumulator, format_table
 from link.mcap_io import McapRecorder
@@ -122,6 +121,9 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     """
     nodes = nodes if nodes is not None else make_nodes(cfg)
+    # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
+    # built from the log allocates from the same positions as the live run.
+    nodes = type(nodes).from_json(nodes.to_json())
     cu = CentralUnit.from_config(cfg, nodes)
     for m in cu.missing:
         out(f"covert: stage not built in this checkout, skipped: {m}")
@@ -167,6 +169,8 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     summary["missing_stages"] = cu.missing
     png = None
     if plot and acc.t_first is not None:
+        from covert.plots import plot_run  # matplotlib only when a plot is made
+
         png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
     summary["png"] = None if png is None else str(png)
     out(format_table(summary, title=f"{title}: summary"))

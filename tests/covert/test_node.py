@@ -95,6 +95,15 @@ def test_replay_out_of_order_and_duplicate_are_rejected():
     assert node.power_w(t) <= 1e-4
 
 
+def test_a_torn_datagram_does_not_cost_the_next_frame():
+    t = time.time_ns()
+    node = fresh_node()
+    frames = frames_for(PowerPublisher(None, KEY), t)
+    node.feed(frames[0][:40], t)  # torn in transit
+    assert [e.event for e in node.feed(frames[1], t)] == ["accept"]
+    assert node.stats["accepted"] == 1
+
+
 def test_forged_future_frame_does_not_lock_out_the_cu():
     t = time.time_ns()
     node = fresh_node()
@@ -136,6 +145,16 @@ def test_node_log_to_a_full_disk_warns_and_carries_on():
     assert log.file is None and err.getvalue().count("WARNING: node log '/dev/full' failed") == 1
     log.line("still running")
     assert "still running" in out.getvalue()
+
+
+def test_config_checks_and_never_shows_the_key():
+    assert KEY.hex() not in repr(NodeConfig(node_id=1, key=KEY)) and str(KEY) not in repr(NodeConfig(node_id=1, key=KEY))
+    with pytest.raises(ValueError, match="quiet_s must be > 0"):
+        NodeConfig(node_id=1, key=KEY, quiet_s=0)
+    with pytest.raises(ValueError, match="safe_min_w must be >= 0"):
+        NodeConfig(node_id=1, key=KEY, safe_min_w=-1)
+    with pytest.raises(ValueError, match="32 bytes"):
+        GroundNode(NodeConfig(node_id=1, key=b"short"))
 
 
 def test_unwritable_log_and_bad_key_are_clear_errors(tmp_path, capsys):

@@ -126,3 +126,12 @@ def test_unreachable_destination_can_stop_the_cu():
 def test_unresolvable_destination_is_a_clear_error():
     with pytest.raises(PublishError, match="cannot resolve 'no-such-host.invalid'"):
         PowerPublisher("udpout:no-such-host.invalid:14600", KEY)
+
+
+def test_publishing_unsigned_is_said_loudly(udp_sink):
+    _, conn = udp_sink
+    warnings = []
+    PowerPublisher(conn, None, warn=warnings.append).close()
+    assert len(warnings) == 1 and "UNSIGNED" in warnings[0]
+    PowerPublisher(None, None, warn=warnings.append)  # building frames only: nothing goes out
+    assert len(warnings) == 1

@@ -71,6 +71,19 @@ def test_round_trip_enu_frame_enu(rng, origin):
     assert np.max(np.abs(alt - enu_to_geodetic(p, origin)[2])) < 0.001
 
 
+def test_scalar_and_vector_field_conversions_agree(rng, origin):
+    from link.codec import _enu_to_gpi_scalar
+
+    p = rng.uniform(-3000, 3000, (3000, 3))
+    v = np.round(rng.uniform(-50, 50, (3000, 3)), int(rng.integers(0, 4)))  # some exact .5 cm/s ties
+    v[:50] = 0.0
+    vec = enu_to_gpi(p, v, origin)
+    sca = np.array([_enu_to_gpi_scalar(*a, *b, origin) for a, b in zip(p, v)])
+    assert np.array_equal(vec, sca)
+    one = encode_global_position_int_batch([1], 5, p[:1], v[:1], origin, [0])[0]
+    assert encode_global_position_int(1, 5, p[0], v[0], origin) == one
+
+
 def test_heading_and_unknown_heading(origin):
     east = decode(encode_global_position_int(1, 0, [0, 0, 100], [20, 0, 0], origin), 0)[0]
     north_west = decode(encode_global_position_int(1, 0, [0, 0, 100], [-5, 5, 0], origin), 0)[0]
@@ -229,5 +242,28 @@ def test_encoder_rejects_bad_arguments(origin):
         encode_global_position_int(1, 0, [0, 0], [0, 0], origin)
     with pytest.raises(ValueError, match="sysids"):
         encode_global_position_int_batch([1, 2], 0, np.zeros((3, 3)), np.zeros((3, 3)), origin, [0, 0])
+    with pytest.raises(ValueError, match="dialect"):
+        encode_frame(40000, bytes(6), 1)
     with pytest.raises(ValueError, match="mavlink_version"):
         encode_frame(0, bytes(9), 1, mavlink_version=3)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_coord = st.floats(-20_000, 20_000, allow_nan=False)
+_speed = st.floats(-150, 150, allow_nan=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(e=_coord, n=_coord, u=st.floats(-400, 8000, allow_nan=False), ve=_speed, vn=_speed, vu=_speed,
+       lat=st.floats(-80, 80), lon=st.floats(-179, 179), version=st.sampled_from([1, 2]))
+def test_round_trip_property(e, n, u, ve, vn, vu, lat, lon, version):
+    """Any state within 20 km of any origin on Earth survives ENU -> frame -> ENU."""
+    origin = Origin(lat, lon, 100.0)
+    frame = encode_global_position_int(9, 77, [e, n, u], [ve, vn, vu], origin, mavlink_version=version)
+    (r,) = decode(frame, 0, origin)
+    assert np.hypot(r.p_enu_m[0] - e, r.p_enu_m[1] - n) < 0.02
+    assert abs(r.p_enu_m[2] - u) < 0.01
+    assert np.linalg.norm(r.v_enu_m_s - [ve, vn, vu]) < 0.01
+    assert r.mavlink_version == version

@@ -148,3 +148,47 @@ def test_unopenable_endpoint_is_a_value_error(tmp_path):
             MavlinkReceiver(f"tcpin:127.0.0.1:{port}")
     with pytest.raises(ValueError, match="cannot open"):
         MavlinkReceiver(str(tmp_path / "missing.tlog"))
+
+
+def _through(transport, frames, tmp_path):
+    """Send `frames` through one transport and return what a receiver hands back."""
+    if transport == "tlog":
+        path = str(tmp_path / "c.tlog")
+        with MavlinkSender(path) as tx:
+            for f in frames:
+                tx.send(f)
+        with MavlinkReceiver(path) as rx:
+            out = []
+            while not rx.eof:
+                out += rx.recv()
+            return out
+    if transport == "udp":
+        rx = MavlinkReceiver("udpin:127.0.0.1:0")
+        tx = MavlinkSender(f"udp:127.0.0.1:{rx.address[1]}")
+    else:
+        rx = MavlinkReceiver("tcpin:127.0.0.1:0")
+        tx = MavlinkSender(f"tcp:127.0.0.1:{rx.address[1]}")
+    with rx, tx:
+        rx.recv(0.05)
+        for f in frames:
+            tx.send(f)
+        return _drain_frames(rx, len(frames))
+
+
+def _drain_frames(rx, n_frames, deadline_s=5.0):
+    out, t_end, seen = [], time.monotonic() + deadline_s, 0
+    while seen < n_frames and time.monotonic() < t_end:
+        got = rx.recv(0.05)
+        out += got
+        seen += sum(len(Decoder().feed(d.data, 0)) for d in got)
+    return out
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp", "tlog"])
+def test_every_transport_yields_the_same_reports(transport, tmp_path, origin, rng):
+    frames = _frames(origin, 120, rng)
+    expected = [(r.sysid, r.time_boot_ms, tuple(r.p_enu_m)) for r in Decoder(origin).feed(b"".join(frames), 0)]
+    dec = Decoder(origin)
+    reports = [r for d in _through(transport, frames, tmp_path) for r in dec.feed(d.data, d.t_ns, d.sender)]
+    assert [(r.sysid, r.time_boot_ms, tuple(r.p_enu_m)) for r in reports] == expected
+    assert dec.stats["rejected"] == 0

@@ -11,14 +11,11 @@ import threading
 import time
 
 import numpy as np
-import pytest
+from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk  # the test extra
+from mavsdk.plugins.telemetry import Telemetry
 
 from link.geodesy import Origin, geodetic_to_enu
 from tests.conftest import free_udp_port
-
-mavsdk = pytest.importorskip("mavsdk", reason="mavsdk is in the test extra: pip install -e '.[test]'")
-from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk  # noqa: E402
-from mavsdk.plugins.telemetry import Telemetry  # noqa: E402
 
 N_UAVS = 4
 

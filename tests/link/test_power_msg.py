@@ -34,6 +34,14 @@ def test_quantisation_never_rounds_up():
     assert encode_power_w([np.inf])[0] == 0xFFFF
 
 
+def test_quantisation_survives_float_round_off_at_every_step():
+    """Just below each exact level, log10 can round up onto that level: it must still decode lower."""
+    levels = decode_power_w(np.arange(1, 0x10000))
+    below = np.nextafter(levels, 0.0)
+    assert np.all(decode_power_w(encode_power_w(below)) <= below)
+    assert np.all(decode_power_w(encode_power_w(levels)) <= levels)
+
+
 def test_round_trip_through_tunnel_and_pymavlink():
     codes = encode_power_w(np.geomspace(1e-6, 1e-3, 100))
     frames = split_levels(3, 1_700_000_000, 9, 1_765_000_000_000_000, 100, codes, 10_000)

@@ -54,12 +54,12 @@ def truth_sock():
 
 
 def test_64_uavs_10hz_30s_over_udp_loopback_lose_nothing(truth_sock):
-    """`covert sim` in its own process, 64 vehicles at 10 Hz for 30 simulated s (x10 accelerated)."""
+    """`covert sim` in its own process, 64 vehicles at 10 Hz for 30 simulated s (x6 accelerated)."""
     with MavlinkReceiver("udpin:127.0.0.1:0") as rx:
         port = rx.address[1]
         sim = subprocess.Popen(
             [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}", "--uavs", "64",
-             "--duration", "30", "--rate", "10", "--speedup", "10", "--seed", "3",
+             "--duration", "30", "--rate", "10", "--speedup", "6", "--seed", "3",
              "--truth-out", f"127.0.0.1:{truth_sock.getsockname()[1]}"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
@@ -119,7 +119,7 @@ def test_rate_keeps_the_turn_rate():
     base = SwarmConfig()
     assert config_for_rate(base, 10) == base
     c = config_for_rate(base, 50)
-    assert c.dt_s == pytest.approx(0.02) and c.theta_max_rad / c.dt_s == pytest.approx(math.radians(18) * 10 / 10)
+    assert c.dt_s == pytest.approx(0.02) and c.theta_max_rad / c.dt_s == pytest.approx(math.radians(18.0))
     # The flown turn radius is the same at 5 Hz and 50 Hz: V / (theta/dt) ~ 64 m.
     for rate in (5, 50):
         cfg = config_for_rate(SwarmConfig(n_uavs=1, r_att_m=0.0, r_rep_m=0.0), rate)

@@ -1,0 +1,118 @@
+"""Tracking benchmark: time per tracker step for L = 4, 16, 64, 256 and the accuracy table.
+
+    python bench/tracking.py                 # full table (~1-2 min on 2 cores)
+    python bench/tracking.py --runs 40 --quick
+
+Prints medians of the per-step wall time (the live path: KalmanTracker.step with L reports,
+sigma = 5 m at 10 Hz) and, on held-out seeds (20000+), position/velocity RMSE after the first
+5 s and NEES consistency (share of samples inside the 95% chi^2 band) for sigma = 1, 5, 10 m,
+plus sigma = 5 m with 30% of the reports missing (through the radar model and the tracker).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+# Run as `python bench/tracking.py`, this folder would come first on sys.path and shadow the
+# `tracking` (and `link`) packages with the bench scripts: drop it.
+_here = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from link.swarm import SwarmConfig, init_state, rollout  # noqa: E402
+from tracking.batch import track_runs  # noqa: E402
+from tracking.metrics import nees, nees_in_band, rmse  # noqa: E402
+from tracking.radar import RadarConfig, RadarModel, truth_reports  # noqa: E402
+from tracking.tracker import KalmanTracker  # noqa: E402
+
+DT_NS = 100_000_000
+K0 = 50
+
+
+def time_steps(L: int, n_steps: int, backend: str = "numpy") -> float:
+    """Median ms per KalmanTracker.step with L UAVs reporting every step."""
+    cfg = SwarmConfig(n_uavs=L)
+    p, _ = rollout(cfg, init_state(cfg, [L]), n_steps + 30)
+    rng = np.random.default_rng(L)
+    reps = [truth_reports(k * DT_NS, p[0, k] + 5.0 * rng.standard_normal((L, 3))) for k in range(n_steps + 30)]
+    tr = KalmanTracker(backend=backend)
+    times = []
+    for k, r in enumerate(reps):
+        t0 = time.perf_counter()
+        tr.step(k * DT_NS, r)
+        if k >= 30:                          # past the start-up phase: the IMM path
+            times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def accuracy(p, v, sigma: float, seed: int) -> dict:
+    r = track_runs(p, 0.1, sigma, seed=seed, return_cov=True)
+    e = np.concatenate([r.p_enu_m - p, r.v_enu_m_s - v], axis=-1)[:, K0:]
+    C = r.cov[:, K0:]
+    return {"pos": rmse(r.p_enu_m[:, K0:], p[:, K0:]), "vel": rmse(r.v_enu_m_s[:, K0:], v[:, K0:]),
+            "nees_p": nees_in_band(nees(e[..., :3], C[..., :3, :3]), 3), "nees_pv": nees_in_band(nees(e, C), 6)}
+
+
+def accuracy_missing(p, v, p_detect: float) -> dict:
+    ep, ev, lost = [], [], 0
+    for b in tqdm(range(p.shape[0]), desc=f"tracker p_detect={p_detect}", leave=False):
+        radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=p_detect, seed=b))
+        tr = KalmanTracker()
+        for k in range(p.shape[1]):
+            ts = tr.step(k * DT_NS, radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[b, k])))
+            if k >= K0:
+                uav = [t for t in ts.tracks if t.uav > 0]
+                if len(uav) != p.shape[2]:
+                    lost += 1
+                    continue
+                ep.append(np.array([t.p_enu_m for t in uav]) - p[b, k])
+                ev.append(np.array([t.v_enu_m_s for t in uav]) - v[b, k])
+    rm = lambda e: float(np.sqrt(np.mean(np.sum(np.square(e), axis=-1))))  # noqa: E731
+    return {"pos": rm(ep), "vel": rm(ev), "lost_steps": lost}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=100, help="held-out runs for the accuracy table")
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of each run, s")
+    ap.add_argument("--steps", type=int, default=100, help="timed tracker steps per L")
+    ap.add_argument("--batch-runs", type=int, default=2000, help="runs for the track_runs throughput row (600 steps, L=4)")
+    ap.add_argument("--quick", action="store_true", help="skip the filterpy-backend timings and the big batch")
+    a = ap.parse_args(argv)
+
+    print("\n== KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step) ==")
+    print(f"{'L':>5} {'numpy':>10} {'filterpy':>10}")
+    for L in (4, 16, 64, 256):
+        fp = time_steps(L, min(a.steps, 30), "filterpy") if (not a.quick and L <= 16) else float("nan")
+        print(f"{L:5d} {time_steps(L, a.steps):10.3f} {fp:10.3f}")
+
+    if not a.quick:
+        print(f"\n== track_runs throughput: {a.batch_runs} runs x 600 steps x 4 UAVs ==")
+        p = np.random.default_rng(0).uniform(0, 500, (a.batch_runs, 600, 4, 3))
+        t0 = time.perf_counter()
+        track_runs(p, 0.1, 5.0, seed=0)
+        print(f"{time.perf_counter() - t0:.1f} s")
+
+    cfg = SwarmConfig()
+    n = int(round(a.seconds / cfg.dt_s))
+    p, v = rollout(cfg, init_state(cfg, np.arange(20000, 20000 + a.runs)), n)
+    print(f"\n== accuracy: {a.runs} held-out runs x {a.seconds:.0f} s, L = 4, 3D wrapped, 10 Hz, after 5 s ==")
+    print(f"{'case':>22} {'pos RMSE m':>11} {'vel RMSE m/s':>13} {'NEES p in 95%':>14} {'NEES pv in 95%':>15}")
+    for sigma in (1.0, 5.0, 10.0):
+        r = accuracy(p, v, sigma, seed=int(sigma * 1000))
+        print(f"{f'sigma = {sigma:g} m':>22} {r['pos']:11.3f} {r['vel']:13.3f} {r['nees_p']:14.3f} {r['nees_pv']:15.3f}")
+    m_runs = max(1, a.runs // 5)
+    for pd in (1.0, 0.7):
+        r = accuracy_missing(p[:m_runs], v[:m_runs], pd)
+        label = f"5 m, {100 * (1 - pd):.0f}% missing"
+        print(f"{label:>22} {r['pos']:11.3f} {r['vel']:13.3f} {'':>14} {'':>15}  (tracker, {m_runs} runs, "
+              f"steps without all tracks: {r['lost_steps']})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

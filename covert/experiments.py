@@ -1,0 +1,358 @@
+"""`covert reproduce covert`: P_det, used power and rate on held-out runs (Figs. 5-6, the frontier).
+
+Protocol (DESIGN.md): test runs use the test seeds from `--seed` on (`predict.data.split_seeds`),
+margins and calibrated λ use validation seeds only; L = 4, 3D wrapped dynamics, σ = 5 m tracked
+inputs, nodes uniform over the area (a fresh layout per run, drawn from the run's seed, nested so
+the first N of a run's nodes are the N-node scene). P_det is reported on the paper's 1 s grid
+(`pdet`) and on the central unit's 0.1 s grid (`pdet_0p1s`), each with a Wilson 95% interval.
+Used power fraction = mean over runs, nodes and steps of min(P_tx, P_true) / P_true; rate = mean
+Shannon rate per node (covert.network defaults), Mbit/s.
+
+Outputs: `--json PATH` (the summary; see `run`), `--plots DIR` (PNG + CSV per figure).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from covert import network
+from covert.adaptive import AdaptiveAllocator, Calibrator, allowed_detections
+from covert.detection import detected_run, pdet, power_fraction
+from covert.power import check_lambda, safe_power_w
+from covert.types import uniform_nodes_p
+
+PREDICTORS = ("gkae", "lstm_ae", "cv", "ct", "oracle")
+FRONTIER_PREDICTORS = ("gkae", "cv", "oracle")
+N_SWEEP = (5, 10, 25, 50, 100)
+LAMBDAS_6A = (0.3, 0.5, 0.6, 0.8, 0.9)
+L_SWEEP = (2, 3, 4, 5, 6, 7)
+V_SWEEP = (10.0, 20.0, 30.0)
+LAMBDA_SWEEP = (0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+TARGET_SWEEP = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+_NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--runs", type=int, default=500, help="held-out test runs (default 500)")
+    parser.add_argument("--val-runs", type=int, default=2000, help="validation runs for margins and calibrated λ")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the test/validation seed blocks (0..9)")
+    parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
+    parser.add_argument("--plots", type=Path, default=None, help="write PNG and CSV figures into this folder")
+    parser.add_argument("--figures", choices=("all", "headline"), default="all",
+                        help="headline: only L=4, N=25, λ=0.6 and the allocator frontier (a few minutes)")
+    parser.add_argument("--predictors", default=",".join(PREDICTORS), help="comma-separated predictor names")
+    parser.add_argument("--sigma", type=float, default=5.0, help="radar noise of the tracked inputs, m")
+    parser.add_argument("--lambda", dest="lambda_", type=float, default=0.6, help="headline descaling factor")
+    parser.add_argument("--target", type=float, default=0.01, help="the adaptive allocator's P_det target")
+    parser.add_argument("--confidence", type=float, default=0.95,
+                        help="confidence of the calibration's P_det bound (0 = plain conformal)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Held-out runs: es (predict.data.EvalSet), nodes_p (B, N_max, 3) ENU m."""
+
+    es: object
+    nodes_p: np.ndarray
+
+    @property
+    def true_p(self) -> np.ndarray:
+        return self.es.future_p
+
+
+def make_scene(swarm_cfg, split: str, runs: int, seed: int, sigma_m: float, n_max: int = 100,
+               horizon_steps: int = 100, progress: bool = False) -> Scene:
+    from predict.data import make_eval_set, split_seeds
+
+    es = make_eval_set(swarm_cfg, split_seeds(split, runs, seed), sigma_m=sigma_m, horizon_steps=horizon_steps,
+                       progress=progress)
+    nodes = np.stack([uniform_nodes_p(n_max, swarm_cfg.area_m, np.random.default_rng([int(s), _NODE_STREAM]))
+                      for s in es.seeds])
+    return Scene(es, nodes)
+
+
+def forecasts(names, scenes, n_uavs: int, dims: int, swarm_cfg):
+    """{name: [pred (B, L, H, 3) per scene]} and {name: why it is missing}."""
+    from predict.registry import get_predictor
+
+    out, missing = {}, {}
+    for name in names:
+        try:
+            pr = get_predictor(name, n_uavs, dims, swarm_cfg=swarm_cfg)
+        except (FileNotFoundError, ValueError) as e:
+            missing[name] = str(e)
+            continue
+        H = scenes[0].true_p.shape[2]
+        out[name] = [np.asarray(pr.predict_batch(s.es.hist_p, s.es.hist_v, H), float) for s in scenes]
+    return out, missing
+
+
+def metrics(true_w, tx_w, nodes_p, net_cfg, dt_s: float = 0.1) -> dict:
+    """P_det on both grids, used power fraction and mean rate for one plan over the runs."""
+    r1 = pdet(detected_run(true_w, tx_w, dt_s, 1.0))
+    r01 = pdet(detected_run(true_w, tx_w, dt_s, 0.1))
+    return {"pdet": r1.p, "pdet_ci95": [r1.lo, r1.hi], "pdet_0p1s": r01.p, "pdet_0p1s_ci95": [r01.lo, r01.hi],
+            "runs": r1.n, "power_fraction": float(power_fraction(tx_w, true_w).mean()),
+            "rate_mbps": float(network.rate_bps(tx_w, nodes_p, net_cfg).mean() / 1e6)}
+
+
+def calibrated_lambda(true_w, hat_w, target: float, confidence: float | None) -> float:
+    """The largest λ that leaves few enough validation runs detected on the 0.1 s grid.
+
+    A run is detected at λ iff λ > λ*_b = min over nodes and steps of P_true / P̂.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(hat_w > 0, true_w / hat_w, np.inf)
+    lam_star = np.sort(ratio.reshape(ratio.shape[0], -1).min(axis=1))
+    c = allowed_detections(lam_star.size, target, confidence)
+    if c < 0:  # too few runs for the target: below every run's limit
+        return float(min(1.0, lam_star[0] * 0.999))
+    return float(min(1.0, lam_star[c]))
+
+
+def _bar(it, progress, desc):
+    if not progress:
+        return it
+    from tqdm import tqdm
+    return tqdm(it, desc=desc, unit="step")
+
+
+def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: bool) -> tuple[dict, list, list]:
+    """Fixed λ, calibrated fixed λ and the adaptive allocator at N = 25 for every predictor;
+    the frontier rows for FRONTIER_PREDICTORS. Returns (summary, headline rows, frontier rows)."""
+    lam = check_lambda(args.lambda_)
+    conf = args.confidence if args.confidence > 0 else None
+    n = 25
+    tn, vn = test.nodes_p[:, :n], val.nodes_p[:, :n]
+    true_t, true_v = safe_power_w(tn, test.true_p), safe_power_w(vn, val.true_p)
+    summary = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}}
+    rows, frontier = [], []
+    for name in _bar(list(preds), progress, "allocators"):
+        pt, pv = preds[name]
+        hat_t, hat_v = safe_power_w(tn, pt), safe_power_w(vn, pv)
+        m = metrics(true_t, lam * hat_t, tn, net_cfg)
+        summary["fixed"][name] = {"lambda": lam, **m}
+        lam_c = calibrated_lambda(true_v, hat_v, args.target, conf)
+        summary["fixed_calibrated"][name] = {"lambda": lam_c, "target": args.target,
+                                             **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
+        cal = Calibrator(pv, val.true_p, vn, predictor=name)
+        margin = cal.margin(args.target, conf)
+        tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
+        summary["adaptive"][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
+                                     "alpha": margin.alpha, "val_runs": margin.n_runs,
+                                     "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
+                                     **metrics(true_t, tx, tn, net_cfg)}
+        for alloc, key in (("fixed", "fixed"), ("fixed_calibrated", "fixed_calibrated"), ("adaptive", "adaptive")):
+            r = summary[key][name]
+            rows.append([name, alloc, r.get("lambda", r.get("target")), r["pdet"], *r["pdet_ci95"], r["pdet_0p1s"],
+                         r["power_fraction"], r["rate_mbps"]])
+        if name in FRONTIER_PREDICTORS:
+            for lv in LAMBDA_SWEEP:
+                r = metrics(true_t, lv * hat_t, tn, net_cfg)
+                frontier.append([name, "fixed", lv, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+            for tg in TARGET_SWEEP:
+                r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
+                frontier.append([name, "adaptive", tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+    summary["reference"] = {"rate_mbps_truly_safe": float(network.rate_bps(true_t, tn, net_cfg).mean() / 1e6),
+                            "rate_mbps_pmax": float(network.rate_bps(np.full_like(true_t, 20.0), tn, net_cfg).mean()
+                                                    / 1e6)}
+    return summary, rows, frontier
+
+
+def ratios(fixed: dict) -> dict:
+    """GKAE's P_det against the others' at the headline λ (None where a figure is missing or 0)."""
+    g = fixed.get("gkae", {}).get("pdet")
+    out = {}
+    for other, key in (("cv", "gkae_over_cv"), ("oracle", "gkae_over_oracle"), ("lstm_ae", "gkae_over_lstm_ae")):
+        o = fixed.get(other, {}).get("pdet")
+        out[key] = None if g is None or not o else g / o
+    if out["gkae_over_lstm_ae"] is not None:
+        out["gkae_reduction_vs_lstm_ae"] = 1.0 - out["gkae_over_lstm_ae"]
+    return out
+
+
+def fig5_rows(test: Scene, preds: dict, lam: float) -> list:
+    rows = []
+    for name, (pt, _) in preds.items():
+        for n in N_SWEEP:
+            nodes = test.nodes_p[:, :n]
+            r = pdet(detected_run(safe_power_w(nodes, test.true_p), lam * safe_power_w(nodes, pt)))
+            rows.append([name, n, lam, r.p, r.lo, r.hi])
+    return rows
+
+
+def fig6a_rows(test: Scene, preds: dict) -> list:
+    rows = []
+    nodes = test.nodes_p[:, :25]
+    true_w = safe_power_w(nodes, test.true_p)
+    for name, (pt, _) in preds.items():
+        hat = safe_power_w(nodes, pt)
+        for lam in LAMBDAS_6A:
+            for h in range(1, 11):
+                r = pdet(detected_run(true_w, lam * hat, horizon_s=float(h)))
+                rows.append([name, lam, h, r.p, r.lo, r.hi])
+    return rows
+
+
+def fig6b_rows(args, lam: float, progress: bool) -> list:
+    from link.swarm import SwarmConfig
+    from predict.registry import available
+
+    rows = []
+    for v in _bar(V_SWEEP, progress, "Fig 6b speeds"):
+        for L in L_SWEEP:
+            cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
+            name = "gkae" if (v == 20.0 and "gkae" in available(L, 3)) else "oracle"
+            sc = make_scene(cfg, "test", args.runs, args.seed, args.sigma, n_max=25)
+            preds, _ = forecasts([name], [sc], L, 3, cfg)
+            true_w = safe_power_w(sc.nodes_p, sc.true_p)
+            r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, preds[name][0])))
+            rows.append([L, v, name, lam, r.p, r.lo, r.hi])
+    return rows
+
+
+def _csv(path: Path, header, rows) -> None:
+    with path.open("w") as f:
+        f.write(",".join(header) + "\n")
+        for r in rows:
+            f.write(",".join(f"{x:.6g}" if isinstance(x, float) else str(x) for x in r) + "\n")
+
+
+def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    _csv(out / "headline.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_lo", "pdet_hi",
+                                "pdet_0p1s", "power_fraction", "rate_mbps"], headline_rows)
+    _csv(out / "frontier.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_0p1s",
+                                "power_fraction", "rate_mbps"], frontier)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name in dict.fromkeys(r[0] for r in frontier):
+        for alloc, style in (("fixed", "--o"), ("adaptive", "-s")):
+            pts = sorted((r[4], r[5], r[6]) for r in frontier if r[0] == name and r[1] == alloc)
+            x = [max(p[0], 1e-3) for p in pts]
+            ax[0].plot(x, [p[1] for p in pts], style, label=f"{name} {alloc}", ms=4)
+            ax[1].plot(x, [p[2] for p in pts], style, label=f"{name} {alloc}", ms=4)
+    for a, yl in zip(ax, ("mean used power fraction (P_tx / truly safe)", "mean rate per node (Mbit/s)")):
+        a.set_xscale("log")
+        a.axvline(0.01, color="grey", lw=0.8, ls=":")
+        a.set_xlabel("P_det (0.1 s grid, held-out runs; 0 drawn at 1e-3)")
+        a.set_ylabel(yl)
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=7)
+    fig.suptitle("Allocator frontier: fixed λ vs uncertainty-aware margins (L=4, N=25, σ=5 m)")
+    fig.tight_layout()
+    fig.savefig(out / "frontier.png", dpi=120)
+    plt.close(fig)
+    files += ["headline.csv", "frontier.csv", "frontier.png"]
+    if f5:
+        _csv(out / "fig5_pdet_vs_nodes.csv", ["predictor", "n_nodes", "lambda", "pdet", "lo", "hi"], f5)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for name in dict.fromkeys(r[0] for r in f5):
+            pts = [r for r in f5 if r[0] == name]
+            ax.errorbar([r[1] for r in pts], [r[3] for r in pts],
+                        yerr=[[r[3] - r[4] for r in pts], [r[5] - r[3] for r in pts]], marker="o", capsize=3, label=name)
+        ax.set_xlabel("ground nodes N")
+        ax.set_ylabel("P_det (1 s grid, 10 s)")
+        ax.set_title("Fig. 5: P_det vs N, λ = 0.6")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "fig5_pdet_vs_nodes.png", dpi=120)
+        plt.close(fig)
+        files += ["fig5_pdet_vs_nodes.csv", "fig5_pdet_vs_nodes.png"]
+    if f6a:
+        _csv(out / "fig6a_pdet_vs_horizon.csv", ["predictor", "lambda", "horizon_s", "pdet", "lo", "hi"], f6a)
+        names = list(dict.fromkeys(r[0] for r in f6a))
+        fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.8), squeeze=False)
+        for a, name in zip(axs[0], names):
+            for lam in LAMBDAS_6A:
+                pts = [r for r in f6a if r[0] == name and r[1] == lam]
+                a.plot([r[2] for r in pts], [r[3] for r in pts], marker="o", ms=3, label=f"λ={lam}")
+            a.set_title(name)
+            a.set_xlabel("operation length (s)")
+            a.grid(alpha=0.3)
+        axs[0][0].set_ylabel("P_det (1 s grid)")
+        axs[0][0].legend(fontsize=7)
+        fig.suptitle("Fig. 6a: P_det vs horizon (N = 25)")
+        fig.tight_layout()
+        fig.savefig(out / "fig6a_pdet_vs_horizon.png", dpi=120)
+        plt.close(fig)
+        files += ["fig6a_pdet_vs_horizon.csv", "fig6a_pdet_vs_horizon.png"]
+    if f6b:
+        _csv(out / "fig6b_pdet_vs_uavs.csv", ["n_uavs", "v_max_m_s", "predictor", "lambda", "pdet", "lo", "hi"], f6b)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for v in V_SWEEP:
+            pts = [r for r in f6b if r[1] == v]
+            ax.plot([r[0] for r in pts], [r[4] for r in pts], marker="o", label=f"V_max={v:g} m/s")
+        ax.set_xlabel("UAVs L")
+        ax.set_ylabel("P_det (1 s grid, 10 s)")
+        used = ", ".join(sorted({r[2] for r in f6b}))
+        ax.set_title(f"Fig. 6b: P_det vs L, λ = 0.6, N = 25 ({used})")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "fig6b_pdet_vs_uavs.png", dpi=120)
+        plt.close(fig)
+        files += ["fig6b_pdet_vs_uavs.csv", "fig6b_pdet_vs_uavs.png"]
+    return files
+
+
+def run(args) -> int:
+    """JSON: {"config", "fixed": {PRED: {"lambda", "pdet", "pdet_ci95", "pdet_0p1s", "power_fraction",
+    "rate_mbps", ...}}, "fixed_calibrated": {...}, "adaptive": {PRED: {"target", "pdet", "pdet_ci95",
+    "power_fraction", ...}}, "ratios", "missing": {PRED: why}, "reference", "figures"}."""
+    from link.swarm import SwarmConfig
+
+    if args.runs < 1 or args.val_runs < 1:
+        raise ValueError(f"--runs and --val-runs must be >= 1, got {args.runs} and {args.val_runs}")
+    check_lambda(args.lambda_)
+    if not 0 < args.target < 1:
+        raise ValueError(f"--target must be in (0, 1), got {args.target}")
+    if not 0 <= args.confidence < 1:
+        raise ValueError(f"--confidence must be in [0, 1), got {args.confidence}")
+    names = [n.strip() for n in args.predictors.split(",") if n.strip()]
+    if not names:
+        raise ValueError("--predictors is empty; give e.g. gkae,lstm_ae,cv,ct,oracle")
+    progress = not args.no_progress
+    t0 = time.time()
+    cfg = SwarmConfig(n_uavs=4, dims=3)
+    test = make_scene(cfg, "test", args.runs, args.seed, args.sigma, progress=progress)
+    val = make_scene(cfg, "val", args.val_runs, args.seed, args.sigma, n_max=25, progress=progress)
+    raw, missing = forecasts(names, [test, val], 4, 3, cfg)
+    preds = {k: tuple(v) for k, v in raw.items()}
+    net_cfg = network.NetworkConfig()
+    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress)
+    f5 = f6a = f6b = None
+    if args.figures == "all":
+        f5 = fig5_rows(test, preds, args.lambda_)
+        f6a = fig6a_rows(test, {k: v for k, v in preds.items() if k in ("gkae", "cv", "oracle")})
+        f6b = fig6b_rows(args, args.lambda_, progress)
+    files = write_plots(args.plots, rows, frontier, f5, f6a, f6b) if args.plots else []
+    out = {"config": {"runs": args.runs, "val_runs": args.val_runs, "seed": args.seed, "sigma_m": args.sigma,
+                      "n_uavs": 4, "dims": 3, "wrap_heading": True, "n_nodes": 25, "horizon_s": 10.0,
+                      "figures": args.figures, "tracker": test.es.tracker, "network": asdict(net_cfg), "seconds": round(time.time() - t0, 1)},
+           **summary, "ratios": ratios(summary["fixed"]), "missing": missing,
+           "figures": {"fig5": f5, "fig6a": f6a, "fig6b": f6b}, "plots": files}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1))
+    print(f"held-out runs: {args.runs} test, {args.val_runs} validation; L=4 3D wrapped, σ={args.sigma} m; "
+          f"N=25; {time.time() - t0:.0f} s")
+    print(f"{'predictor':10s} {'allocator':17s} {'λ/target':>8s} {'P_det 1s':>9s} {'95% CI':>15s} "
+          f"{'P_det .1s':>9s} {'power':>6s} {'Mbit/s':>7s}")
+    for r in rows:
+        print(f"{r[0]:10s} {r[1]:17s} {r[2]:8.3f} {r[3]:9.4f} [{r[4]:.4f},{r[5]:.4f}] {r[6]:9.4f} {r[7]:6.3f} {r[8]:7.2f}")
+    for k, v in out["ratios"].items():
+        print(f"{k}: {'n/a' if v is None else f'{v:.3f}'}")
+    for k, v in missing.items():
+        print(f"missing {k}: {v}")
+    return 0

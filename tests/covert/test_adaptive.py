@@ -1,0 +1,148 @@
+"""The uncertainty-aware allocator: worst case over margin cylinders, calibration, guarantees."""
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import numpy as np
+import pytest
+
+from covert.adaptive import (AdaptiveAllocator, Calibrator, Margin, allowed_detections, calibrate, choose_alpha,
+                             run_scores, worst_case_distance_m)
+from covert.detection import detected, detected_run, pdet, power_fraction
+from covert.power import FixedLambdaAllocator, min_distance_m, safe_power_w
+from covert.types import Nodes, PowerPlan
+from predict.types import Forecast
+
+
+def scene(rng, B=None, n=25, L=4, H=20):
+    lead = () if B is None else (B,)
+    nodes = np.concatenate([rng.uniform(0, 500, lead + (n, 2)), np.zeros(lead + (n, 1))], -1)
+    uav = np.concatenate([rng.uniform(0, 500, lead + (L, H, 2)), rng.uniform(50, 150, lead + (L, H, 1))], -1)
+    return nodes, uav
+
+
+def test_zero_margin_is_algorithm2(rng):
+    nodes, uav = scene(rng, B=3)
+    np.testing.assert_allclose(worst_case_distance_m(nodes, uav, 0.0, 0.0), min_distance_m(nodes, uav), rtol=1e-9)
+    m = Margin(0.1, np.zeros(20), np.zeros(20))
+    np.testing.assert_allclose(AdaptiveAllocator(m).transmit_w(uav, nodes), safe_power_w(nodes, uav), rtol=1e-9)
+
+
+def test_never_detected_while_every_uav_stays_inside_its_cylinder(rng):
+    nodes, pred = scene(rng, B=50, H=30)
+    r_h, r_z = np.linspace(5, 80, 30), np.linspace(2, 10, 30)
+    # true positions anywhere inside the cylinders (up to their rim)
+    ang = rng.uniform(0, 2 * np.pi, pred.shape[:-1])
+    rad = r_h * np.sqrt(rng.uniform(0, 1, pred.shape[:-1]))
+    rad[:, 0] = r_h  # some exactly on the rim
+    true = pred.copy()
+    true[..., 0] += rad * np.cos(ang)
+    true[..., 1] += rad * np.sin(ang)
+    true[..., 2] += r_z * rng.uniform(-1, 1, pred.shape[:-1])
+    tx = AdaptiveAllocator(Margin(0.1, r_h, r_z)).transmit_w(pred, nodes)
+    true_w = safe_power_w(nodes, true)
+    assert not detected(true_w * (1 + 1e-9), tx).any()
+    # ... while the same errors detect a fixed λ = 0.6 somewhere
+    assert detected_run(true_w, FixedLambdaAllocator(0.6).transmit_w(pred, nodes), grid_s=0.1).any()
+
+
+def test_bigger_margin_less_power(rng):
+    nodes, uav = scene(rng)
+    p1 = AdaptiveAllocator(Margin(0.1, np.full(20, 10.0), np.full(20, 2.0))).transmit_w(uav, nodes)
+    p2 = AdaptiveAllocator(Margin(0.1, np.full(20, 40.0), np.full(20, 2.0))).transmit_w(uav, nodes)
+    assert np.all(p2 <= p1) and np.any(p2 < p1)
+
+
+def test_allocate_plan_and_margin_json(rng, tmp_path):
+    nodes_p, uav = scene(rng)
+    nodes = Nodes(tuple(range(25)), nodes_p)
+    plan = AdaptiveAllocator(Margin.linear(20)).allocate(Forecast(9, "cv", 0.1, (1, 2, 3, 4), uav), nodes)
+    assert plan.power_w.shape == (25, 20) and plan.lambda_ is None and plan.allocator == "adaptive"
+    jsonschema.validate(plan.to_json(), PowerPlan.json_schema)
+    m = Margin(0.1, np.arange(20.0), np.ones(20), alpha=2.0, target=0.01, quantile=0.9, n_runs=5)
+    m.save(tmp_path / "m.json")
+    back = Margin.load(tmp_path / "m.json")
+    np.testing.assert_allclose(back.radius_h_m, m.radius_h_m)
+    assert back.target == 0.01 and back.alpha == 2.0 and json.loads((tmp_path / "m.json").read_text())["n_runs"] == 5
+    with pytest.raises(ValueError, match="exceeds"):
+        AdaptiveAllocator(Margin.linear(10)).allocate(Forecast(9, "cv", 0.1, (1, 2, 3, 4), uav), nodes)
+    with pytest.raises(ValueError, match="dt_s"):
+        AdaptiveAllocator(Margin.linear(20)).allocate(Forecast(9, "cv", 0.2, (1, 2, 3, 4), uav), nodes)
+
+
+def test_choose_alpha_counts():
+    scores = np.arange(1.0, 1001.0)  # run b is safe from alpha >= b
+    # conformal 1%: ceil(1001 * 0.99) = 991 -> 9 runs may stay detected
+    assert allowed_detections(1000, 0.01, None) == 9
+    a = choose_alpha(scores, 0.01, None)
+    assert np.sum(scores > a) == 9
+    c = allowed_detections(1000, 0.01, 0.95)
+    assert 0 <= c < 9
+    assert np.sum(scores > choose_alpha(scores, 0.01, 0.95)) == c
+    assert allowed_detections(50, 0.01, 0.95) == -1  # 50 runs cannot certify 1%
+    assert np.sum(scores[:50] > choose_alpha(scores[:50], 0.01, 0.95)) == 0
+
+
+def test_run_scores_are_the_detection_boundary(rng):
+    nodes, true = scene(rng, B=40)
+    pred = true + rng.normal(0, 15, true.shape) * np.array([1, 1, 0.2])
+    s_h, s_z = np.full(20, 10.0), np.full(20, 2.0)
+    sc = run_scores(pred, true, nodes, s_h, s_z)
+    true_w = safe_power_w(nodes, true)
+    for f, expect in ((1.001, False), (0.99, True)):
+        a = sc * f
+        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z)).transmit_w(pred[b], nodes[b])
+                       for b in range(40)])
+        got = detected_run(true_w, tx, grid_s=0.1)
+        np.testing.assert_array_equal(got[sc > 0], expect)
+    m = calibrate(pred, true, nodes, target=0.1, confidence=None, quantile=0.9)
+    tx = AdaptiveAllocator(m).transmit_w(pred, nodes)
+    assert pdet(detected_run(true_w, tx, grid_s=0.1)).p <= 0.1 and m.quantile == 0.9 and m.n_runs == 40
+
+
+def test_bad_target_refused():
+    with pytest.raises(ValueError, match="target"):
+        choose_alpha([1.0, 2.0], target=1.5)
+    with pytest.raises(ValueError, match="target"):
+        choose_alpha([1.0, 2.0], target=-0.01)
+    with pytest.raises(ValueError, match="radii"):
+        Margin(0.1, -np.ones(3), np.ones(3))
+    with pytest.raises(ValueError, match="detection threshold"):
+        AdaptiveAllocator(p_det_w=-1e-6)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Validation and held-out test runs (L = 4, 3D wrapped, σ = 5 m tracks) with cv forecasts."""
+    from link.swarm import SwarmConfig
+    from predict.data import make_eval_set, split_seeds
+    from predict.registry import get_predictor
+
+    cfg, cv = SwarmConfig(), get_predictor("cv", 4, 3)
+    out = {}
+    for split, n in (("val", 300), ("test", 150)):
+        es = make_eval_set(cfg, split_seeds(split, n, 0), sigma_m=5.0, horizon_steps=100)
+        rng = np.random.default_rng(11 if split == "val" else 12)
+        nodes = np.concatenate([rng.uniform(0, 500, (n, 25, 2)), np.zeros((n, 25, 1))], -1)
+        out[split] = (cv.predict_batch(es.hist_p, es.hist_v, 100), es.future_p, nodes)
+    return out
+
+
+def test_calibrated_margins_hold_target_on_held_out_runs_with_more_power(runs):
+    """Calibrated on validation runs only; on held-out runs P_det stays near the 5% target while
+    the nodes keep far more of their safe power than a fixed λ that is as safe."""
+    pv, tv, nv = runs["val"]
+    pt, tt, nt = runs["test"]
+    cal = Calibrator(pv, tv, nv, quantiles=(0.9, 0.97))
+    m = cal.margin(0.05, None)  # the shape that leaves validation nodes the most power
+    assert m.quantile in (0.9, 0.97) and m.n_runs == 300
+    assert pdet(detected_run(safe_power_w(nv, tv), AdaptiveAllocator(m).transmit_w(pv, nv), grid_s=0.1)).p <= 0.05
+    true_w = safe_power_w(nt, tt)
+    tx = AdaptiveAllocator(m).transmit_w(pt, nt)
+    r = pdet(detected_run(true_w, tx, grid_s=0.1))
+    assert r.lo <= 0.05 and r.p <= 0.10  # consistent with the target on 150 held-out runs
+    frac = power_fraction(tx, true_w).mean()
+    hat = safe_power_w(nt, pt)
+    lam_safe = [lam for lam in np.arange(0.05, 1.0, 0.05) if pdet(detected_run(true_w, lam * hat, grid_s=0.1)).p <= r.p]
+    assert frac > 0.5 and frac > 1.5 * max(lam_safe)  # fixed λ as safe as it keeps far less power

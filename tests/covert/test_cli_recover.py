@@ -1,0 +1,49 @@
+"""kill -9 during a live `covert run`: `covert recover` keeps everything but at most the last 1.5 s."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from link.mcap_io import read_log
+from tests.conftest import free_udp_port
+
+
+def test_kill_9_during_a_live_run_then_recover(tmp_path):
+    port = free_udp_port()
+    log, out = tmp_path / "live.mcap", tmp_path / "recovered.mcap"
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
+                           "--duration", "60", "--log", str(log), "--predictor", "ct", "--quiet", "--no-plot"],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+                            "--duration", "60", "--seed", "5"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 40
+        while time.monotonic() < t_end and (not log.exists() or log.stat().st_size < 20_000):
+            assert cu.poll() is None, cu.stdout.read().decode()
+            time.sleep(0.1)
+        assert log.stat().st_size >= 20_000, "the CU wrote nothing in 40 s"
+        time.sleep(2.3)
+        t_kill_ns = time.time_ns()
+        os.kill(cu.pid, signal.SIGKILL)
+        cu.wait(timeout=10)
+    finally:
+        for p in (cu, sim):
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
+    with pytest.raises(ValueError, match="covert recover"):
+        list(read_log(log))
+    p = subprocess.run([sys.executable, "-m", "covert.cli", "recover", str(log), "--out", str(out)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert "torn tail dropped" in p.stdout
+    msgs = list(read_log(out, order="file"))
+    assert {"/mavlink/in", "/tracks", "/forecast", "/power", "/cu/stats", "/nodes"} <= {m.topic for m in msgs}
+    last_ns = max(m.t_ns for m in msgs)
+    assert (t_kill_ns - last_ns) / 1e9 <= 1.5
+    assert [m.sequence for m in msgs] == list(range(1, len(msgs) + 1))  # no hole before the torn tail

@@ -1,0 +1,154 @@
+"""The CU under faults, over real UDP through a fault-injecting relay (link.faults): loss,
+duplicates, reordering, a sender that restarts, a UAV that vanishes and returns, a spoofed UAV,
+and sinks that fail. The CU must keep running, count and record what happened, and its tracks
+must recover."""
+import socket
+
+import numpy as np
+import pytest
+
+from covert.config import CUConfig
+from covert.loop import CentralUnit
+from covert.sinks import McapSink, SummarySink, nodes_record
+from covert.summary import SummaryAccumulator
+from covert.types import Nodes
+from link.faults import FaultyRelay, Scenario, run_scenario
+from link.mcap_io import McapRecorder, read_log
+
+CFG = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5)
+NODES = Nodes.uniform(5, 500.0, 0)
+
+
+def run_recorded(sc, tmp_path, cfg=CFG):
+    """Run a scenario through a full CU with an MCAP sink and a summary; read the log back."""
+    cu = CentralUnit.from_config(cfg, NODES)
+    acc = SummaryAccumulator(cfg.to_dict())
+    path = tmp_path / f"{sc.name}.mcap"
+    with McapRecorder(path, {"scenario": sc.name}) as rec:
+        sinks = [McapSink(rec), SummarySink(acc)]
+
+        def tick(t_ns, dgs):
+            if cu.counters["ticks"] == 0:  # /nodes first, as covert run does
+                for s in sinks:
+                    s.put(nodes_record(NODES, t_ns - 1))
+            t = cu.tick(t_ns, dgs)
+            for s in sinks:
+                s.write(t)
+            return t
+
+        run = run_scenario(sc, tick)
+    cu.close()
+    stats = [m.data for m in read_log(path, topics=["/cu/stats"])]
+    n_in = sum(1 for _ in read_log(path, topics=["/mavlink/in"]))
+    return cu, run, stats[-1]["counters"], acc.result(), n_in
+
+
+def track_errors_m(tick, truth_p):
+    return {tr.uav: float(np.linalg.norm(tr.p_enu_m - truth_p[tr.uav - 1])) for tr in tick.tracks.tracks}
+
+
+def assert_recovered(run, uavs=(1, 2, 3), tol_m=5.0):
+    err = track_errors_m(run.ticks[-1], run.truth_p_m[-1])
+    assert sorted(err) == list(uavs), err
+    assert max(err.values()) < tol_m, err
+
+
+def assert_counted_everything(run, counters, n_in):
+    got = sum(len(t.datagrams) for t in run.ticks)
+    assert len(run.ticks) == int(run.scenario.duration_s * run.scenario.rate_hz) + 1  # it kept running
+    assert counters["datagrams"] == got == n_in  # every datagram received is counted and recorded
+    assert counters["decoder_frames"] == got  # one frame per datagram, none lost to a neighbour
+    assert run.relay["forwarded"] == got  # everything the relay let through reached the CU
+
+
+def test_thirty_percent_loss(tmp_path):
+    cu, run, c, summary, n_in = run_recorded(Scenario("loss", duration_s=12, loss=0.3, seed=1), tmp_path)
+    assert 0.2 < run.relay["dropped"] / run.relay["received"] < 0.4
+    assert_counted_everything(run, c, n_in)
+    assert c["decoder_positions"] < 0.8 * run.sent["positions"]
+    assert_recovered(run)
+    assert c["plans"] > 100 and summary["ticks"] == len(run.ticks)
+
+
+def test_duplicates(tmp_path):
+    cu, run, c, _, n_in = run_recorded(Scenario("dup", duration_s=10, duplicate=0.3, seed=2), tmp_path)
+    assert run.relay["duplicated"] > 50
+    assert_counted_everything(run, c, n_in)
+    assert c["decoder_positions"] > run.sent["positions"]
+    assert_recovered(run)
+
+
+def test_reordering(tmp_path):
+    cu, run, c, _, n_in = run_recorded(Scenario("reorder", duration_s=10, reorder=0.3, seed=3), tmp_path)
+    assert_counted_everything(run, c, n_in)
+    assert c["decoder_out_of_order"] > 10  # time_boot_ms went back a little, per sysid: counted
+    assert c["decoder_restarts"] == 0
+    assert_recovered(run)
+
+
+def test_sender_restart(tmp_path):
+    cu, run, c, _, n_in = run_recorded(Scenario("restart", duration_s=10, restart_at_s=5.0), tmp_path)
+    assert_counted_everything(run, c, n_in)
+    assert c["decoder_restarts"] == 1
+    assert_recovered(run)
+
+
+def test_uav_vanishes_and_returns(tmp_path):
+    sc = Scenario("vanish", duration_s=14, vanish=(2, 4.0, 9.0))
+    cu, run, c, _, n_in = run_recorded(sc, tmp_path)
+    assert_counted_everything(run, c, n_in)
+    during = run.ticks[int(8.5 * sc.rate_hz)]
+    assert 2 not in during.tracks.uavs and {1, 3} <= set(during.tracks.uavs)  # dropped, others fine
+    assert cu.tracker.stats["deleted"] >= 1
+    assert_recovered(run)
+
+
+def test_all_faults_at_once(tmp_path):
+    sc = Scenario("all", duration_s=14, loss=0.3, duplicate=0.2, reorder=0.2, restart_at_s=4.0,
+                  vanish=(3, 5.0, 9.0), seed=5)
+    cu, run, c, _, n_in = run_recorded(sc, tmp_path)
+    assert_counted_everything(run, c, n_in)
+    assert c["decoder_restarts"] >= 1 and c["decoder_out_of_order"] >= 1
+    assert_recovered(run)
+
+
+def test_spoofed_uav_shows_as_sysid_collision(tmp_path):
+    cu, run, c, summary, n_in = run_recorded(Scenario("spoof", duration_s=6, spoof_sysid=2), tmp_path)
+    assert run.sent["spoofed"] == 60
+    assert c["decoder_sysid_collisions"] >= 60  # in the log's /cu/stats
+    assert summary["sysid_collisions"] == c["decoder_sysid_collisions"]  # and in the summary
+    assert len(run.ticks) == 61
+    # the UAVs not spoofed are untouched
+    err = track_errors_m(run.ticks[-1], run.truth_p_m[-1])
+    assert err[1] < 5.0 and err[3] < 5.0
+
+
+def closed_udp_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_unreachable_publish_destination_cu_carries_on_and_says_so(tmp_path, capfd):
+    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, publish=f"udpout:127.0.0.1:{closed_udp_port()}",
+                   key="a passphrase")
+    cu, run, c, _, n_in = run_recorded(Scenario("unreachable", duration_s=4), tmp_path, cfg)
+    assert len(run.ticks) == 41 and c["plans"] > 20
+    assert c["publish_errors"] > 0 and cu.publisher.stats["send_errors"] == c["publish_errors"]
+    err = capfd.readouterr().err
+    assert "WARNING: publish to udpout:127.0.0.1:" in err and "ground nodes will fall back" in err
+    assert_recovered(run)
+
+
+def test_unwritable_log_path_is_a_clear_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(ValueError, match="cannot write the log"):
+        McapRecorder(blocker / "run.mcap")
+
+
+def test_relay_arguments():
+    with pytest.raises(ValueError, match="loss probability must be in"):
+        FaultyRelay(("127.0.0.1", 9), loss=1.5)

@@ -1,0 +1,170 @@
+"""The CU loop in-process: real codec, radar, tracker, predictors, allocator; datagrams made from the
+real swarm by the real encoder (no sockets here; the UDP path is covered by test_demo / test_cli_*)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from covert.config import CUConfig
+from covert.loop import CentralUnit, PredictorSelector, run_loop
+from covert.sinks import McapSink, SummarySink, nodes_record
+from covert.sources import McapReplaySource, SourceTick
+from covert.summary import SummaryAccumulator
+from covert.types import Nodes
+from link.codec import encode_global_position_int, encode_heartbeat
+from link.connection import Datagram
+from link.geodesy import Origin
+from link.mcap_io import McapRecorder, read_log
+from link.swarm import Swarm, SwarmConfig
+from predict import registry
+
+T0 = 1_700_000_000_000_000_000
+DT_NS = 100_000_000
+
+
+def _scene(n_ticks, uavs_at, seed=3, garbage_every=0):
+    """SourceTicks from a 7-UAV swarm, with only the sysids `uavs_at(k)` on the air at tick k."""
+    sw = Swarm(SwarmConfig(n_uavs=7, dims=3), seed=seed)
+    origin = Origin()
+    out = []
+    for k in range(n_ticks):
+        t = T0 + k * DT_NS
+        dgs = []
+        for sid in uavs_at(k):
+            i = sid - 1
+            if k % 10 == 0:
+                dgs.append(Datagram(t - 2_000_000, encode_heartbeat(sid), ("127.0.0.1", 5000 + sid)))
+            f = encode_global_position_int(sid, k * 100, sw.p_m[i], sw.v_m_s[i], origin, seq=k & 0xFF)
+            dgs.append(Datagram(t - 1_000_000, f, ("127.0.0.1", 5000 + sid)))
+        if garbage_every and k % garbage_every == 0:
+            dgs.append(Datagram(t - 500_000, b"\xfd\x09garbage-bytes", ("127.0.0.1", 4999)))
+        truth = {"t_ns": t - 1_000_000, "uav": list(uavs_at(k)),
+                 "p_enu_m": [sw.p_m[s - 1].tolist() for s in uavs_at(k)],
+                 "v_enu_m_s": [sw.v_m_s[s - 1].tolist() for s in uavs_at(k)]}
+        out.append(SourceTick(t, tuple(dgs), (truth,)))
+        sw.step()
+    return out
+
+
+class _ListSource:
+    def __init__(self, ticks):
+        self._ticks = ticks
+        self.sim_sent = None
+
+    def ticks(self):
+        yield from self._ticks
+
+    def close(self):
+        pass
+
+
+def _cu(**kw):
+    cfg = CUConfig(predictor="gkae", **kw)
+    return CentralUnit.from_config(cfg, Nodes.uniform(25, 500.0, seed=1)), cfg
+
+
+def test_every_tick_has_tracks_forecast_and_plan_and_counts_bad_bytes():
+    cu, cfg = _cu()
+    assert cu.missing == []
+    ticks = [cu.tick(st.t_ns, st.datagrams, st.truth) for st in _scene(40, lambda k: [1, 2, 3, 4], garbage_every=7)]
+    for t in ticks:
+        assert t.tracks is not None and t.forecast is not None and t.plan is not None
+        assert t.forecast.p_enu_m.shape == (len(t.tracks.tracks), cfg.horizon_steps, 3)
+        assert t.plan.power_w.shape == (25, cfg.horizon_steps)
+        assert t.stats["tracks"] == len(t.tracks.tracks)
+        assert set(t.stats["latency_ms"]) >= {"decode_ms", "radar_ms", "track_ms", "predict_ms", "allocate_ms",
+                                               "total_ms"}
+    assert ticks[-1].tracks.uavs == [1, 2, 3, 4]
+    c = ticks[-1].stats["counters"]
+    assert c["decoder_positions"] == 160 and c["decoder_rejected"] == 6  # k = 0, 7, ..., 35
+    # λ·P̂ is what the fixed allocator hands out
+    plan = ticks[-1].plan
+    assert np.allclose(plan.power_w, cfg.lambda_ * plan.safe_w)
+
+
+def test_changing_swarm_uses_a_model_for_that_l_or_the_documented_fallback():
+    def on_air(k):  # 4 UAVs, then UAV 4 vanishes (3), then 7
+        return [1, 2, 3, 4] if k < 30 else ([1, 2, 3] if k < 70 else [1, 2, 3, 4, 5, 6, 7])
+
+    cu, cfg = _cu(horizon_steps=30)
+    ticks = [cu.tick(st.t_ns, st.datagrams, st.truth) for st in _scene(120, on_air)]
+    seen = {}
+    for t in ticks:
+        L = len(t.tracks.tracks)
+        expected = "gkae" if "gkae" in registry.available(max(L, 1), 3) else "ct"
+        assert t.predictor == expected == t.forecast.predictor
+        assert t.forecast.uav == tuple(t.tracks.uavs)
+        seen.setdefault(L, set()).add(t.predictor)
+    assert {4, 3, 7} <= set(seen)  # the tracker followed the vanishing and the new UAVs
+    assert sum(cu.predictor_ticks.values()) == len(ticks)
+
+
+class _StubRegistry:
+    """A registry that has a 'gkae' only for L = 4 (tests the selection, not a model)."""
+
+    NAMES = registry.NAMES
+    PHYSICAL = registry.PHYSICAL
+
+    def __init__(self):
+        self.built = []
+
+    def available(self, n_uavs, dims):
+        return (["gkae"] if n_uavs == 4 else []) + list(self.PHYSICAL)
+
+    def get_predictor(self, name, n_uavs=4, dims=3):
+        self.built.append((name, n_uavs))
+        return registry.get_predictor("cv" if name == "gkae" else name, n_uavs=n_uavs, dims=dims)
+
+
+def test_selector_prefers_a_model_for_that_l_and_caches_it():
+    reg = _StubRegistry()
+    sel = PredictorSelector("gkae", 3, "ct", registry=reg)
+    assert [sel.get(L)[1] for L in (4, 3, 4, 7, 3)] == ["gkae", "ct", "gkae", "ct", "ct"]
+    assert reg.built == [("gkae", 4), ("ct", 3), ("ct", 7)]
+    with pytest.raises(ValueError, match="unknown predictor"):
+        PredictorSelector("transformer", 3)
+    with pytest.raises(ValueError, match="must work for any L"):
+        PredictorSelector("gkae", 3, fallback="gkae")
+
+
+def test_log_replay_and_summary_from_one_code_path(tmp_path):
+    """A run recorded to MCAP, replayed through McapReplaySource, gives the same tracks, forecasts
+    and plans; the summary built from the log equals the live one."""
+    scene = _scene(60, lambda k: [1, 2, 3, 4], garbage_every=9)
+    logs = {}
+    sums = {}
+    for name, source in (("live", _ListSource(scene)), ("replay", None)):
+        cu, cfg = _cu(horizon_steps=20)
+        if source is None:
+            source = McapReplaySource(logs["live"])
+        acc = SummaryAccumulator(cfg.to_dict())
+        path = tmp_path / f"{name}.mcap"
+        with McapRecorder(path, metadata={"cu": cfg.to_dict()}) as rec:
+            sinks = [McapSink(rec), SummarySink(acc)]
+            nr = nodes_record(cu.nodes, T0 - 1)
+            for s in sinks:
+                s.put(nr)
+            assert run_loop(source, cu, sinks) == 60
+        logs[name], sums[name] = path, acc.result()
+    for topic in ("/tracks", "/forecast", "/power"):
+        a = [m.data for m in read_log(logs["live"], topics=[topic])]
+        b = [m.data for m in read_log(logs["replay"], topics=[topic])]
+        assert len(a) == len(b) == 60
+        for x, y in zip(a, b):
+            assert x["t_ns"] == y["t_ns"]
+            if topic == "/tracks":
+                px = np.array([t["p_enu_m"] for t in x["tracks"]])
+                py = np.array([t["p_enu_m"] for t in y["tracks"]])
+                assert np.allclose(px, py, atol=1e-9)
+            elif topic == "/forecast":
+                assert np.allclose(x["p_enu_m"], y["p_enu_m"], atol=1e-6)
+            else:
+                assert np.allclose(x["power_w"], y["power_w"], rtol=1e-6)
+    n_in = sum(1 for _ in read_log(logs["live"], topics=["/mavlink/in"]))
+    assert n_in == sum(len(st.datagrams) for st in scene) == sums["live"]["frames_in"]
+    offline = SummaryAccumulator({"horizon_steps": 20, "rate_hz": 10.0})
+    for m in read_log(logs["live"], order="file"):
+        offline.add(m.topic, m.t_ns, m.data)
+    assert offline.result() == sums["live"]
+    assert sums["live"]["tracking_rmse_m"] is not None and sums["live"]["tracking_rmse_m"] < 10.0
+    assert sums["live"]["pdet_ticks"] > 0

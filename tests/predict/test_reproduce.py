@@ -1,0 +1,43 @@
+"""`covert reproduce predictors` and `covert train` end to end on tiny budgets."""
+import json
+
+import pytest
+
+from covert.cli import main
+
+
+def test_reproduce_predictors_writes_table_json_and_plots(tmp_path, capsys):
+    out = tmp_path / "t4.json"
+    rc = main(["reproduce", "predictors", "--uavs", "4,2", "--runs", "12", "--seed", "3", "--methods", "cv,ct,oracle,gkae",
+               "--json", str(out), "--plots", str(tmp_path / "figs")])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    m = res["methods"]
+    assert {"cv", "ct", "oracle"} <= set(m)
+    for s in m.values():
+        assert {"eps_mean_m2", "ci95_m2", "eps_mean_norm", "eps_by_dt_m2", "params", "epochs"} <= set(s)
+        assert len(s["eps_by_dt_m2"]) == 10
+        assert s["eps_mean_norm"] == pytest.approx(s["eps_mean_m2"] / 500**2)
+    assert m["oracle"]["eps_mean_m2"] < m["cv"]["eps_mean_m2"]
+    assert res["test_seeds"][0] == 2_000_000 + 3 * 100_000
+    assert set(res["by_uavs"]) == {"4", "2"}
+    for f in ("fig4b_error_vs_dt.png", "fig4c_error_vs_L.png", "trajectories_3d.png"):
+        assert (tmp_path / "figs" / f).stat().st_size > 1000
+    text = capsys.readouterr().out
+    assert "Table IV" in text and "skipping gkae for L=2" in text
+
+
+def test_reproduce_rejects_bad_uavs():
+    assert main(["reproduce", "predictors", "--uavs", "four"]) == 2
+
+
+def test_covert_train_cli_writes_a_loadable_checkpoint(tmp_path):
+    from predict.registry import get_predictor
+    out = tmp_path / "gru.pt"
+    rc = main(["train", "--method", "gru", "--dims", "2", "--uavs", "3", "--minutes", "0.2", "--epochs", "2",
+               "--train-runs", "24", "--windows-per-run", "2", "--val-runs", "8", "--out", str(out)])
+    assert rc == 0
+    g = get_predictor("gru", n_uavs=3, dims=2, checkpoint=out)
+    assert g.epochs == 2 and g.dims == 2
+    with pytest.raises(ValueError, match="dims=2"):
+        get_predictor("gru", n_uavs=3, dims=3, checkpoint=out)
