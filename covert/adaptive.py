@@ -153,6 +153,12 @@ class AdaptiveAllocator:
         if self.margin is None:
             object.__setattr__(self, "margin", Margin.linear())
 
+    @classmethod
+    def from_file(cls, path, **kw) -> "AdaptiveAllocator":
+        """An allocator with a calibrated margin saved by `covert reproduce covert --plots DIR`
+        (DIR/margin_<predictor>.json) or `Margin.save`."""
+        return cls(Margin.load(path), **kw)
+
     def _radii(self, H: int, dt_s: float):
         m = self.margin
         if abs(dt_s - m.dt_s) > 1e-9:
@@ -188,51 +194,55 @@ def error_scales(pred_p, true_p, quantile: float = 0.9):
     return np.maximum(s_h, 0.01), np.maximum(s_z, 0.01)
 
 
+def _alpha_bound(rho, zz, a, b, d):
+    """The α at which sqrt(max(ρ − α a, 0)² + max(z − α b, 0)²) falls to d (0 if it starts below).
+
+    All arrays broadcast; a, b > 0 are the horizontal and vertical scales, d >= 0 the true distance.
+    The distance falls strictly until both terms are zero, so the solution is unique: the smaller
+    root of the quadratic while both terms are positive, else the one-term root after the first
+    term has run out.
+    """
+    A = a * a + b * b
+    Bq = rho * a + zz * b
+    C = rho * rho + zz * zz - d * d
+    both = (Bq - np.sqrt(np.maximum(Bq * Bq - A * C, 0.0))) / A
+    t_h, t_z = rho / a, zz / b
+    t_lo = np.minimum(t_h, t_z)
+    rest = np.where(t_h <= t_z, zz - t_lo * b, rho - t_lo * a)  # the term left at t_lo
+    one = np.where(t_h <= t_z, (zz - d) / b, (rho - d) / a)
+    alpha = np.where(rest * rest <= d * d, both, one)
+    return np.where(C <= 0.0, 0.0, np.maximum(alpha, 0.0))
+
+
 def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: float = 0.1,
                p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
-               iters: int = 30, chunk_runs: int = 64) -> np.ndarray:
-    """Per run: the smallest α at which no node is detected on the grid (bisection). (B,)
+               chunk_runs: int = 64) -> np.ndarray:
+    """Per run: the smallest α at which no node is detected on the grid (exact). (B,)
 
     pred_p, true_p: (B, L, H, 3); nodes_p: (N, 3) or (B, N, 3); s_h, s_z: (H,) or (B, L, H) m.
-    Runs are independent, so they are done in chunks with their geometry computed once.
+    Node n is detected at step k iff every UAV's worst-case distance exceeds the true nearest
+    distance (and the true safe power is under P_max), i.e. iff α < min_l α_l with α_l from
+    `_alpha_bound`; the run's score is the largest such bound over nodes and grid steps.
     """
-    from covert.power import safe_power_w
+    from covert.power import min_distance_m
 
     pred_p = check_positions(pred_p, "predicted positions")
     B, L, H, _ = pred_p.shape
     idx = grid_steps(H, dt_s, grid_s)
     nodes_p = np.broadcast_to(np.asarray(nodes_p, float), (B,) + np.shape(nodes_p)[-2:])
-    sh = np.broadcast_to(np.asarray(s_h, float), (B, L, H))[..., idx]
-    sz = np.broadcast_to(np.asarray(s_z, float), (B, L, H))[..., idx]
-    true_w = safe_power_w(nodes_p, true_p, p_max_w, p_det_w, eta)[..., idx]  # (B, N, K)
+    sh = np.maximum(np.broadcast_to(np.asarray(s_h, float), (B, L, H))[..., idx], 1e-9)
+    sz = np.maximum(np.broadcast_to(np.asarray(s_z, float), (B, L, H))[..., idx], 1e-9)
+    d_true = min_distance_m(nodes_p, true_p)[..., idx]  # (B, N, K)
+    capped = power_from_distance_w(d_true, p_max_w, p_det_w, eta) >= p_max_w  # never detectable there
     out = np.empty(B)
     for b0 in range(0, B, chunk_runs):
         b1 = min(B, b0 + chunk_runs)
         diff = pred_p[b0:b1, None, :, idx] - nodes_p[b0:b1, :, None, None, :]  # (b, N, L, K, 3)
         rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
         zz = np.abs(diff[..., 2])
-        shc, szc, tw = sh[b0:b1, None], sz[b0:b1, None], true_w[b0:b1]
-
-        def detected(alpha):  # (b,) -> (b,) bool
-            a = alpha[:, None, None, None]
-            dh = np.maximum(rho - a * shc, 0.0)
-            dz = np.maximum(zz - a * szc, 0.0)
-            d = np.sqrt(np.min(dh * dh + dz * dz, axis=2))  # (b, N, K)
-            return (tw < power_from_distance_w(d, p_max_w, p_det_w, eta)).any(axis=(-2, -1))
-
-        n = b1 - b0
-        lo, hi = np.zeros(n), np.ones(n)
-        for _ in range(60):  # grow hi until every run is safe there
-            bad = detected(hi)
-            if not bad.any():
-                break
-            hi = np.where(bad, hi * 2.0, hi)
-        det0 = detected(lo)
-        for _ in range(iters):
-            mid = 0.5 * (lo + hi)
-            bad = detected(mid)
-            lo, hi = np.where(bad, mid, lo), np.where(bad, hi, mid)
-        out[b0:b1] = np.where(det0, hi, 0.0)
+        al = _alpha_bound(rho, zz, sh[b0:b1, None], sz[b0:b1, None], d_true[b0:b1, :, None])
+        per_nk = np.where(capped[b0:b1], 0.0, al.min(axis=2))  # (b, N, K)
+        out[b0:b1] = per_nk.max(axis=(1, 2))
     return out
 
 
@@ -280,44 +290,63 @@ class Calibrator:
     """Validation runs kept for calibrating margins at several targets (the frontier).
 
     pred_p, true_p: (B, L, H, 3) forecast and true positions of validation runs; nodes_p:
-    (B, N, 3). For each candidate error quantile q it computes the per-step scales and the runs'
-    scores once; `margin(target)` then picks, over the q's, the calibrated margin that leaves
-    the validation nodes the most power (mean used fraction) -- a choice among a few shapes made
-    on validation runs only.
+    (B, N, 3). The runs are split in two: the first `select_frac` of them (set A) give, for each
+    candidate error quantile q, the per-step scales s_k and the choice of q (the shape whose
+    conformal margin at the target leaves A's nodes the most power); the rest (set B) only choose
+    α, with the Clopper-Pearson rule of `choose_alpha`. So the shape is chosen without looking at
+    the runs that certify P_det, and the bound on held-out P_det stays honest.
     """
 
-    def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99), dt_s: float = 0.1,
-                 grid_s: float = 0.1, predictor: str = "", p_max_w: float = P_MAX_W,
-                 p_det_w: float = P_DET_W, eta: float = ETA):
+    def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.95, 0.97, 0.99, 0.995, 1.0),
+                 dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "", select_frac: float = 1 / 3,
+                 p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA):
         from covert.power import safe_power_w
 
-        self.pred_p = check_positions(pred_p, "predicted positions")
-        self.nodes_p = np.asarray(nodes_p, float)
+        pred_p = check_positions(pred_p, "predicted positions")
+        true_p = check_positions(true_p, "true positions")
+        B = pred_p.shape[0]
+        nodes_p = np.broadcast_to(np.asarray(nodes_p, float), (B,) + np.shape(nodes_p)[-2:])
+        if not 0.0 < select_frac < 1.0:
+            raise ValueError(f"select_frac must be in (0, 1), got {select_frac}")
+        nA = int(round(B * select_frac))
+        if nA < 1 or B - nA < 1:
+            raise ValueError(f"need at least 2 validation runs to split, got {B}")
+        self.A, self.B = slice(0, nA), slice(nA, B)
+        self.pred_p, self.nodes_p = pred_p, nodes_p
         self.dt_s, self.grid_s, self.predictor = dt_s, grid_s, predictor
         self.power = (p_max_w, p_det_w, eta)
-        self.true_w = safe_power_w(self.nodes_p, true_p, *self.power)
+        self.true_w = safe_power_w(nodes_p, true_p, *self.power)
         self.shapes = {}
         for q in quantiles:
-            s_h, s_z = error_scales(self.pred_p, true_p, q)
-            self.shapes[q] = (s_h, s_z, run_scores(self.pred_p, true_p, self.nodes_p, s_h, s_z, dt_s, grid_s,
-                                                   *self.power))
+            s_h, s_z = error_scales(pred_p[self.A], true_p[self.A], q)
+            scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, *self.power)
+            self.shapes[q] = (s_h, s_z, scores)
 
-    def margin_for(self, q: float, target: float, confidence: float | None = 0.95) -> Margin:
+    @property
+    def n_select(self) -> int:
+        return self.A.stop
+
+    @property
+    def n_certify(self) -> int:
+        return self.B.stop - self.B.start
+
+    def margin_for(self, q: float, target: float, confidence: float | None = 0.95, split: str = "B") -> Margin:
+        """The margin of shape q with α chosen on set `split` ('A' or 'B')."""
         s_h, s_z, scores = self.shapes[q]
-        a = choose_alpha(scores, target, confidence)
-        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores), self.predictor)
+        sl = self.A if split == "A" else self.B
+        a = choose_alpha(scores[sl], target, confidence)
+        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores[sl]), self.predictor)
 
-    def val_fraction(self, m: Margin) -> float:
+    def fraction(self, m: Margin, split: str = "A") -> float:
         from covert.detection import power_fraction
 
-        tx = AdaptiveAllocator(m, *self.power).transmit_w(self.pred_p, self.nodes_p, self.dt_s)
-        return float(power_fraction(tx, self.true_w).mean())
+        sl = self.A if split == "A" else self.B
+        tx = AdaptiveAllocator(m, *self.power).transmit_w(self.pred_p[sl], self.nodes_p[sl], self.dt_s)
+        return float(power_fraction(tx, self.true_w[sl]).mean())
+
+    def best_quantile(self, target: float = 0.01) -> float:
+        """The shape that, calibrated by plain conformal on set A, leaves A's nodes the most power."""
+        return max(self.shapes, key=lambda q: self.fraction(self.margin_for(q, target, None, "A"), "A"))
 
     def margin(self, target: float = 0.01, confidence: float | None = 0.95) -> Margin:
-        best = None
-        for q in self.shapes:
-            m = self.margin_for(q, target, confidence)
-            f = self.val_fraction(m)
-            if best is None or f > best[0]:
-                best = (f, m)
-        return best[1]
+        return self.margin_for(self.best_quantile(target), target, confidence, "B")

@@ -20,24 +20,27 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def _modules():
-    mods = []
-    for info in sorted(pkgutil.iter_modules(_commands.__path__), key=lambda i: i.name):
-        if info.name.startswith("_"):
-            continue
-        mods.append(importlib.import_module(f"covert.commands.{info.name}"))
-    order = ["demo", "sim", "run", "replay", "evaluate", "train", "reproduce", "recover", "node"]
-    mods.sort(key=lambda m: order.index(m.NAME) if m.NAME in order else len(order))
-    return mods
+_ORDER = ["demo", "sim", "run", "replay", "evaluate", "train", "reproduce", "recover", "node"]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_names() -> list[str]:
+    """Sub-command module names (each module's file name is its NAME)."""
+    names = [i.name for i in pkgutil.iter_modules(_commands.__path__) if not i.name.startswith("_")]
+    return sorted(names, key=lambda n: (_ORDER.index(n) if n in _ORDER else len(_ORDER), n))
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or with `only` just that sub-command's module imported: commands import
+    heavy stages (torch, scipy), and `covert node` should not wait for the GKAE's imports."""
     parser = _Parser(
         prog="covert",
         description="Ground central unit for predictive covert communication under UAV surveillance.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in _modules():
+    for name in _command_names():
+        if only is not None and name != only:
+            continue
+        mod = importlib.import_module(f"covert.commands.{name}")
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -45,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(only=first if first in _command_names() else None)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()

@@ -1,7 +1,8 @@
 """`covert reproduce covert`: P_det, used power and rate on held-out runs (Figs. 5-6, the frontier).
 
 Protocol (DESIGN.md): test runs use the test seeds from `--seed` on (`predict.data.split_seeds`),
-margins and calibrated λ use validation seeds only; L = 4, 3D wrapped dynamics, σ = 5 m tracked
+margins and calibrated λ use validation seeds only, from the 10 000th of the block on (the first
+ones chose the learned predictors' best epochs); L = 4, 3D wrapped dynamics, σ = 5 m tracked
 inputs, nodes uniform over the area (a fresh layout per run, drawn from the run's seed, nested so
 the first N of a run's nodes are the N-node scene). P_det is reported on the paper's 1 s grid
 (`pdet`) and on the central unit's 0.1 s grid (`pdet_0p1s`), each with a Wilson 95% interval.
@@ -33,6 +34,7 @@ L_SWEEP = (2, 3, 4, 5, 6, 7)
 V_SWEEP = (10.0, 20.0, 30.0)
 LAMBDA_SWEEP = (0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 TARGET_SWEEP = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+VAL_SKIP = 10_000  # calibration skips the first validation seeds, which the predictors' training used
 _NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
 
 
@@ -69,8 +71,9 @@ def make_scene(swarm_cfg, split: str, runs: int, seed: int, sigma_m: float, n_ma
                horizon_steps: int = 100, progress: bool = False) -> Scene:
     from predict.data import make_eval_set, split_seeds
 
-    es = make_eval_set(swarm_cfg, split_seeds(split, runs, seed), sigma_m=sigma_m, horizon_steps=horizon_steps,
-                       progress=progress)
+    skip = VAL_SKIP if split == "val" else 0
+    seeds = split_seeds(split, skip + runs, seed)[skip:]
+    es = make_eval_set(swarm_cfg, seeds, sigma_m=sigma_m, horizon_steps=horizon_steps, progress=progress)
     nodes = np.stack([uniform_nodes_p(n_max, swarm_cfg.area_m, np.random.default_rng([int(s), _NODE_STREAM]))
                       for s in es.seeds])
     return Scene(es, nodes)
@@ -143,6 +146,9 @@ def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: 
         cal = Calibrator(pv, val.true_p, vn, predictor=name)
         margin = cal.margin(args.target, conf)
         tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
+        if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
+            args.plots.mkdir(parents=True, exist_ok=True)
+            margin.save(args.plots / f"margin_{name}.json")
         summary["adaptive"][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
                                      "alpha": margin.alpha, "val_runs": margin.n_runs,
                                      "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
@@ -319,9 +325,14 @@ def run(args) -> int:
         raise ValueError(f"--target must be in (0, 1), got {args.target}")
     if not 0 <= args.confidence < 1:
         raise ValueError(f"--confidence must be in [0, 1), got {args.confidence}")
+    from predict.registry import NAMES
+
     names = [n.strip() for n in args.predictors.split(",") if n.strip()]
     if not names:
         raise ValueError("--predictors is empty; give e.g. gkae,lstm_ae,cv,ct,oracle")
+    unknown = [n for n in names if n not in NAMES]
+    if unknown:
+        raise ValueError(f"unknown predictor(s) {unknown}; expected names from {', '.join(NAMES)}")
     progress = not args.no_progress
     t0 = time.time()
     cfg = SwarmConfig(n_uavs=4, dims=3)

@@ -234,9 +234,9 @@ class CentralUnit:
             self.counters["predict_errors"] += 1
             pred, label = self.predictors.registry.get_predictor(self.predictors.fallback), self.predictors.fallback
             fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
-        if fc.predictor != label:
+        if fc.predictor != label and not fc.predictor.startswith(label + ":"):
             fc = dataclasses.replace(fc, predictor=label)
-        return fc, label
+        return fc, fc.predictor  # e.g. "gkae", "ct", or the model's own "gkae:cv_fallback"
 
     def close(self) -> None:
         if self.publisher is not None:

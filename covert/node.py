@@ -7,7 +7,8 @@ use at a time); `covert node` (covert/commands/node.py) wraps it around a socket
 Checks on each frame, in this order (the first that fails names the rejection counter):
 1. a MAVLink frame with a good CRC (`bad_data` otherwise);
 2. a TUNNEL with payload type 0xC0DE (`other_message` otherwise, not an error);
-3. target_system is this node's sysid (`not_for_me`);
+3. target_system is this node's sysid (`not_for_me`: counted but no event, as the other
+   nodes' limits on a shared segment are normal traffic);
 4. MAVLink2 signature with our key, verified *before* the stream timestamp moves
    (`unsigned`, `bad_signature`, `replayed`, `stale_stream`, `malformed` from link.signing);
 5. a well-formed payload naming this node (`bad_payload`, `not_for_me`);
@@ -134,7 +135,9 @@ class GroundNode:
             return None
         src = {"sysid": msg.get_srcSystem(), "compid": msg.get_srcComponent()}
         if msg.target_system != self.cfg.sysid:
-            return self._reject(t_ns, "not_for_me", target_system=msg.target_system, **src)
+            # normal on a shared segment: the other nodes' limits. Counted, not logged.
+            self.stats["not_for_me"] += 1
+            return None
         verdict = self.verifier.verify(bytes(msg.get_msgbuf()))
         if verdict != OK:
             return self._reject(t_ns, _SIGNING_REASON.get(verdict, verdict), **src)

@@ -227,7 +227,7 @@ class McapReplaySource:
         self._dgs: list[Datagram] = []
         self._truth: list[dict] = []
         self._ticks: list[tuple[int, int]] = []
-        for m in read_log(path, topics=["/mavlink/in", "/truth", "/cu/stats", "/cu/summary"]):
+        for m in read_log(path, topics=["/mavlink/in", "/truth", "/cu/stats", "/cu/summary"], order="file"):
             if m.topic == "/mavlink/in":
                 self._dgs.append((m.sequence, Datagram(m.t_ns, m.data, m.sender)))
             elif m.topic == "/truth":
@@ -237,24 +237,13 @@ class McapReplaySource:
             elif m.topic == "/cu/summary" and m.data.get("sim_sent") is not None:
                 self.sim_sent = int(m.data["sim_sent"])
         self._dgs = [d for _, d in sorted(self._dgs, key=lambda x: x[0])]  # the order they were received
+        self._truth.sort(key=lambda d: int(d["t_ns"]))
+        self._ticks.sort(key=lambda x: x[0])
 
     def ticks(self) -> Iterator[SourceTick]:
         dgs, truth = self._dgs, self._truth
         i = j = 0
-        if self._ticks:
-            schedule = self._ticks
-        else:
-            period = int(round(1e9 / self.rate_hz))
-            t0 = dgs[0].t_ns if dgs else 0
-            t_end = dgs[-1].t_ns if dgs else 0
-            schedule, t, i_end = [], t0, 0
-            while t <= t_end + period:
-                n = 0
-                while i_end < len(dgs) and dgs[i_end].t_ns <= t:
-                    i_end += 1
-                    n += 1
-                schedule.append((t, n))
-                t += period
+        schedule = self._ticks or fixed_schedule([d.t_ns for d in dgs], self.rate_hz)
         for k, (t_ns, n) in enumerate(schedule):
             batch = tuple(dgs[i:i + n])
             i += n
@@ -265,6 +254,61 @@ class McapReplaySource:
             self.stats["datagrams"] += len(batch)
             self.stats["ticks"] += 1
             yield SourceTick(t_ns, batch, tuple(tr), done=k == len(schedule) - 1)
+
+    def close(self) -> None:
+        pass
+
+
+def fixed_schedule(times_ns, rate_hz: float) -> list[tuple[int, int]]:
+    """(tick t_ns, datagrams in that tick) every 1/rate_hz s from the first time, for datagram
+    times in order; each tick takes the datagrams stamped at or before it."""
+    period = int(round(1e9 / rate_hz))
+    if not len(times_ns):
+        return []
+    schedule, t, i = [], int(times_ns[0]), 0
+    while i < len(times_ns):
+        n = 0
+        while i < len(times_ns) and times_ns[i] <= t:
+            i += 1
+            n += 1
+        schedule.append((t, n))
+        t += period
+    return schedule
+
+
+class TlogSource:
+    """A telemetry log (`PATH.tlog`): its frames with their recorded times, ticked every 1/rate_hz
+    s of log time from the first frame, as fast as possible (the clock comes from the file)."""
+
+    def __init__(self, path: str, rate_hz: float = 10.0):
+        self.rate_hz = float(rate_hz)
+        self.stats: Counter = Counter(datagrams=0, ticks=0)
+        self.sim_sent = None
+        rx = MavlinkReceiver(path)
+        self._dgs: list = []
+        try:
+            while not rx.eof:
+                self._dgs.extend(rx.recv(0.0))
+        finally:
+            rx.close()
+        # frames without a usable time stamp (junk before the first frame) take the next good time
+        good = [d.t_ns for d in self._dgs if d.t_ns > 0]
+        t_fill = good[0] if good else 0
+        fixed = []
+        for d in reversed(self._dgs):
+            t_fill = d.t_ns if d.t_ns > 0 else t_fill
+            fixed.append(Datagram(t_fill, d.data, d.sender))
+        self._dgs = sorted(reversed(fixed), key=lambda d: d.t_ns)
+
+    def ticks(self) -> Iterator[SourceTick]:
+        i = 0
+        schedule = fixed_schedule([d.t_ns for d in self._dgs], self.rate_hz)
+        for k, (t_ns, n) in enumerate(schedule):
+            batch = tuple(self._dgs[i:i + n])
+            i += n
+            self.stats["datagrams"] += n
+            self.stats["ticks"] += 1
+            yield SourceTick(t_ns, batch, (), done=k == len(schedule) - 1)
 
     def close(self) -> None:
         pass

@@ -217,6 +217,7 @@ class SummaryAccumulator:
         self.uavs_ever: set[int] = set()
         self.uavs_max = 0
         self.uavs_last = 0
+        self._uavs_now = 0
         self.track_pending: deque = deque()
         self.trk_se = 0.0
         self.trk_n = 0
@@ -264,6 +265,8 @@ class SummaryAccumulator:
         elif topic == "/cu/stats":
             self.latency.append(float(payload["latency_ms"]["total_ms"]))
             self.last_counters = payload["counters"]
+            if payload.get("positions_tick", 0) > 0:  # the end = the last tick the stream was alive
+                self.uavs_last = self._uavs_now
             if payload.get("predictor"):
                 self.predictor_ticks[payload["predictor"]] += 1
         elif topic == "/cu/summary" and payload.get("sim_sent") is not None:
@@ -284,7 +287,7 @@ class SummaryAccumulator:
         uavs = [int(t["uav"]) for t in tr]
         self.uavs_ever.update(uavs)
         self.uavs_max = max(self.uavs_max, len(uavs))
-        self.uavs_last = len(uavs)
+        self._uavs_now = len(uavs)
         if tr and self.t_first_track is None:
             self.t_first_track = t_ns
         p = np.array([t["p_enu_m"] for t in tr], float).reshape(-1, 3)

@@ -259,7 +259,8 @@ def read_metadata(path) -> dict:
                 if md.name == CONFIG_METADATA:
                     return {k: json.loads(v) for k, v in md.metadata.items()}
         except (McapError, struct.error, EOFError, OSError) as e:
-            raise ValueError(f"{path!r} is not a complete MCAP log ({e})") from None
+            raise ValueError(f"{path!r} is not a complete MCAP log ({type(e).__name__}: {e}); "
+                             f"try `covert recover {path}`") from None
     return {}
 
 

@@ -5,6 +5,7 @@ x (B, L, F) node features, a (B, L, L) adjacency
   -> flatten the node embeddings into the graph embedding              h_G (B, L·G)
   -> Koopman encoder: 3 FC layers, tanh                                z   (B, M)
   -> Koopman matrix: z_k = K z_{k−1} = K^k z, one k per Δt tick        z_k (B, H, M)
+     (K is scaled to spectral norm <= 1 so the 100-step power stays bounded)
   -> Koopman decoder: 3 FC layers, tanh                                ĥ_G (B, H, L·G)
   -> graph decoder: FC layers with ELU, `out_dims` (2 | 3) per node    y   (B, H, L, out_dims)
 The node order is free in the SAGE layers (permutation-equivariant); the Koopman part sees the
@@ -99,10 +100,16 @@ class GKAE(nn.Module):
         h = hg.unflatten(-1, (self.cfg.n_uavs, self.cfg.graph_hidden))
         return self.graph_decoder(h)
 
+    def koopman_matrix(self) -> torch.Tensor:
+        """K scaled to spectral norm <= 1, so K^k z stays bounded over a 100-step horizon
+        (an unconstrained K drifted to spectral radius ~1.4 in training: 1.4^100 saturates tanh)."""
+        norm = torch.linalg.matrix_norm(self.K, 2)
+        return self.K / torch.clamp(norm, min=1.0)
+
     def advance(self, z, n_steps: int):
         """z (B, M) -> (B, n_steps + 1, M): K^k z for k = 0..n_steps."""
         zs = [z]
-        Kt = self.K.t()
+        Kt = self.koopman_matrix().t()
         for _ in range(n_steps):
             zs.append(zs[-1] @ Kt)
         return torch.stack(zs, 1)

@@ -44,10 +44,13 @@ class NumpyBank:
             self.x = np.zeros((cap, M, mo.NX))
             self.P = np.zeros((cap, M, mo.NX, mo.NX))
             self.mu = np.zeros((cap, M))
+            self.xv = np.zeros((cap, mo.NV))
+            self.Pv = np.zeros((cap, mo.NV, mo.NV))
         else:
             self.xcv, self.Pcv = ext(self.xcv, (mo.NX_CV,)), ext(self.Pcv, (mo.NX_CV, mo.NX_CV))
             self.x, self.P = ext(self.x, (M, mo.NX)), ext(self.P, (M, mo.NX, mo.NX))
             self.mu = ext(self.mu, (M,))
+            self.xv, self.Pv = ext(self.xv, (mo.NV,)), ext(self.Pv, (mo.NV, mo.NV))
         n = np.zeros(cap, int)
         n[:old] = self.n_updates
         self.n_updates = n
@@ -79,12 +82,14 @@ class NumpyBank:
         switch = n == cfg.init_reports
         if switch.any():
             s = slots[switch]
-            self.x[s], self.P[s], self.mu[s] = fl.imm_start(cfg, self.xcv[s], self.Pcv[s])
+            self.x[s], self.P[s], self.mu[s], self.xv[s], self.Pv[s] = fl.imm_start(cfg, self.xcv[s], self.Pcv[s])
         imm = ~cv
         if imm.any():
             s = slots[imm]
             x, P, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt[imm])
             self.x[s], self.P[s], self.mu[s] = fl.imm_update(cfg, x, P, cbar, z[imm])
+            xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt[imm])
+            self.xv[s], self.Pv[s] = fl.vert_update(cfg, xv, Pv, z[imm])
         self.n_updates[slots] += 1
 
     def estimate(self, slots, dt_s):
@@ -99,15 +104,16 @@ class NumpyBank:
         imm = ~cv
         if imm.any():
             s = slots[imm]
-            x, P, w = self.x[s], self.P[s], self.mu[s]
+            x, P, w, xv, Pv = self.x[s], self.P[s], self.mu[s], self.xv[s], self.Pv[s]
             moved = dt[imm] > 0   # dt = 0: the posterior itself
             if moved.any():
                 xp, Pp, cbar = fl.imm_predict(cfg, x, P, w, dt[imm])
                 x = np.where(moved[:, None, None], xp, x)
                 P = np.where(moved[:, None, None, None], Pp, P)
                 w = np.where(moved[:, None], cbar, w)
+                xv, Pv = fl.vert_predict(cfg, xv, Pv, dt[imm])   # dt = 0 leaves them as they are
             xc, Pc = fl.imm_combine(x, P, w)
-            pv[imm], C[imm] = mo.ct_to_pv(xc, Pc)
+            pv[imm], C[imm] = mo.ct_to_pv(xc, Pc, xv, Pv)
         return pv, C
 
     def mode_prob(self, slot: int) -> np.ndarray:

@@ -69,7 +69,7 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
     if progress:
         from tqdm import tqdm
         steps = tqdm(steps, desc="track_runs", unit="step")
-    x = P = mu = None
+    x = P = mu = xv = Pv = None
     xcv, Pcv = None, None
     for k in steps:
         z = z_all[:, k].reshape(N, 3)
@@ -80,15 +80,17 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
             xcv, Pcv = fl.cv_update(cfg, xcv, Pcv, z)
         else:
             if k == cfg.init_reports:
-                x, P, mu = fl.imm_start(cfg, xcv, Pcv)
+                x, P, mu, xv, Pv = fl.imm_start(cfg, xcv, Pcv)
             x, P, cbar = fl.imm_predict(cfg, x, P, mu, dt)
             x, P, mu = fl.imm_update(cfg, x, P, cbar, z)
+            xv, Pv = fl.vert_predict(cfg, xv, Pv, dt)
+            xv, Pv = fl.vert_update(cfg, xv, Pv, z)
         if k < cfg.init_reports:
             pv, C = xcv, Pcv
             m = np.full((N, fl.N_MODES), 1.0 / fl.N_MODES)
         else:
             xc, Pc = fl.imm_combine(x, P, mu)
-            pv, C = mo.ct_to_pv(xc, Pc)
+            pv, C = mo.ct_to_pv(xc, Pc, xv, Pv)
             m = mu
         out_pv[:, k] = pv.reshape(B, L, 6)
         out_mu[:, k] = m.reshape(B, L, fl.N_MODES)

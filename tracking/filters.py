@@ -3,9 +3,12 @@
 Each filter starts as a constant-velocity (CV) Kalman filter and, after `init_reports`
 reports, becomes a 3-mode IMM of coordinated-turn EKFs (tracking/motion.py):
   mode 0: free turn (turn rate Gauss-Markov towards 0), mode 1: held at +omega_max, mode 2: at -omega_max.
-The measurement is the ENU position (linear, so the EKF update is the Kalman update, Joseph
-form). The algebra follows filterpy's IMMEstimator / KalmanFilter step for step; the tests
-check it against them (tracking/reference.py).
+The IMM runs on the horizontal state; altitude is one vertical CV filter per track (exact:
+the parts never correlate, and the vertical factor of each mode's likelihood is the same in
+every mode, so it cancels from the mode probabilities). The measurement is the ENU position
+(linear, so the EKF update is the Kalman update). The algebra follows filterpy's
+IMMEstimator / KalmanFilter step for step; the tests check it against them
+(tracking/reference.py).
 
 Arrays: filters are rows 0..capacity-1; every method takes an index array `idx` (n,) of
 the filters it acts on, with z (n, 3) in m and dt (n,) in s.
@@ -18,7 +21,7 @@ from tracking import motion as mo
 from tracking.config import TrackerConfig
 
 N_MODES = 3
-_HIDX = np.array([mo.X, mo.Y, mo.Z])          # measured CT entries
+_HIDX = np.array([mo.X, mo.Y])                # measured horizontal CT entries
 _LOG2PI = np.log(2.0 * np.pi)
 
 
@@ -46,6 +49,11 @@ def _inv_det(S):
     m = S.shape[-1]
     if m == 1:
         return 1.0 / S, S[..., 0, 0]
+    if m == 2:
+        a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+        det = a * d - b * b
+        inv = np.stack([d, -b, -b, a], axis=-1).reshape(S.shape) / det[..., None, None]
+        return inv, det
     if m != 3:
         return np.linalg.inv(S), np.linalg.det(S)
     a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
@@ -77,40 +85,46 @@ def kalman_update(x, P, z, R, hidx):
 
 
 def imm_predict(cfg: TrackerConfig, x, P, mu, dt):
-    """IMM mixing and per-mode prediction. x (n, M, 7), P (n, M, 7, 7), mu (n, M), dt (n,).
+    """IMM mixing and per-mode prediction. x (n, M, 5), P (n, M, 5, 5), mu (n, M), dt (n,).
     Returns the predicted x, P and cbar (n, M), the predicted mode probabilities."""
     T = mode_transition(cfg, dt)                                   # (n, M, M)
     cbar = np.einsum("ni,nij->nj", mu, T)                          # cbar = mu T
     om = T * mu[:, :, None] / np.maximum(cbar[:, None, :], 1e-300)  # omega[i, j]
     x0, P0 = _mix(om, x, P)
     x1, P1 = mode_turn_rates(cfg, x0, P0, dt)
-    xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 7), (n, M, 7, 7)
+    xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 5), (n, M, 5, 5)
     Q = ct_mode_noise(cfg, dt)
     Pn = F @ P1 @ np.swapaxes(F, -1, -2) + Q                       # P = F P Fᵀ + Q
     return xn, _sym(Pn), cbar
 
 
 def ct_mode_noise(cfg: TrackerConfig, dt):
-    """Q (n, M, 7, 7): the free mode's, then the held modes' process noise."""
+    """Q (n, M, 5, 5): the same process noise in every mode (turn rates differ in their stages)."""
     Q = mo.ct_process_noise(cfg, dt)
     return np.stack([Q, Q, Q], axis=1)
 
 
 def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt):
-    """Each mode's turn-rate stage on the mixed states (n, M, ...): mode 0 relaxes towards
-    0 (Gauss-Markov), modes 1 and 2 hold +/- omega_max."""
-    x1, P1 = x0.copy(), P0.copy()
-    x1[:, 0], P1[:, 0] = mo.relax_turn_rate(x0[:, 0], P0[:, 0], dt, cfg.tau_omega_free_s,
-                                            cfg.sigma_omega_free_rad_s)
-    for m, w in ((1, cfg.omega_max_rad_s), (2, -cfg.omega_max_rad_s)):
-        x1[:, m], P1[:, m] = mo.hold_turn_rate(x0[:, m], P0[:, m], w, cfg.sigma_omega_sat_rad_s)
-    return x1, P1
+    """Each mode's turn-rate stage on the mixed states (n, M, ...), in place: mode 0 relaxes
+    towards 0 (motion.relax_turn_rate), modes 1 and 2 hold +/- omega_max (motion.hold_turn_rate)."""
+    W = mo.W
+    a = np.exp(-dt / cfg.tau_omega_free_s)                         # (n,)
+    x0[:, 0, W] *= a
+    P0[:, 0, W, :] *= a[:, None]
+    P0[:, 0, :, W] *= a[:, None]
+    P0[:, 0, W, W] += cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a)
+    x0[:, 1, W], x0[:, 2, W] = cfg.omega_max_rad_s, -cfg.omega_max_rad_s
+    P0[:, 1:, W, :] = 0.0
+    P0[:, 1:, :, W] = 0.0
+    P0[:, 1:, W, W] = cfg.sigma_omega_sat_rad_s ** 2
+    return x0, P0
 
 
 def imm_update(cfg: TrackerConfig, x, P, cbar, z):
-    """Per-mode update and mode probabilities. z (n, 3). Returns x, P, mu."""
-    R = cfg.sigma_m ** 2 * np.eye(3)
-    x, P, ll = kalman_update(x, P, z[:, None, :], R, _HIDX)        # ll (n, M)
+    """Per-mode update with the horizontal part of z (n, 3) and mode probabilities.
+    Returns x, P, mu."""
+    R = cfg.sigma_m ** 2 * np.eye(2)
+    x, P, ll = kalman_update(x, P, z[:, None, :2], R, _HIDX)       # ll (n, M)
     lw = np.log(np.maximum(cbar, 1e-300)) + ll                     # mu ∝ cbar * likelihood
     lw -= lw.max(axis=1, keepdims=True)
     mu = np.exp(lw)
@@ -128,11 +142,11 @@ def _mix(w, x, P):
     second = P + xr[..., :, None] * xr[..., None, :]               # P_i + xr xrᵀ
     P0 = (wT @ second.reshape(n, M, d * d)).reshape(n, -1, d, d)
     P0 -= x0r[..., :, None] * x0r[..., None, :]
-    return x0r + r, _sym(P0)
+    return x0r + r, P0        # symmetric exactly: every term is computed the same way for (i, j) and (j, i)
 
 
 def imm_combine(x, P, mu):
-    """Moment-matched IMM estimate: x (n, 7), P (n, 7, 7)."""
+    """Moment-matched IMM estimate: x (n, 5), P (n, 5, 5)."""
     xc, Pc = _mix(mu[:, :, None], x, P)
     return xc[:, 0], Pc[:, 0]
 
@@ -162,8 +176,9 @@ def cv_update(cfg: TrackerConfig, x, P, z):
 
 def imm_start(cfg: TrackerConfig, xcv, Pcv):
     """Switch CV filters to the IMM: every mode starts from the converted CV state (speed
-    prior fused as a pseudo-measurement when configured); mode probabilities 1/3 each."""
-    x, P = mo.cv_to_ct(xcv, Pcv, cfg.omega_max_rad_s ** 2)
+    prior fused as a pseudo-measurement when configured); mode probabilities 1/3 each.
+    Returns x (n, M, 5), P (n, M, 5, 5), mu (n, M), xv (n, 2), Pv (n, 2, 2)."""
+    x, P, xv, Pv = mo.cv_to_ct(xcv, Pcv, cfg.omega_max_rad_s ** 2)
     if cfg.speed_prior_m_s is not None:
         n = x.shape[0]
         z = np.full((n, 1), cfg.speed_prior_m_s)
@@ -172,4 +187,18 @@ def imm_start(cfg: TrackerConfig, xcv, Pcv):
     xm = np.repeat(x[:, None, :], N_MODES, axis=1)
     Pm = np.repeat(P[:, None, :, :], N_MODES, axis=1)
     mu = np.full((x.shape[0], N_MODES), 1.0 / N_MODES)
-    return xm, Pm, mu
+    return xm, Pm, mu, xv, Pv
+
+
+def vert_predict(cfg: TrackerConfig, xv, Pv, dt):
+    """Vertical CV prediction: xv (n, 2), Pv (n, 2, 2), dt (n,)."""
+    F = mo.vert_transition(dt, dt.shape)
+    Q = mo.vert_process_noise(cfg.q_vz_m2_s3, dt, dt.shape)
+    return (F @ xv[..., None])[..., 0], _sym(F @ Pv @ np.swapaxes(F, -1, -2) + Q)
+
+
+def vert_update(cfg: TrackerConfig, xv, Pv, z):
+    """Vertical update with the altitude z[:, 2] of z (n, 3)."""
+    R = np.array([[cfg.sigma_m ** 2]])
+    xv, Pv, _ = kalman_update(xv, Pv, z[:, 2:3], R, np.array([0]))
+    return xv, Pv

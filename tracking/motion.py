@@ -1,9 +1,12 @@
 """Motion models, vectorised over any leading batch shape.
 
-Coordinated-turn (CT) state, 7 entries: [x, y, s, phi, omega, z, vz]
-  x, y, z: ENU position (m); s: horizontal speed (m/s); phi: heading, the angle of the
+Horizontal coordinated-turn (CT) state, 5 entries: [x, y, s, phi, omega]
+  x, y: ENU position (m); s: horizontal speed (m/s); phi: heading, the angle of the
   horizontal velocity from east, counter-clockwise (rad, kept continuous, never wrapped, so
-  the IMM's weighted sums stay valid); omega: turn rate (rad/s); vz: vertical velocity (m/s).
+  the IMM's weighted sums stay valid); omega: turn rate (rad/s).
+Vertical state, 2 entries: [z, vz] (m, m/s), a separate constant-velocity filter: the two
+parts never correlate (nothing couples them in the dynamics, the noise or the measurement),
+so splitting the 7-state filter into these two is exact and ~3x cheaper.
 Constant-velocity (CV) state, 6 entries: [x, y, z, vx, vy, vz] (the start-up filter).
 Track output: [p, v], 6 entries, ENU m and m/s.
 
@@ -14,8 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-X, Y, S, PHI, W, Z, VZ = range(7)
-NX = 7
+X, Y, S, PHI, W = range(5)
+NX = 5
+NV = 2
 NX_CV = 6
 SMALL_A = 1e-4  # |omega * dt| below this uses the series forms (exact to ~1e-17)
 
@@ -34,8 +38,8 @@ def _turn_factors(a):
 
 
 def ct_transition(x, dt_s):
-    """Exact coordinated-turn propagation over dt_s. x: (..., 7). Returns (x_new, F) with
-    F = d x_new / d x, shape (..., 7, 7)."""
+    """Exact coordinated-turn propagation over dt_s. x: (..., 5). Returns (x_new, F) with
+    F = d x_new / d x, shape (..., 5, 5)."""
     x = np.asarray(x, float)
     dt = np.broadcast_to(np.asarray(dt_s, float), x.shape[:-1])
     s, phi, w = x[..., S], x[..., PHI], x[..., W]
@@ -47,7 +51,6 @@ def ct_transition(x, dt_s):
     xn[..., X] += s * dt * gx
     xn[..., Y] += s * dt * gy
     xn[..., PHI] += w * dt
-    xn[..., Z] += x[..., VZ] * dt
     F = np.broadcast_to(np.eye(NX), x.shape[:-1] + (NX, NX)).copy()
     F[..., X, S] = dt * gx
     F[..., Y, S] = dt * gy
@@ -56,21 +59,34 @@ def ct_transition(x, dt_s):
     F[..., X, W] = s * dt * dt * (cp * d1 - sp * d2)
     F[..., Y, W] = s * dt * dt * (sp * d1 + cp * d2)
     F[..., PHI, W] = dt
-    F[..., Z, VZ] = dt
     return xn, F
 
 
 def ct_process_noise(cfg, dt_s):
-    """Q (..., 7, 7) for one CT step of dt_s (the turn-rate noise comes in the mode stages)."""
+    """Q (..., 5, 5) for one CT step of dt_s (the turn-rate noise comes in the mode stages)."""
     dt = np.asarray(dt_s, float)
     Q = np.zeros(dt.shape + (NX, NX))
     Q[..., X, X] = Q[..., Y, Y] = cfg.q_pos_m2_s * dt
     Q[..., S, S] = cfg.q_speed_m2_s3 * dt
     Q[..., PHI, PHI] = cfg.q_heading_rad2_s * dt
-    qz = cfg.q_vz_m2_s3
-    Q[..., Z, Z] = qz * dt ** 3 / 3.0
-    Q[..., Z, VZ] = Q[..., VZ, Z] = qz * dt ** 2 / 2.0
-    Q[..., VZ, VZ] = qz * dt
+    return Q
+
+
+def vert_transition(dt_s, shape=()):
+    """F (..., 2, 2) of the vertical constant-velocity model [z, vz] over dt_s."""
+    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
+    F = np.broadcast_to(np.eye(NV), dt.shape + (NV, NV)).copy()
+    F[..., 0, 1] = dt
+    return F
+
+
+def vert_process_noise(q, dt_s, shape=()):
+    """Q (..., 2, 2): vertical white-noise acceleration of intensity q ((m/s)^2/s)."""
+    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
+    Q = np.empty(dt.shape + (NV, NV))
+    Q[..., 0, 0] = q * dt ** 3 / 3.0
+    Q[..., 0, 1] = Q[..., 1, 0] = q * dt ** 2 / 2.0
+    Q[..., 1, 1] = q * dt
     return Q
 
 
@@ -119,33 +135,42 @@ def cv_process_noise(q, dt_s, shape=()):
     return Q
 
 
-def ct_to_pv(x, P):
-    """CT state -> [p, v] (..., 6) and its covariance J P J^T (..., 6, 6)."""
-    x = np.asarray(x, float)
+def ct_to_pv(x, P, xv, Pv):
+    """Horizontal CT (x (..., 5), P) and vertical (xv (..., 2), Pv) states -> [p, v] (..., 6)
+    and its covariance (..., 6, 6): J P Jᵀ for the horizontal part, Pv for the vertical."""
+    x, xv = np.asarray(x, float), np.asarray(xv, float)
     s, phi = x[..., S], x[..., PHI]
     cp, sp = np.cos(phi), np.sin(phi)
-    pv = np.stack([x[..., X], x[..., Y], x[..., Z], s * cp, s * sp, x[..., VZ]], axis=-1)
-    J = np.zeros(x.shape[:-1] + (6, NX))
-    J[..., 0, X] = J[..., 1, Y] = J[..., 2, Z] = J[..., 5, VZ] = 1.0
-    J[..., 3, S], J[..., 3, PHI] = cp, -s * sp
-    J[..., 4, S], J[..., 4, PHI] = sp, s * cp
-    C = J @ P @ np.swapaxes(J, -1, -2)
-    return pv, 0.5 * (C + np.swapaxes(C, -1, -2))
+    pv = np.stack([x[..., X], x[..., Y], xv[..., 0], s * cp, s * sp, xv[..., 1]], axis=-1)
+    J = np.zeros(x.shape[:-1] + (4, NX))      # rows: x, y, vx, vy
+    J[..., 0, X] = J[..., 1, Y] = 1.0
+    J[..., 2, S], J[..., 2, PHI] = cp, -s * sp
+    J[..., 3, S], J[..., 3, PHI] = sp, s * cp
+    Ch = J @ P @ np.swapaxes(J, -1, -2)
+    hi, vi = np.array([0, 1, 3, 4]), np.array([2, 5])
+    C = np.zeros(x.shape[:-1] + (6, 6))
+    C[..., hi[:, None], hi] = 0.5 * (Ch + np.swapaxes(Ch, -1, -2))
+    C[..., vi[:, None], vi] = Pv
+    return pv, C
 
 
 def cv_to_ct(xcv, Pcv, omega_var):
-    """CV state [p, v] -> CT state with omega = 0 (variance omega_var), covariance by the
-    Jacobian of (speed, heading) in (vx, vy). Shapes (..., 6), (..., 6, 6) -> (..., 7), (..., 7, 7)."""
-    xcv = np.asarray(xcv, float)
+    """CV state [p, v] (..., 6) -> horizontal CT state (omega = 0 with variance omega_var,
+    covariance by the Jacobian of (speed, heading) in (vx, vy)) and vertical state.
+    Returns x (..., 5), P (..., 5, 5), xv (..., 2), Pv (..., 2, 2)."""
+    xcv, Pcv = np.asarray(xcv, float), np.asarray(Pcv, float)
     vx, vy = xcv[..., 3], xcv[..., 4]
     s = np.maximum(np.hypot(vx, vy), 1e-6)
     x = np.zeros(xcv.shape[:-1] + (NX,))
-    x[..., X], x[..., Y], x[..., Z] = xcv[..., 0], xcv[..., 1], xcv[..., 2]
-    x[..., S], x[..., PHI], x[..., VZ] = s, np.arctan2(vy, vx), xcv[..., 5]
+    x[..., X], x[..., Y] = xcv[..., 0], xcv[..., 1]
+    x[..., S], x[..., PHI] = s, np.arctan2(vy, vx)
     J = np.zeros(xcv.shape[:-1] + (NX, NX_CV))
-    J[..., X, 0] = J[..., Y, 1] = J[..., Z, 2] = J[..., VZ, 5] = 1.0
+    J[..., X, 0] = J[..., Y, 1] = 1.0
     J[..., S, 3], J[..., S, 4] = vx / s, vy / s
     J[..., PHI, 3], J[..., PHI, 4] = -vy / s ** 2, vx / s ** 2
     P = J @ Pcv @ np.swapaxes(J, -1, -2)
     P[..., W, W] = omega_var
-    return x, 0.5 * (P + np.swapaxes(P, -1, -2))
+    vi = np.array([2, 5])
+    xv = xcv[..., vi].copy()
+    Pv = Pcv[..., vi[:, None], vi].copy()
+    return x, 0.5 * (P + np.swapaxes(P, -1, -2)), xv, 0.5 * (Pv + np.swapaxes(Pv, -1, -2))

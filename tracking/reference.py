@@ -2,8 +2,9 @@
 (tracking/filters.py) is checked against, and the tracker's `backend="filterpy"`.
 
 Start-up: filterpy `KalmanFilter` with the constant-velocity model. After `init_reports`
-reports: filterpy `IMMEstimator` over three `CTModeFilter`s (a `KalmanFilter` whose predict
-is the coordinated-turn EKF prediction of tracking/motion.py). The measurement is linear, so
+reports: filterpy `IMMEstimator` over three `CTModeFilter`s on the horizontal state (a
+`KalmanFilter` whose predict is the coordinated-turn EKF prediction of tracking/motion.py)
+and a filterpy `KalmanFilter` for the vertical [z, vz]. The measurement is linear, so
 filterpy's own `KalmanFilter.update` (Joseph form) is the EKF update.
 """
 from __future__ import annotations
@@ -22,11 +23,11 @@ class CTModeFilter(KalmanFilter):
     then the exact coordinated-turn prediction. Set `dt_s` before `predict()`."""
 
     def __init__(self, cfg: TrackerConfig, mode: int):
-        super().__init__(dim_x=mo.NX, dim_z=3)
+        super().__init__(dim_x=mo.NX, dim_z=2)
         self.cfg, self.mode, self.dt_s = cfg, mode, 0.0
-        self.H = np.zeros((3, mo.NX))
-        self.H[[0, 1, 2], [mo.X, mo.Y, mo.Z]] = 1.0
-        self.R = cfg.sigma_m ** 2 * np.eye(3)
+        self.H = np.zeros((2, mo.NX))
+        self.H[[0, 1], [mo.X, mo.Y]] = 1.0
+        self.R = cfg.sigma_m ** 2 * np.eye(2)
 
     def predict(self, u=None, B=None, F=None, Q=None):
         cfg, dt = self.cfg, np.asarray(self.dt_s, float)
@@ -56,10 +57,15 @@ class FilterpyTrackFilter:
         self.cv.H = np.hstack([np.eye(3), np.zeros((3, 3))])
         self.cv.R = cfg.sigma_m ** 2 * np.eye(3)
         self.imm: IMMEstimator | None = None
+        self.vert: KalmanFilter | None = None
 
     def _start_imm(self):
         cfg = self.cfg
-        x, P = mo.cv_to_ct(self.cv.x[:, 0], self.cv.P, cfg.omega_max_rad_s ** 2)
+        x, P, xv, Pv = mo.cv_to_ct(self.cv.x[:, 0], self.cv.P, cfg.omega_max_rad_s ** 2)
+        self.vert = KalmanFilter(dim_x=mo.NV, dim_z=1)
+        self.vert.x, self.vert.P = xv[:, None], Pv
+        self.vert.H = np.array([[1.0, 0.0]])
+        self.vert.R = np.array([[cfg.sigma_m ** 2]])
         x = x[:, None]
         if cfg.speed_prior_m_s is not None:
             H = np.zeros((1, mo.NX))
@@ -86,8 +92,13 @@ class FilterpyTrackFilter:
             self.imm.M = mode_transition(self.cfg, dt_s)
             self.imm._compute_mixing_probabilities()      # mixing weights for this dt
             self.imm.predict()
-            self.imm.update(z)
+            self.imm.update(z[:2])
+            self._vert_predict(dt_s)
+            self.vert.update(z[2:])
         self.n_updates += 1
+
+    def _vert_predict(self, dt_s: float) -> None:
+        self.vert.predict(F=mo.vert_transition(dt_s), Q=mo.vert_process_noise(self.cfg.q_vz_m2_s3, dt_s))
 
     @property
     def mode_prob(self) -> np.ndarray:
@@ -97,7 +108,7 @@ class FilterpyTrackFilter:
         """Posterior [p, v] (6,) and its covariance (6, 6)."""
         if self.imm is None:
             return self.cv.x[:, 0].copy(), 0.5 * (self.cv.P + self.cv.P.T)
-        return mo.ct_to_pv(self.imm.x[:, 0], self.imm.P)
+        return mo.ct_to_pv(self.imm.x[:, 0], self.imm.P, self.vert.x[:, 0], self.vert.P)
 
     def predict_only(self, dt_s: float):
         """Predict this filter dt_s ahead (call on a copy) and return [p, v] (6,) and its
@@ -113,4 +124,5 @@ class FilterpyTrackFilter:
         w = self.imm.cbar
         x = sum(wj * f.x[:, 0] for wj, f in zip(w, self.imm.filters))
         P = sum(wj * (f.P + np.outer(f.x[:, 0] - x, f.x[:, 0] - x)) for wj, f in zip(w, self.imm.filters))
-        return mo.ct_to_pv(x, P)
+        self._vert_predict(dt_s)
+        return mo.ct_to_pv(x, P, self.vert.x[:, 0], self.vert.P)

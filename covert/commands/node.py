@@ -2,9 +2,11 @@
 
 It prints one line per mode change (active / fallback and why) and per rejected frame (at most
 `REJECT_LINES_PER_S` a second; the counters keep the rest), a status line every
-`--status-every` seconds and a summary at exit. `--log PATH` also writes every event as JSON lines
-(accepts included). A log that cannot be opened is an error at start; one that fails later (disk
-full) is reported loudly once and dropped, and the node carries on protecting its radio.
+`--status-every` seconds and a summary at exit (SIGTERM and Ctrl-C stop it cleanly). `--log PATH`
+also writes the events as JSON lines: accepts included, rejections past the rate limit only as
+counts in the status and summary lines. A log that cannot be opened is an error at start; one
+that fails later (disk full) is reported loudly once and dropped, and the node carries on
+protecting its radio.
 """
 from __future__ import annotations
 
@@ -118,18 +120,18 @@ def run(args) -> int:
                      quiet_s=args.quiet_s, max_age_s=args.max_age_s)
     node = GroundNode(cfg)
     log = NodeLog(args.id, args.log)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
         rx = MavlinkReceiver(args.listen)
     except OSError as e:
         log.close()
         raise CliError(f"cannot listen on {args.listen!r}: {e.strerror or e}") from None
-    log.line(f"listening on {args.listen} as sysid {cfg.sysid}; safe minimum {cfg.safe_min_w} W, "
-             f"falls back {cfg.quiet_s} s after the last accepted limit")
+    stop: list = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.append(1))  # SIGTERM: stop cleanly
     t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
     next_status = time.monotonic() + args.status_every
     try:
+        log.line(f"listening on {args.listen} as sysid {cfg.sysid}; safe minimum {cfg.safe_min_w} W, "
+                 f"falls back {cfg.quiet_s} s after the last accepted limit")
         for ev in node.poll(time.time_ns()):
             log.event(ev)
         while not stop and time.monotonic() < t_end:
@@ -146,6 +148,7 @@ def run(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         rx.close()
         d = _stats_line(node, time.time_ns())
         d["event"] = "summary"

@@ -30,12 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_run(path):
-    """(CUConfig, Nodes | None) of a recorded run, from its metadata and first /nodes."""
+    """(CUConfig, Nodes | None) of a recorded run, from its metadata and first /nodes; a log
+    without them (recorded by something else) gets the default configuration and nodes."""
     from covert.types import Nodes
     meta = read_metadata(path)
-    if "cu" not in meta:
-        raise ValueError(f"{path}: no CU configuration in the log's metadata (was it written by covert run/demo?)")
-    cu = {k: v for k, v in meta["cu"].items()}
+    cu = dict(meta.get("cu", {}))  # a log from another writer (only /mavlink/in): the defaults
     nodes = None
     for m in read_log(path, topics=["/nodes"], order="file"):
         nodes = Nodes.from_json(m.data)

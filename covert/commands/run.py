@@ -182,7 +182,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", default="udpin:0.0.0.0:14550", metavar="CONN",
                         help="MAVLink connection string to listen to (default udpin:0.0.0.0:14550)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="stop after S seconds of the source clock (default: run until Ctrl-C)")
+                        help="stop after S seconds of the source clock, counted from the first datagram "
+                             "(default: run until Ctrl-C)")
     parser.add_argument("--speedup", type=float, default=None,
                         help="the source runs this many times faster than real time (an accelerated sim; default 1)")
     parser.add_argument("--truth-in", default=None, metavar="HOST:PORT",
@@ -201,9 +202,14 @@ def run(args) -> int:
     nodes = make_nodes(cfg)
     log = Path(args.log) if args.log else default_log("run")
     truth = TruthListener(args.truth_in) if args.truth_in else None
-    source = UdpMavlinkSource(args.source, cfg.rate_hz, cfg.time_scale, args.duration, truth=truth)
-    print(f"covert run: listening on {args.source}, {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, "
-          f"{len(nodes)} nodes, log {log}", flush=True)
+    if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
+        from covert.sources import TlogSource
+        source = TlogSource(args.source, cfg.rate_hz)
+    else:  # the clock starts with the stream: --duration counts from the first datagram
+        source = UdpMavlinkSource(args.source, cfg.rate_hz, cfg.time_scale, args.duration, truth=truth,
+                                  wait_first_s=float("inf"))
+    print(f"covert run: waiting for MAVLink on {args.source}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, "
+          f"{len(nodes)} nodes, log {log}" + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
     run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
                 plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run")

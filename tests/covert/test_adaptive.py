@@ -135,9 +135,10 @@ def test_calibrated_margins_hold_target_on_held_out_runs_with_more_power(runs):
     pv, tv, nv = runs["val"]
     pt, tt, nt = runs["test"]
     cal = Calibrator(pv, tv, nv, quantiles=(0.9, 0.97))
-    m = cal.margin(0.05, None)  # the shape that leaves validation nodes the most power
-    assert m.quantile in (0.9, 0.97) and m.n_runs == 300
-    assert pdet(detected_run(safe_power_w(nv, tv), AdaptiveAllocator(m).transmit_w(pv, nv), grid_s=0.1)).p <= 0.05
+    m = cal.margin(0.05, None)  # shape chosen on the first 100 runs, alpha on the other 200
+    assert m.quantile in (0.9, 0.97) and m.n_runs == 200 and cal.n_select == 100
+    tx_b = AdaptiveAllocator(m).transmit_w(pv[100:], nv[100:])
+    assert pdet(detected_run(safe_power_w(nv[100:], tv[100:]), tx_b, grid_s=0.1)).p <= 0.05
     true_w = safe_power_w(nt, tt)
     tx = AdaptiveAllocator(m).transmit_w(pt, nt)
     r = pdet(detected_run(true_w, tx, grid_s=0.1))

@@ -37,9 +37,9 @@ def _state(sid: int, t_s: float):
 def test_mavsdk_vehicles_are_tracked_and_predicted(tmp_path):
     port = free_udp_port()
     log = tmp_path / "mavsdk.mcap"
-    speedup = 2.0
+    speedup = 4.0
     cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
-                           "--duration", "24", "--speedup", str(speedup), "--log", str(log), "--quiet",
+                           "--duration", "20", "--speedup", str(speedup), "--log", str(log), "--quiet",
                            "--no-plot", "--horizon-steps", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)
     origin = Origin()

@@ -12,7 +12,8 @@ from covert.loop import CentralUnit
 from covert.sinks import McapSink, SummarySink, nodes_record
 from covert.summary import SummaryAccumulator
 from covert.types import Nodes
-from link.faults import FaultyRelay, Scenario, run_scenario
+from link.connection import Datagram
+from link.faults import FaultyRelay, Scenario, frame_pool, marker_frame, mutate, run_scenario
 from link.mcap_io import McapRecorder, read_log
 
 CFG = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5)
@@ -152,3 +153,31 @@ def test_unwritable_log_path_is_a_clear_error(tmp_path):
 def test_relay_arguments():
     with pytest.raises(ValueError, match="loss probability must be in"):
         FaultyRelay(("127.0.0.1", 9), loss=1.5)
+
+
+def test_cu_receive_path_fuzz_loses_no_valid_frame(tmp_path):
+    """5 000 mutated/random datagrams and 500 valid markers through CentralUnit.tick and the MCAP
+    sink (bench/faults.py runs 100 000): nothing raises, every datagram is recorded, every marker
+    is decoded and recorded as a fix."""
+    rng = np.random.default_rng(11)
+    pool = frame_pool(rng, 64)
+    cu = CentralUnit.from_config(CFG, NODES)
+    t0 = 1_765_000_000_000_000_000
+    path = tmp_path / "fuzz.mcap"
+    sent = 0
+    with McapRecorder(path, {"test": "fuzz"}) as rec:
+        sink = McapSink(rec)
+        for k in range(50):
+            dgs = []
+            for j in range(100):
+                t = t0 + (k * 110 + j) * 1_000_000
+                dgs.append(Datagram(t, mutate(rng, pool), ("192.0.2.9", 5000)))
+                if j % 10 == 9:
+                    dgs.append(Datagram(t, marker_frame(sent % 256), ("192.0.2.9", 5000)))
+                    sent += 1
+            tick = cu.tick(dgs[-1].t_ns, dgs)
+            assert sum(r.sysid == 250 for r in tick.reports) == 10
+            sink.write(tick)
+    topics = [m.topic for m in read_log(path, order="file")]
+    assert topics.count("/mavlink/in") == 5_500 and topics.count("/uav/250/fix") == sent == 500
+    assert cu.decoder.stats["rejected"] > 2_500

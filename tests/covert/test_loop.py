@@ -168,3 +168,16 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
     assert offline.result() == sums["live"]
     assert sums["live"]["tracking_rmse_m"] is not None and sums["live"]["tracking_rmse_m"] < 10.0
     assert sums["live"]["pdet_ticks"] > 0
+
+
+def test_recorded_power_payload_is_the_plans_own_json():
+    from covert.sinks import plan_payload
+    from covert.types import PowerPlan
+    rng = np.random.default_rng(5)
+    pw = 10.0 ** rng.uniform(-7, 1.3, size=(40, 100))
+    pw[0, :3] = [0.0, 20.0, 1e-6]
+    plan = PowerPlan(T0, 0.5, tuple(range(1, 41)), pw, 0.1, "fixed")
+    ref, got = plan.to_json(), plan_payload(plan)
+    assert set(got) == set(ref)
+    assert np.array_equal(np.asarray(got["power_w"]), np.asarray(ref["power_w"]))
+    assert {k: v for k, v in got.items() if k != "power_w"} == {k: v for k, v in ref.items() if k != "power_w"}

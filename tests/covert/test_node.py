@@ -77,8 +77,9 @@ def test_rejects(case, reason):
         "garbage": lambda: b"\xfd\x09\x00\x00garbage-that-is-not-a-frame",
     }[case]()
     evs = node.feed(frame, t)
-    assert [e.detail["reason"] for e in evs if e.event == "reject"] == [reason]
-    assert node.stats["accepted"] == 0 and node.state(t).mode == FALLBACK
+    logged = [] if case == "other_node" else [reason]  # other nodes' traffic is only counted
+    assert [e.detail["reason"] for e in evs if e.event == "reject"] == logged
+    assert node.stats[reason] == 1 and node.stats["accepted"] == 0 and node.state(t).mode == FALLBACK
 
 
 def test_replay_out_of_order_and_duplicate_are_rejected():
@@ -213,3 +214,20 @@ def test_covert_node_subprocess(tmp_path):
     assert fb["power_w"] == 1e-7 and 0.5 <= fb["since_last_accept_s"] < 0.7
     assert fb["t_ns"] - t_quiet < 0.7 * S
     assert "fallback reason=cu_quiet" in out and "summary" in out
+
+
+def test_sigterm_stops_the_node_cleanly(tmp_path):
+    log = tmp_path / "n.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "covert.cli", "node", "--listen", f"udpin:127.0.0.1:{free_udp_port()}",
+                             "--id", "2", "--passphrase", "p", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        assert "listening on" in proc.stdout.readline()
+        proc.terminate()
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "summary" in out and json.loads(log.read_text().splitlines()[-1])["event"] == "summary"

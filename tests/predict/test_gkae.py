@@ -44,7 +44,11 @@ def test_shapes_and_paper_size():
     n = sum(p.numel() for p in m.parameters())
     assert 1000 < n < 3000  # the paper's "about 2K"
     zs = m.advance(torch.ones(2, 8), 3)
-    torch.testing.assert_close(zs[:, 2], zs[:, 1] @ m.K.t())
+    torch.testing.assert_close(zs[:, 2], zs[:, 1] @ m.koopman_matrix().t())
+    with torch.no_grad():
+        m.K.mul_(5.0)
+    assert torch.linalg.matrix_norm(m.koopman_matrix(), 2) <= 1.0 + 1e-5
+    assert torch.isfinite(m.advance(torch.ones(2, 8), 100)).all()
 
 
 def test_tiny_gkae_trains_and_beats_cv(tiny_ckpt, test_set3):

@@ -1,0 +1,171 @@
+"""Central-unit benchmark: tick latency p50/p99 and replay speed. Prints a table (medians of repeats).
+
+    python bench/cu.py                 # L=4,N=25 and L=64,N=1000 with the GKAE; replay speed for L=4
+    python bench/cu.py --ticks 200 --replay-s 60
+
+Tick latency is the CU pipeline of one tick at 10 Hz (decode, radar, tracker, GKAE forecast over
+10 s, allocation, publish; `/cu/stats` total_ms), and separately the same plus recording the tick
+to MCAP and the live summary ("tick+log"). Inputs are real MAVLink2 frames encoded from the
+simulated swarm (no sockets: the UDP path is measured by bench/link.py). The GKAE is the shipped
+checkpoint where predict/checkpoints has one for that L; otherwise the same architecture at the
+default width, untrained (latency does not depend on the weights), and the table says so.
+Replay speed is `covert replay` of a recorded 10 Hz L=4 run: seconds of log per wall second.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from covert.config import CUConfig  # noqa: E402
+from covert.loop import CentralUnit  # noqa: E402
+from covert.sinks import McapSink, SummarySink, nodes_record  # noqa: E402
+from covert.summary import SummaryAccumulator  # noqa: E402
+from covert.types import Nodes  # noqa: E402
+from link.codec import encode_global_position_int_batch, encode_heartbeat  # noqa: E402
+from link.connection import Datagram  # noqa: E402
+from link.geodesy import Origin  # noqa: E402
+from link.mcap_io import McapRecorder  # noqa: E402
+from link.swarm import Swarm, SwarmConfig  # noqa: E402
+from predict import registry  # noqa: E402
+
+T0 = 1_700_000_000_000_000_000
+DT_NS = 100_000_000
+
+
+class FixedPredictor:
+    """A selector that always serves one predictor (the bench pins the GKAE for its L)."""
+
+    def __init__(self, pred, label):
+        self.pred, self.label, self.fallback, self.registry = pred, label, "ct", registry
+
+    def get(self, n_uavs):
+        return self.pred, self.label
+
+
+def gkae_for(L: int, dims: int = 3):
+    """(predictor, label): the shipped GKAE for L, else the same architecture untrained."""
+    if "gkae" in registry.available(L, dims):
+        return registry.get_predictor("gkae", n_uavs=L, dims=dims), "gkae (shipped checkpoint)"
+    from predict.features import Normaliser, node_features
+    from predict.gkae import GkaeConfig
+    from predict.learned import LearnedPredictor, build_model
+    z = np.zeros((1, 8, L, 3))
+    F = node_features(z, z, dims, 8, True).shape[-1]
+    model = build_model("gkae", GkaeConfig(n_uavs=L, in_features=F, out_dims=dims).to_dict())
+    norm = Normaliser(np.zeros(F, np.float32), np.ones(F, np.float32), np.ones(101, np.float32))
+    return LearnedPredictor("gkae", model, norm, dims, L, 100, 0.1), "gkae (untrained, default width)"
+
+
+def scene(L: int, n_ticks: int, seed: int = 1):
+    """Datagram lists per tick: one GLOBAL_POSITION_INT per UAV per tick, HEARTBEAT each second."""
+    sw = Swarm(SwarmConfig(n_uavs=L, dims=3), seed=seed)
+    origin, sysids = Origin(), list(range(1, L + 1))
+    out = []
+    for k in range(n_ticks):
+        t = T0 + k * DT_NS
+        frames = encode_global_position_int_batch(sysids, k * 100, sw.p_m, sw.v_m_s, origin, [k & 0xFF] * L)
+        if k % 10 == 0:
+            frames += [encode_heartbeat(s) for s in sysids]
+        out.append((t, [Datagram(t - 1_000_000, f, ("127.0.0.1", 6000 + i % L)) for i, f in enumerate(frames)]))
+        sw.step()
+    return out
+
+
+def bench_ticks(L: int, N: int, n_ticks: int, warmup: int = 30, record: bool = False):
+    cfg = CUConfig(predictor="gkae")
+    nodes = Nodes.uniform(N, 500.0, seed=2)
+    cu = CentralUnit.from_config(cfg, nodes)
+    pred, label = gkae_for(L)
+    cu.predictors = FixedPredictor(pred, label)
+    ticks = scene(L, warmup + n_ticks)
+    lat, lat_all = [], []
+    with tempfile.TemporaryDirectory() as d:
+        rec = McapRecorder(Path(d) / "b.mcap", metadata={"cu": cfg.to_dict()}) if record else None
+        acc = SummaryAccumulator(cfg.to_dict())
+        sinks = [McapSink(rec), SummarySink(acc)] if record else []
+        if record:
+            for s in sinks:
+                s.put(nodes_record(nodes, T0 - 1))
+        try:
+            for k, (t, dgs) in enumerate(ticks):
+                a = time.perf_counter()
+                tick = cu.tick(t, dgs)
+                for s in sinks:
+                    s.write(tick)
+                b = time.perf_counter()
+                if k >= warmup:
+                    lat.append(tick.stats["latency_ms"]["total_ms"])
+                    lat_all.append((b - a) * 1e3)
+                    assert tick.stats["tracks"] == L and tick.plan is not None
+        finally:
+            if rec is not None:
+                rec.close()
+    return np.array(lat), np.array(lat_all), label
+
+
+def bench_replay(duration_s: float, repeats: int):
+    """Record a 10 Hz L=4 run (the live code path with truth), then time `replay` of it."""
+    from covert.commands.replay import replay
+    from covert.commands.run import run_session
+
+    class _Src:
+        sim_sent = None
+
+        def __init__(self, ticks):
+            self._t = ticks
+
+        def ticks(self):
+            from covert.sources import SourceTick
+            for t, dgs in self._t:
+                yield SourceTick(t, tuple(dgs))
+
+        def close(self):
+            pass
+
+    speeds = []
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "live.mcap"
+        cfg = CUConfig(predictor="gkae")
+        run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
+        for r in range(repeats):
+            s = replay(log, Path(d) / f"replay{r}.mcap", plot=False, quiet=True, printer=lambda *a: None)
+            speeds.append(s["duration_s"] / s["wall_s"])
+            served = s["predictor_ticks"]
+    return float(np.median(speeds)), served
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=300, help="measured ticks per case (default 300)")
+    ap.add_argument("--replay-s", type=float, default=60.0, help="seconds of L=4 log to replay (default 60)")
+    ap.add_argument("--repeats", type=int, default=3, help="replay repeats, median reported (default 3)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    rows = []
+    for L, N, goal in ((4, 25, 20.0), (64, 1000, 100.0)):
+        lat, lat_all, label = bench_ticks(L, N, args.ticks)
+        _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True)
+        rows.append((f"L={L:<3} N={N:<5}", label, np.percentile(lat, 50), np.percentile(lat, 99),
+                     np.percentile(lat_rec, 50), np.percentile(lat_rec, 99), goal))
+    print(f"CU tick latency at 10 Hz, {args.ticks} ticks after 30 warm-up, torch threads {args.threads}")
+    print(f"{'case':<14} {'predictor':<34} {'p50 ms':>8} {'p99 ms':>8} {'+log p50':>9} {'+log p99':>9} {'goal p99':>9}")
+    for name, label, p50, p99, r50, r99, goal in rows:
+        print(f"{name:<14} {label:<34} {p50:8.2f} {p99:8.2f} {r50:9.2f} {r99:9.2f} {goal:9.0f}  "
+              f"{'ok' if p99 < goal else 'MISSED'}")
+    speed, served = bench_replay(args.replay_s, args.repeats)
+    print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log (10 Hz, predictor {served}): "
+          f"{speed:.0f}x real time (median of {args.repeats}; goal >= 50x: {'ok' if speed >= 50 else 'MISSED'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""`covert run`: options and configuration, bad input as one-line errors, and a live run against
+`covert sim` with truth and publishing (every published frame is on /mavlink/out)."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from covert.cli import build_parser, main
+from covert.commands.run import config_from_args
+from covert.config import CUConfig
+from link.mcap_io import read_log, read_metadata
+from tests.conftest import free_udp_port
+
+
+def _args(*argv):
+    return build_parser().parse_args(["run", *argv])
+
+
+def test_configuration_defaults_then_toml_then_flags(tmp_path):
+    assert config_from_args(_args()) == CUConfig()
+    toml = tmp_path / "cu.toml"
+    toml.write_text('[cu]\nlambda = 0.3\npredictor = "cv"\nnodes_n = 10\n')
+    cfg = config_from_args(_args("--config", str(toml), "--predictor", "ct"))
+    assert (cfg.lambda_, cfg.predictor, cfg.nodes_n) == (0.3, "ct", 10)
+    assert CUConfig.from_dict(cfg.to_dict()) == cfg
+    assert CUConfig(key="secret").to_dict()["key"] == "<given>"  # never a key in a log
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--source", "bogus:1"], "udpin:HOST:PORT"),
+    (["--lambda", "1.5"], "lambda must be in (0, 1]"),
+    (["--nodes", "0"], "nodes must be >= 1"),
+    (["--origin", "95,0,0"], "outside WGS84"),
+    (["--nodes-file", "/nonexistent/nodes.csv"], "nodes.csv"),
+    (["--duration", "-1"], "--duration must be > 0"),
+])
+def test_bad_input_is_a_one_line_error(argv, message, capsys, tmp_path):
+    assert main(["run", "--log", str(tmp_path / "x.mcap"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_bad_toml_key_is_refused(tmp_path):
+    toml = tmp_path / "cu.toml"
+    toml.write_text("[cu]\nlamda = 0.3\n")
+    with pytest.raises(ValueError, match="unknown configuration key"):
+        config_from_args(_args("--config", str(toml)))
+
+
+def test_live_run_with_truth_and_publishing(tmp_path):
+    port, tport = free_udp_port(), free_udp_port()
+    nodes_rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    nodes_rx.bind(("127.0.0.1", 0))
+    nodes_rx.settimeout(0.5)
+    log = tmp_path / "run.mcap"
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
+                           "--truth-in", f"127.0.0.1:{tport}", "--duration", "8", "--speedup", "4", "--nodes", "5",
+                           "--predictor", "ct", "--lambda", "0.4", "--publish",
+                           f"udpout:127.0.0.1:{nodes_rx.getsockname()[1]}", "--key", "demo-passphrase",
+                           "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+                            "--truth-out", f"127.0.0.1:{tport}", "--duration", "12", "--speedup", "4", "--seed", "2"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    got = []
+    try:
+        while cu.poll() is None:
+            try:
+                got.append(nodes_rx.recv(4096))
+            except socket.timeout:
+                pass
+        out, _ = cu.communicate(timeout=30)
+        while True:
+            try:
+                got.append(nodes_rx.recv(4096))
+            except socket.timeout:
+                break
+    finally:
+        for p in (cu, sim):
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
+        nodes_rx.close()
+    assert cu.returncode == 0, out
+    assert "tracking RMSE vs truth" in out and log.with_suffix(".png").is_file()
+    meta = read_metadata(log)
+    assert meta["cu"]["lambda_"] == 0.4 and meta["cu"]["key"] == "<given>" and meta["run"]["command"] == "run"
+    sent = [m.data for m in read_log(log, topics=["/mavlink/out"])]
+    plans = [m.data for m in read_log(log, topics=["/power"])]
+    assert len(plans) > 40 and all(p["lambda"] == 0.4 and len(p["node"]) == 5 for p in plans)
+    assert len(sent) >= len(plans) * 5 and sorted(sent) == sorted(got)  # what went out is what was logged
+    assert all(f[0] == 0xFD and f[2] & 0x01 for f in sent)  # MAVLink2, signed
+    (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]
+    assert summary["tracking_rmse_m"] < 6.0 and summary["uav_ids"] == [1, 2, 3, 4]
+    assert 7.5 <= summary["duration_s"] <= 9.0
+
+
+def test_run_from_a_tlog_uses_the_files_clock(tmp_path, capsys):
+    import struct
+
+    from link.codec import encode_global_position_int_batch, encode_heartbeat
+    from link.geodesy import Origin
+    from link.swarm import Swarm, SwarmConfig
+
+    sw = Swarm(SwarmConfig(n_uavs=3), seed=4)
+    t0_us = 1_750_000_000_000_000
+    tlog = tmp_path / "flight.tlog"
+    with open(tlog, "wb") as f:
+        for k in range(120):  # 12 s at 10 Hz
+            frames = encode_global_position_int_batch([1, 2, 3], k * 100, sw.p_m, sw.v_m_s, Origin(), [k] * 3)
+            if k % 10 == 0:
+                frames += [encode_heartbeat(s) for s in (1, 2, 3)]
+            for fr in frames:
+                f.write(struct.pack(">Q", t0_us + k * 100_000) + fr)
+            sw.step()
+    log = tmp_path / "tlog.mcap"
+    assert main(["run", "--source", str(tlog), "--log", str(log), "--quiet", "--no-plot", "--predictor", "cv"]) == 0
+    tracks = [m for m in read_log(log, topics=["/tracks"])]
+    assert 118 <= len(tracks) <= 121
+    assert tracks[0].t_ns == t0_us * 1000 and [t["uav"] for t in tracks[-1].data["tracks"]] == [1, 2, 3]
+    assert sum(1 for _ in read_log(log, topics=["/mavlink/in"])) == 120 * 3 + 12 * 3
+    assert "predictor per tick" in capsys.readouterr().out
