@@ -75,6 +75,47 @@ def accuracy_missing(p, v, p_detect: float) -> dict:
     return {"pos": rm(ep), "vel": rm(ev), "lost_steps": lost}
 
 
+def plot_run(path: str, seed: int = 20000, seconds: float = 40.0) -> None:
+    """PNG: one held-out run (sigma = 5 m, 30% of reports missing): truth, reports and tracks
+    from above, and each UAV's position and velocity error over time."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cfg = SwarmConfig()
+    n = int(round(seconds / cfg.dt_s))
+    p, v = rollout(cfg, init_state(cfg, [seed]), n)
+    radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=0.7, seed=seed))
+    tr = KalmanTracker()
+    z, est, vel = [], np.full((n + 1, 4, 3), np.nan), np.full((n + 1, 4, 3), np.nan)
+    for k in range(n + 1):
+        reps = radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[0, k]))
+        z += [(r.sysid, *r.p_enu_m) for r in reps]
+        for t in tr.step(k * DT_NS, reps).tracks:
+            if 1 <= t.uav <= 4:
+                est[k, t.uav - 1], vel[k, t.uav - 1] = t.p_enu_m, t.v_enu_m_s
+    z = np.array(z)
+    fig, ax = plt.subplots(1, 3, figsize=(16, 5))
+    t_s = np.arange(n + 1) * cfg.dt_s
+    for i in range(4):
+        c = f"C{i}"
+        ax[0].plot(p[0, :, i, 0], p[0, :, i, 1], color=c, lw=1, label=f"UAV {i + 1} truth")
+        zi = z[z[:, 0] == i + 1]
+        ax[0].plot(zi[:, 1], zi[:, 2], ".", color=c, ms=2, alpha=0.4)
+        ax[0].plot(est[:, i, 0], est[:, i, 1], "--", color=c, lw=1)
+        ax[1].plot(t_s, np.linalg.norm(est[:, i] - p[0, :, i], axis=1), color=c, lw=0.8)
+        ax[2].plot(t_s, np.linalg.norm(vel[:, i] - v[0, :, i], axis=1), color=c, lw=0.8)
+    ax[0].set(xlabel="east m", ylabel="north m", title="truth (lines), reports (dots), tracks (dashed)", aspect="equal")
+    ax[0].legend(fontsize=7)
+    ax[1].set(xlabel="t s", ylabel="m", title="position error", ylim=(0, 15))
+    ax[2].set(xlabel="t s", ylabel="m/s", title="velocity error", ylim=(0, 20))
+    fig.suptitle(f"KalmanTracker, sigma = 5 m, 30% of reports missing, seed {seed}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"\nplot: {path}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=100, help="held-out runs for the accuracy table")
@@ -82,6 +123,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=100, help="timed tracker steps per L")
     ap.add_argument("--batch-runs", type=int, default=2000, help="runs for the track_runs throughput row (600 steps, L=4)")
     ap.add_argument("--quick", action="store_true", help="skip the filterpy-backend timings and the big batch")
+    ap.add_argument("--plot", default=None, metavar="PNG", help="also draw one tracked run to this PNG")
     a = ap.parse_args(argv)
 
     print("\n== KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step) ==")
@@ -111,6 +153,8 @@ def main(argv=None) -> int:
         label = f"5 m, {100 * (1 - pd):.0f}% missing"
         print(f"{label:>22} {r['pos']:11.3f} {r['vel']:13.3f} {'':>14} {'':>15}  (tracker, {m_runs} runs, "
               f"steps without all tracks: {r['lost_steps']})")
+    if a.plot:
+        plot_run(a.plot)
     return 0
 
 

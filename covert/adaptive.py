@@ -297,7 +297,7 @@ class Calibrator:
     the runs that certify P_det, and the bound on held-out P_det stays honest.
     """
 
-    def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.95, 0.97, 0.99, 0.995, 1.0),
+    def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99, 0.995, 1.0),
                  dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "", select_frac: float = 1 / 3,
                  p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA):
         from covert.power import safe_power_w

@@ -46,12 +46,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--plots", type=Path, default=None, help="write PNG and CSV figures into this folder")
     parser.add_argument("--figures", choices=("all", "headline"), default="all",
                         help="headline: only L=4, N=25, λ=0.6 and the allocator frontier (a few minutes)")
-    parser.add_argument("--predictors", default=",".join(PREDICTORS), help="comma-separated predictor names")
+    parser.add_argument("--predictors", default="auto",
+                        help="comma-separated predictor names; auto = gkae,lstm_ae,cv,ct,oracle (with "
+                             "--figures all, also every other learned predictor that has a checkpoint)")
     parser.add_argument("--sigma", type=float, default=5.0, help="radar noise of the tracked inputs, m")
     parser.add_argument("--lambda", dest="lambda_", type=float, default=0.6, help="headline descaling factor")
     parser.add_argument("--target", type=float, default=0.01, help="the adaptive allocator's P_det target")
     parser.add_argument("--confidence", type=float, default=0.95,
                         help="confidence of the calibration's P_det bound (0 = plain conformal)")
+    parser.add_argument("--fig6b-runs", type=int, default=400, help="held-out runs per (L, V_max) cell of Fig. 6b")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -214,7 +217,7 @@ def fig6b_rows(args, lam: float, progress: bool) -> list:
         for L in L_SWEEP:
             cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
             name = "gkae" if (v == 20.0 and "gkae" in available(L, 3)) else "oracle"
-            sc = make_scene(cfg, "test", args.runs, args.seed, args.sigma, n_max=25)
+            sc = make_scene(cfg, "test", min(args.runs, args.fig6b_runs), args.seed, args.sigma, n_max=25)
             preds, _ = forecasts([name], [sc], L, 3, cfg)
             true_w = safe_power_w(sc.nodes_p, sc.true_p)
             r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, preds[name][0])))
@@ -325,9 +328,14 @@ def run(args) -> int:
         raise ValueError(f"--target must be in (0, 1), got {args.target}")
     if not 0 <= args.confidence < 1:
         raise ValueError(f"--confidence must be in [0, 1), got {args.confidence}")
-    from predict.registry import NAMES
+    from predict.registry import LEARNED, NAMES, available
 
-    names = [n.strip() for n in args.predictors.split(",") if n.strip()]
+    if args.predictors == "auto":
+        names = list(PREDICTORS)
+        if args.figures == "all":
+            names += [n for n in LEARNED if n not in names and n in available(4, 3)]
+    else:
+        names = [n.strip() for n in args.predictors.split(",") if n.strip()]
     if not names:
         raise ValueError("--predictors is empty; give e.g. gkae,lstm_ae,cv,ct,oracle")
     unknown = [n for n in names if n not in NAMES]

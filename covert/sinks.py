@@ -65,6 +65,15 @@ def plan_payload(plan) -> dict:
             "power_w": round_significant(plan.power_w)}
 
 
+def forecast_payload(fc) -> dict:
+    """`/forecast` payload: `Forecast.to_json()` with the arrays left as numpy arrays (same values,
+    rounded to 0.1 mm), so neither the recorder nor the live summary converts 3·L·H floats."""
+    d = {"t_ns": int(fc.t_ns), "predictor": fc.predictor, "dt_s": float(fc.dt_s), "uav": [int(u) for u in fc.uav],
+         "p_enu_m": np.round(np.asarray(fc.p_enu_m, float), 4),
+         "spread_m": None if fc.spread_m is None else np.round(np.asarray(fc.spread_m, float), 4)}
+    return d
+
+
 def tick_records(tick) -> list[LogRec]:
     """The tick as records in log order: raw datagrams, truth, fixes, tracks, forecast, power,
     frames out, stats."""
@@ -73,9 +82,12 @@ def tick_records(tick) -> list[LogRec]:
     for r in tick.reports:
         fx = location_fix(r)
         out.append(LogRec(fx.topic, fx.t_ns, fx.payload, fx.schema_name, fx.json_schema))
-    for rec in (tick.tracks, tick.forecast):
-        if rec is not None:
-            out.append(LogRec(rec.topic, tick.t_ns, rec.to_json(), rec.schema_name, rec.json_schema))
+    if tick.tracks is not None:
+        tr = tick.tracks
+        out.append(LogRec(tr.topic, tick.t_ns, tr.to_json(), tr.schema_name, tr.json_schema))
+    if tick.forecast is not None:
+        fc = tick.forecast
+        out.append(LogRec(fc.topic, tick.t_ns, forecast_payload(fc), fc.schema_name, fc.json_schema))
     if tick.plan is not None:
         p = tick.plan
         out.append(LogRec(p.topic, tick.t_ns, plan_payload(p), p.schema_name, p.json_schema))
@@ -121,3 +133,45 @@ class SummarySink:
     def write(self, tick) -> None:
         for rec in tick.records:
             self.acc.add(rec.topic, rec.t_ns, rec.payload)
+
+
+class FoxgloveSink:
+    """Serves the log's JSON topics live over the Foxglove WebSocket protocol (foxglove-sdk,
+    `pip install -e '.[live]'`): open Foxglove, connect to ws://HOST:PORT, and the Map panel shows
+    `/uav/<sysid>/fix`. Raw-byte topics (/mavlink/in, /mavlink/out) are not served (the SDK wants a
+    schema for non-JSON encodings, and Foxglove could not decode them anyway)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8765):
+        try:
+            import foxglove
+        except ImportError:
+            raise ValueError("--foxglove needs foxglove-sdk: pip install -e '.[live]'") from None
+        from link.mcap_io import dumps_json
+        self._fx, self._dumps = foxglove, dumps_json
+        try:
+            self.server = foxglove.start_server(name="covert-cu", host=host, port=int(port))
+        except Exception as e:  # noqa: BLE001 -- the SDK raises its own error types for a busy port
+            raise ValueError(f"cannot serve Foxglove WebSocket on {host}:{port}: {e}") from None
+        self.port = self.server.port
+        self._channels: dict[str, object] = {}
+
+    def put(self, rec: LogRec) -> None:
+        if rec.schema_name is None:
+            return
+        ch = self._channels.get(rec.topic)
+        if ch is None:
+            import json
+            schema = self._fx.Schema(name=rec.schema_name, encoding="jsonschema",
+                                     data=json.dumps(rec.json_schema).encode())
+            ch = self._fx.Channel(rec.topic, schema=schema, message_encoding="json")
+            self._channels[rec.topic] = ch
+        ch.log(self._dumps(rec.payload), log_time=int(rec.t_ns))
+
+    def write(self, tick) -> None:
+        for rec in tick.records:
+            self.put(rec)
+
+    def close(self) -> None:
+        for ch in self._channels.values():
+            ch.close()
+        self.server.stop()

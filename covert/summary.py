@@ -163,7 +163,7 @@ class _Scorer:
         self.eps_by_step_n += 1
 
     def _power(self, t_ns, d, nodes) -> None:
-        from covert.detection import detected_run, power_fraction
+        from covert.detection import detected, grid_steps, power_fraction
         from covert.power import safe_power_w
         tx = np.asarray(d["power_w"], float)
         ids = [int(i) for i in d["node"]]
@@ -176,10 +176,11 @@ class _Scorer:
         up = np.where(np.isnan(up), 1e12, up)  # a UAV absent at a step cannot detect anyone then
         true_w = safe_power_w(pos, up, self.cfg.get("p_max_w", 20.0), self.cfg.get("p_det_w", 1e-6),
                               self.cfg.get("eta", 1.0))
+        det = detected(true_w, tx)  # (N, H): P_true < P_tx
         self.det_n += 1
-        self.det_01 += bool(detected_run(true_w, tx, dt_s, grid_s=dt_s))
+        self.det_01 += bool(det.any())  # every plan step (the 0.1 s grid)
         if abs(round(1.0 / dt_s) * dt_s - 1.0) < 1e-9 and H * dt_s >= 1.0 - 1e-9:
-            self.det_1s += bool(detected_run(true_w, tx, dt_s, grid_s=1.0))
+            self.det_1s += bool(det[:, grid_steps(H, dt_s, 1.0)].any())  # the paper's 1 s grid
         self.frac_sum += float(power_fraction(tx, true_w).mean())
         self.frac_n += 1
 
@@ -211,6 +212,8 @@ class SummaryAccumulator:
         self.t_first: int | None = None
         self.t_last: int | None = None
         self.t_first_track: int | None = None
+        self.tick_first: int | None = None
+        self.tick_last: int | None = None
         self.latency: list[float] = []
         self.last_counters: dict = {}
         self.predictor_ticks: Counter = Counter()
@@ -263,6 +266,8 @@ class SummaryAccumulator:
         elif topic == "/nodes":
             self.nodes = {int(i): p for i, p in zip(payload["node"], payload["p_enu_m"])}
         elif topic == "/cu/stats":
+            self.tick_first = t_ns if self.tick_first is None else self.tick_first
+            self.tick_last = t_ns
             self.latency.append(float(payload["latency_ms"]["total_ms"]))
             self.last_counters = payload["counters"]
             if payload.get("positions_tick", 0) > 0:  # the end = the last tick the stream was alive
@@ -320,7 +325,7 @@ class SummaryAccumulator:
         lat = np.asarray(self.latency, float)
         c = self.last_counters
         return {
-            "duration_s": None if self.t_first is None else round((self.t_last - self.t_first) / 1e9, 3),
+            "duration_s": None if self.tick_first is None else round((self.tick_last - self.tick_first) / 1e9, 3),
             "ticks": self.counts["/cu/stats"],
             "frames_in": self.counts["/mavlink/in"],
             "frames_decoded": c.get("decoder_frames"),

@@ -87,10 +87,12 @@ class McapRecorder:
     JSON-serialisable values, stored as the `covert.config` metadata record (each value JSON-encoded).
     chunk_size: bytes of uncompressed messages per chunk at most (default 256 KiB).
     flush_interval_s: wall-clock seconds between flushes (default 1 s).
+    compression: "lz4" (default: half the CPU time of zstd per tick, files ~1.6x larger), "zstd"
+    or "none".
     """
 
     def __init__(self, path, metadata: dict | None = None, chunk_size: int = 256 * 1024,
-                 flush_interval_s: float = 1.0, compression: str = "zstd"):
+                 flush_interval_s: float = 1.0, compression: str = "lz4"):
         if chunk_size < 1024:
             raise ValueError(f"chunk_size must be at least 1024 bytes, got {chunk_size}")
         if not flush_interval_s > 0:

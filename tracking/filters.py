@@ -1,4 +1,4 @@
-"""A bank of independent track filters, vectorised in numpy over filters.
+"""The track filter, vectorised in numpy over many independent filters.
 
 Each filter starts as a constant-velocity (CV) Kalman filter and, after `init_reports`
 reports, becomes a 3-mode IMM of coordinated-turn EKFs (tracking/motion.py):
@@ -10,8 +10,8 @@ every mode, so it cancels from the mode probabilities). The measurement is the E
 IMMEstimator / KalmanFilter step for step; the tests check it against them
 (tracking/reference.py).
 
-Arrays: filters are rows 0..capacity-1; every method takes an index array `idx` (n,) of
-the filters it acts on, with z (n, 3) in m and dt (n,) in s.
+Pure functions over n filters at once: states (n, ...) / (n, M, ...) for the IMM's M modes,
+reports z (n, 3) ENU m, time steps dt (n,) s. tracking/bank.py keeps them per track.
 """
 from __future__ import annotations
 

@@ -12,7 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from covert.commands.run import add_cu_arguments, config_from_args, default_log, make_nodes, run_session
+from covert.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
+                                 run_session)
 
 NAME = "demo"
 HELP = "the whole pipeline with no set-up: a simulated swarm over MAVLink/UDP loopback, the CU against it"
@@ -40,6 +41,7 @@ def run(args) -> int:
     if not args.speedup > 0:
         raise ValueError(f"--speedup must be > 0, got {args.speedup}")
     cfg = config_from_args(args, time_scale=float(args.speedup))
+    fox = foxglove_address(args.foxglove)
     dims = args.sim_dims or cfg.dims
     nodes = make_nodes(cfg)
     log = Path(args.log) if args.log else default_log("demo")
@@ -62,7 +64,7 @@ def run(args) -> int:
           f"lambda {cfg.lambda_:g}; log {log}", flush=True)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        summary = run_session(cfg, source, log, nodes=nodes, quiet=args.quiet, plot=not args.no_plot,
+        summary = run_session(cfg, source, log, nodes=nodes, quiet=args.quiet, plot=not args.no_plot, foxglove=fox,
                               progress_total=int(args.duration * cfg.rate_hz), title="covert demo",
                               run_meta={"command": "demo", "uavs": args.uavs, "sim_dims": dims, "seed": args.seed,
                                         "duration_s": args.duration, "speedup": args.speedup,

@@ -63,6 +63,8 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
                    help=f"radar stand-in position noise, m (default {d.radar_sigma_m:g}; 0 = pass through)")
     g.add_argument("--radar-p-detect", type=float, default=None, help="radar detection probability (default 1)")
     g.add_argument("--radar-seed", type=int, default=None, help="radar noise seed (default 0)")
+    g.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="also serve the topics live over the Foxglove WebSocket (e.g. 8765; needs the 'live' extra)")
     g.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -112,13 +114,24 @@ class _Progress:
             self.bar.close()
 
 
+def foxglove_address(text: str | None):
+    """'[HOST:]PORT' -> (host, port), or None."""
+    if not text:
+        return None
+    host, _, port = str(text).rpartition(":")
+    if not port.isdigit() or not 0 <= int(port) < 65536:
+        raise ValueError(f"--foxglove {text!r}: expected [HOST:]PORT such as 8765 or 0.0.0.0:8765")
+    return host or "127.0.0.1", int(port)
+
+
 def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict | None = None, plot: bool = True,
                 progress_total: int | None = None, quiet: bool = False, title: str = "covert central unit",
-                out=print) -> dict:
+                out=print, foxglove=None) -> dict:
     """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
 
     Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
+    foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
     """
     nodes = nodes if nodes is not None else make_nodes(cfg)
     # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
@@ -133,9 +146,19 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     wall0 = time.perf_counter()
     interrupted = False
     progress = _Progress(progress_total, title, not quiet)
+    fox = None
+    if foxglove is not None:
+        from covert.sinks import FoxgloveSink
+        try:
+            fox = FoxgloveSink(*foxglove)
+        except ValueError:
+            source.close()
+            cu.close()
+            raise
+        out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (open it in Foxglove; Map panel: /uav/*/fix)")
     rec = McapRecorder(log_path, metadata=meta)
     try:
-        sinks = [McapSink(rec), SummarySink(acc)]
+        sinks = [McapSink(rec), SummarySink(acc)] + ([fox] if fox is not None else [])
         started = {"done": False}
 
         class _NodesFirst:  # /nodes once, just before the first tick's records
@@ -160,6 +183,8 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     finally:
         progress.close()
         rec.close()
+        if fox is not None:
+            fox.close()
         source.close()
         cu.close()
     wall = time.perf_counter() - wall0
@@ -212,5 +237,6 @@ def run(args) -> int:
           f"{len(nodes)} nodes, log {log}" + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
     run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
-                plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run")
+                plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run",
+                foxglove=foxglove_address(args.foxglove))
     return 0

@@ -166,7 +166,7 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
     for m in read_log(logs["live"], order="file"):
         offline.add(m.topic, m.t_ns, m.data)
     assert offline.result() == sums["live"]
-    assert sums["live"]["tracking_rmse_m"] is not None and sums["live"]["tracking_rmse_m"] < 10.0
+    assert sums["live"]["tracking_rmse_m"] is not None and sums["live"]["tracking_rmse_m"] < 4.0
     assert sums["live"]["pdet_ticks"] > 0
 
 
@@ -181,3 +181,18 @@ def test_recorded_power_payload_is_the_plans_own_json():
     assert set(got) == set(ref)
     assert np.array_equal(np.asarray(got["power_w"]), np.asarray(ref["power_w"]))
     assert {k: v for k, v in got.items() if k != "power_w"} == {k: v for k, v in ref.items() if k != "power_w"}
+
+
+def test_recorded_forecast_payload_is_the_forecasts_own_json():
+    from covert.sinks import forecast_payload
+    from predict.types import Forecast
+    rng = np.random.default_rng(6)
+    for spread in (None, rng.uniform(0, 50, (3, 20))):
+        fc = Forecast(T0, "gkae", 0.1, (1, 2, 5), rng.uniform(-100, 600, (3, 20, 3)), spread)
+        ref, got = fc.to_json(), forecast_payload(fc)
+        assert set(got) == set(ref)
+        for k in ref:
+            if k in ("p_enu_m", "spread_m") and ref[k] is not None:
+                assert np.array_equal(np.asarray(got[k]), np.asarray(ref[k]))
+            else:
+                assert got[k] == ref[k]

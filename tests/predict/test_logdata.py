@@ -57,3 +57,17 @@ def test_log_without_truth(tmp_path):
         rec.write_json("/nodes", "covert.Nodes", {"type": "object"}, {"t_ns": 1, "node": [], "p_enu_m": []}, 1)
     with pytest.raises(ValueError, match="no /tracks"):
         eval_set_from_log(path)
+
+
+def test_training_reads_a_log(tmp_path):
+    from predict.train import train
+
+    cfg = SwarmConfig()
+    _write_log(tmp_path / "run.mcap", cfg, n=200)
+    ck = train("gkae_paper", minutes=0.2, epochs=3, train_runs=8, windows_per_run=2, val_runs=8,
+               horizon_steps=50, batch_size=16, tau=3, progress=False, logs=[tmp_path / "run.mcap"])
+    n_log = len(eval_set_from_log(tmp_path / "run.mcap", horizon_steps=50, track_future_steps=3))
+    assert ck["data"]["n_train_samples"] == 16 + n_log and ck["data"]["logs"] == [str(tmp_path / "run.mcap")]
+    with pytest.raises(ValueError, match="L=3"):
+        train("gru", n_uavs=3, minutes=0.1, epochs=1, train_runs=4, windows_per_run=1, val_runs=4,
+              horizon_steps=50, progress=False, logs=[tmp_path / "run.mcap"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import jsonschema
 import numpy as np
 import pytest
 
@@ -127,6 +128,8 @@ def test_trackset_json_round_trip(scene_small):
     for k in range(15):
         ts = tr.step(k * DT_NS, truth_reports(k * DT_NS, p[0, k]))
     d = json.loads(json.dumps(ts.to_json()))
+    jsonschema.validate(d, TrackSet.json_schema)
+    assert [t["status"] for t in d["tracks"]] == ["confirmed"] * 4
     back = TrackSet.from_json(d)
     np.testing.assert_allclose(back.positions(), ts.positions())
     assert np.asarray(d["tracks"][0]["cov"]).shape == (6, 6)
@@ -164,3 +167,19 @@ def test_unidentified_target_becomes_an_anonymous_track_despite_clutter(scene_sm
     # the target's first track can be lost once in its start-up (overconfident just after the
     # CV -> IMM switch) and is then started again; clutter confirms none of its own
     assert 1 <= tr.stats["anon_confirmed"] <= 2 and tr.stats["anon_started"] > 100
+
+
+def test_radar_latency_is_compensated_by_prediction(scene_small):
+    """Reports delivered 0.3 s late keep their measurement time: the tracker applies them
+    there and predicts to the tick, so the tracks sit on the UAVs' current positions."""
+    p, _ = scene_small
+    radar = RadarModel(RadarConfig(sigma_m=5.0, latency_s=0.3, seed=9))
+    tr = KalmanTracker()
+    err, lag = [], []
+    for k in range(200):
+        ts = tr.step(k * DT_NS, radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[1, k])))
+        if k >= 60:
+            err.append(np.linalg.norm(ts.positions() - p[1, k], axis=1))
+            lag.append(np.linalg.norm(p[1, k - 3] - p[1, k], axis=1))
+            assert all(t.last_update_ns == (k - 3) * DT_NS for t in ts.tracks)
+    assert np.sqrt(np.mean(np.square(err))) < 4.0 < np.mean(lag)
