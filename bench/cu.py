@@ -111,8 +111,20 @@ def bench_ticks(L: int, N: int, n_ticks: int, warmup: int = 30, record: bool = F
     return np.array(lat), np.array(lat_all), label
 
 
+def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
+    """(checkpoints for CUConfig, label): none if a GKAE for L=4 is shipped; else a quick `covert
+    train` of the default GKAE (same architecture and size, few epochs) so replay runs the GKAE."""
+    if "gkae" in registry.available(4, 3):
+        return (), "gkae (shipped checkpoint)"
+    from covert.cli import main as cli
+    path = Path(folder) / "gkae_L4_3d.pt"
+    cli(["train", "--method", "gkae", "--uavs", "4", "--dims", "3", "--minutes", "1", "--epochs", "2",
+         "--train-runs", "16", "--val-runs", "4", "--windows-per-run", "2", "--out", str(path)])
+    return (str(path),), "gkae (default width, briefly trained here)"
+
+
 def bench_replay(duration_s: float, repeats: int):
-    """Record a 10 Hz L=4 run (the live code path with truth), then time `replay` of it."""
+    """Record a 10 Hz L=4 run (the live code path) with the GKAE, then time `replay` of it."""
     from covert.commands.replay import replay
     from covert.commands.run import run_session
 
@@ -133,12 +145,13 @@ def bench_replay(duration_s: float, repeats: int):
     speeds = []
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "live.mcap"
-        cfg = CUConfig(predictor="gkae")
+        ckpts, label = gkae_checkpoint_l4(d)
+        cfg = CUConfig(predictor="gkae", checkpoints=ckpts)
         run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
         for r in range(repeats):
             s = replay(log, Path(d) / f"replay{r}.mcap", plot=False, quiet=True, printer=lambda *a: None)
             speeds.append(s["duration_s"] / s["wall_s"])
-            served = s["predictor_ticks"]
+            served = f"{label}, ticks served {s['predictor_ticks']}"
     return float(np.median(speeds)), served
 
 

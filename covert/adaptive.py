@@ -11,14 +11,22 @@ the safe power for the worst place in the cylinders:
 
 where ρ̂, ẑ are the horizontal and vertical distances from node n to forecast UAV l. If every UAV
 lies inside its cylinder, no node is detected (triangle inequality), whatever the node's distance.
+Optionally (Margin.v_max_m_s) the UAVs' top speed bounds the late steps too: a UAV inside its
+step-1 cylinder is at step k inside that cylinder grown by v·(k − 1)·dt, so each UAV's distance
+is the larger of the two worst cases (the late margins of a heavy-tailed forecast error are often
+wider than what the UAV can fly).
 
 Calibration (split conformal on validation runs, never test runs): the radii are r_k = α·s_k,
 s_k the q-quantile of the per-step forecast error over validation runs and UAVs (per Δt). For
 each validation run, α*_b is the smallest α at which no node is detected at any step (detection
-can only fall as α grows, so bisection finds it). α is then the smallest value that leaves at most
-c runs detected, with c the largest count whose exact one-sided Clopper-Pearson bound at
-`confidence` stays under the target: with that confidence over the calibration draw, held-out
-P_det ≤ target. confidence=None gives the plain conformal quantile ⌈(n+1)(1 − target)⌉ / n.
+can only fall as α grows; `run_scores` solves for it exactly, per node, UAV and step). α is then
+the smallest value that leaves at most c runs detected, with c the largest count whose exact
+one-sided Clopper-Pearson bound at `confidence` stays under the target: with that confidence over
+the calibration draw, held-out P_det ≤ target. confidence=None gives the plain conformal quantile
+⌈(n+1)(1 − target)⌉ / n. `Calibrator` picks q on one part of the validation runs and α on the rest.
+
+Margins are per step, shared by the UAVs; `worst_case_distance_m` and `run_scores` also take
+per-UAV radii (B, L, H), e.g. from a forecast's spread.
 """
 from __future__ import annotations
 
@@ -35,11 +43,23 @@ from covert.types import Nodes, PowerPlan, check_positions
 _BLOCK_ELEMS = 1 << 19
 
 
-def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m) -> np.ndarray:
+def _reach(H: int, dt_s: float, v_max_m_s: float | None, vz_max_m_s: float):
+    """Horizontal and vertical growth allowed after step 1: v·(k − 1)·dt, (H,) metres."""
+    t = np.arange(H) * dt_s
+    return float(v_max_m_s) * t, float(vz_max_m_s) * t
+
+
+def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: float | None = None,
+                          vz_max_m_s: float = 0.0, dt_s: float = 0.1) -> np.ndarray:
     """Nearest worst-case distance from each node to the UAV cylinders.
 
     nodes_p: (N, 3) or (B, N, 3); uav_p: (L, H, 3) or (B, L, H, 3) ENU m; radius_h_m, radius_z_m:
     (H,), (L, H) or (B, L, H) metres (>= 0). Returns (N, H) or (B, N, H) metres; inf when L = 0.
+
+    v_max_m_s (optional): the UAVs' top speed. A UAV inside its step-1 cylinder cannot then be
+    farther than v·(k − 1)·dt (horizontally; vz_max_m_s vertically) from it at step k, so each
+    UAV's distance is also bounded below by the distance to that grown step-1 cylinder, and the
+    larger of the two lower bounds is used.
     """
     w = check_positions(nodes_p, "node positions")
     u = check_positions(uav_p, "UAV positions")
@@ -57,6 +77,13 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m) -> np.ndarray:
     rz = np.broadcast_to(np.asarray(radius_z_m, float), (B, L, H))
     if np.isnan(rh).any() or np.isnan(rz).any() or (rh < 0).any() or (rz < 0).any():
         raise ValueError("margin radii must be >= 0 metres (no NaN)")
+    reach = v_max_m_s is not None
+    if reach:
+        if not (np.isfinite(v_max_m_s) and v_max_m_s >= 0 and np.isfinite(vz_max_m_s) and vz_max_m_s >= 0):
+            raise ValueError(f"v_max_m_s and vz_max_m_s must be >= 0, got {v_max_m_s}, {vz_max_m_s}")
+        gh, gz = _reach(H, dt_s, v_max_m_s, vz_max_m_s)
+        rh2 = rh[..., :1] + gh  # (B, L, H): the step-1 cylinder grown by the reach
+        rz2 = rz[..., :1] + gz
     N = w.shape[1]
     out = np.empty((B, N, H))
     if L == 0:
@@ -72,7 +99,12 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m) -> np.ndarray:
             rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)  # (b, n, L, H)
             dh = np.maximum(rho - rh[b0:b1, None], 0.0)
             dz = np.maximum(np.abs(diff[..., 2]) - rz[b0:b1, None], 0.0)
-            out[b0:b1, n0:n1] = np.sqrt(np.min(dh * dh + dz * dz, axis=2))
+            d2 = dh * dh + dz * dz  # (b, n, L, H)
+            if reach:
+                dh = np.maximum(rho[..., :1] - rh2[b0:b1, None], 0.0)
+                dz = np.maximum(np.abs(diff[..., :1, 2]) - rz2[b0:b1, None], 0.0)
+                d2 = np.maximum(d2, dh * dh + dz * dz)
+            out[b0:b1, n0:n1] = np.sqrt(np.min(d2, axis=2))
     return out[0] if single else out
 
 
@@ -82,6 +114,8 @@ class Margin:
 
     alpha, scale_h_m, scale_z_m: how they were made (r = alpha · scale); target, confidence,
     quantile, n_runs, predictor: the calibration that chose alpha (None if set by hand).
+    v_max_m_s, vz_max_m_s: the UAVs' top horizontal / vertical speed used as a reach bound
+    (`worst_case_distance_m`); None: no reach bound. Calibrated together with the radii.
     """
 
     dt_s: float
@@ -93,6 +127,8 @@ class Margin:
     quantile: float | None = None
     n_runs: int = 0
     predictor: str = ""
+    v_max_m_s: float | None = None
+    vz_max_m_s: float = 0.0
 
     def __post_init__(self) -> None:
         rh = np.asarray(self.radius_h_m, float).ravel()
@@ -121,13 +157,15 @@ class Margin:
         return {"dt_s": self.dt_s, "radius_h_m": np.round(self.radius_h_m, 4).tolist(),
                 "radius_z_m": np.round(self.radius_z_m, 4).tolist(), "alpha": self.alpha,
                 "target": self.target, "confidence": self.confidence, "quantile": self.quantile,
-                "n_runs": self.n_runs, "predictor": self.predictor}
+                "n_runs": self.n_runs, "predictor": self.predictor, "v_max_m_s": self.v_max_m_s,
+                "vz_max_m_s": self.vz_max_m_s}
 
     @classmethod
     def from_json(cls, d: dict) -> "Margin":
         return cls(float(d["dt_s"]), np.asarray(d["radius_h_m"], float), np.asarray(d["radius_z_m"], float),
                    float(d.get("alpha", 1.0)), d.get("target"), d.get("confidence"), d.get("quantile"),
-                   int(d.get("n_runs", 0)), d.get("predictor", ""))
+                   int(d.get("n_runs", 0)), d.get("predictor", ""), d.get("v_max_m_s"),
+                   float(d.get("vz_max_m_s", 0.0)))
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
@@ -171,7 +209,8 @@ class AdaptiveAllocator:
         """Batched: pred_p (B, L, H, 3), nodes_p (N, 3) or (B, N, 3) -> (B, N, H) watts."""
         H = np.shape(pred_p)[-2]
         rh, rz = self._radii(H, self.margin.dt_s if dt_s is None else dt_s)
-        d = worst_case_distance_m(nodes_p, pred_p, rh, rz)
+        m = self.margin
+        d = worst_case_distance_m(nodes_p, pred_p, rh, rz, m.v_max_m_s, m.vz_max_m_s, m.dt_s)
         return power_from_distance_w(d, self.p_max_w, self.p_det_w, self.eta)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
@@ -216,13 +255,15 @@ def _alpha_bound(rho, zz, a, b, d):
 
 def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: float = 0.1,
                p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
-               chunk_runs: int = 64) -> np.ndarray:
+               v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, chunk_runs: int = 64) -> np.ndarray:
     """Per run: the smallest α at which no node is detected on the grid (exact). (B,)
 
     pred_p, true_p: (B, L, H, 3); nodes_p: (N, 3) or (B, N, 3); s_h, s_z: (H,) or (B, L, H) m.
     Node n is detected at step k iff every UAV's worst-case distance exceeds the true nearest
     distance (and the true safe power is under P_max), i.e. iff α < min_l α_l with α_l from
-    `_alpha_bound`; the run's score is the largest such bound over nodes and grid steps.
+    `_alpha_bound`; the run's score is the largest such bound over nodes and grid steps. With a
+    reach bound (v_max_m_s) a UAV's worst-case distance is the larger of two lower bounds, so
+    its α_l is the larger of the two α's.
     """
     from covert.power import min_distance_m
 
@@ -230,8 +271,11 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
     B, L, H, _ = pred_p.shape
     idx = grid_steps(H, dt_s, grid_s)
     nodes_p = np.broadcast_to(np.asarray(nodes_p, float), (B,) + np.shape(nodes_p)[-2:])
-    sh = np.maximum(np.broadcast_to(np.asarray(s_h, float), (B, L, H))[..., idx], 1e-9)
-    sz = np.maximum(np.broadcast_to(np.asarray(s_z, float), (B, L, H))[..., idx], 1e-9)
+    sh_all = np.maximum(np.broadcast_to(np.asarray(s_h, float), (B, L, H)), 1e-9)
+    sz_all = np.maximum(np.broadcast_to(np.asarray(s_z, float), (B, L, H)), 1e-9)
+    sh, sz = sh_all[..., idx], sz_all[..., idx]
+    if v_max_m_s is not None:
+        gh, gz = (g[idx] for g in _reach(H, dt_s, v_max_m_s, vz_max_m_s))
     d_true = min_distance_m(nodes_p, true_p)[..., idx]  # (B, N, K)
     capped = power_from_distance_w(d_true, p_max_w, p_det_w, eta) >= p_max_w  # never detectable there
     out = np.empty(B)
@@ -240,7 +284,14 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
         diff = pred_p[b0:b1, None, :, idx] - nodes_p[b0:b1, :, None, None, :]  # (b, N, L, K, 3)
         rho = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
         zz = np.abs(diff[..., 2])
-        al = _alpha_bound(rho, zz, sh[b0:b1, None], sz[b0:b1, None], d_true[b0:b1, :, None])
+        dt = d_true[b0:b1, :, None]
+        al = _alpha_bound(rho, zz, sh[b0:b1, None], sz[b0:b1, None], dt)  # (b, N, L, K)
+        if v_max_m_s is not None:
+            d1 = pred_p[b0:b1, None, :, :1] - nodes_p[b0:b1, :, None, None, :]  # (b, N, L, 1, 3)
+            rho1 = np.maximum(np.sqrt(d1[..., 0] ** 2 + d1[..., 1] ** 2) - gh, 0.0)  # (b, N, L, K)
+            z1 = np.maximum(np.abs(d1[..., 2]) - gz, 0.0)
+            a1 = _alpha_bound(rho1, z1, sh_all[b0:b1, None, :, :1], sz_all[b0:b1, None, :, :1], dt)
+            al = np.maximum(al, a1)
         per_nk = np.where(capped[b0:b1], 0.0, al.min(axis=2))  # (b, N, K)
         out[b0:b1] = per_nk.max(axis=(1, 2))
     return out
@@ -277,13 +328,16 @@ def choose_alpha(scores, target: float = 0.01, confidence: float | None = 0.95) 
 
 def calibrate(pred_p, true_p, nodes_p, target: float = 0.01, confidence: float | None = 0.95,
               quantile: float = 0.9, dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "",
-              p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA) -> Margin:
-    """Calibrate per-step margins on validation runs (pred_p, true_p (B, L, H, 3); nodes (B, N, 3))."""
+              p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
+              v_max_m_s: float | None = None, vz_max_m_s: float = 0.0) -> Margin:
+    """Calibrate per-step margins on validation runs (pred_p, true_p (B, L, H, 3); nodes (B, N, 3)).
+    One shape (quantile), all runs for α; `Calibrator` also chooses the shape."""
     s_h, s_z = error_scales(pred_p, true_p, quantile)
-    scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, p_max_w, p_det_w, eta)
+    scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, p_max_w, p_det_w, eta,
+                        v_max_m_s, vz_max_m_s)
     alpha = choose_alpha(scores, target, confidence)
     return Margin(dt_s, alpha * s_h, alpha * s_z, alpha, target, confidence, quantile,
-                  int(np.shape(pred_p)[0]), predictor)
+                  int(np.shape(pred_p)[0]), predictor, v_max_m_s, vz_max_m_s)
 
 
 class Calibrator:
@@ -299,7 +353,8 @@ class Calibrator:
 
     def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99, 0.995, 1.0),
                  dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "", select_frac: float = 1 / 3,
-                 p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA):
+                 p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
+                 v_max_m_s: float | None = None, vz_max_m_s: float = 0.0):
         from covert.power import safe_power_w
 
         pred_p = check_positions(pred_p, "predicted positions")
@@ -315,11 +370,12 @@ class Calibrator:
         self.pred_p, self.nodes_p = pred_p, nodes_p
         self.dt_s, self.grid_s, self.predictor = dt_s, grid_s, predictor
         self.power = (p_max_w, p_det_w, eta)
+        self.reach = (v_max_m_s, vz_max_m_s)
         self.true_w = safe_power_w(nodes_p, true_p, *self.power)
         self.shapes = {}
         for q in quantiles:
             s_h, s_z = error_scales(pred_p[self.A], true_p[self.A], q)
-            scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, *self.power)
+            scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, *self.power, *self.reach)
             self.shapes[q] = (s_h, s_z, scores)
 
     @property
@@ -335,7 +391,8 @@ class Calibrator:
         s_h, s_z, scores = self.shapes[q]
         sl = self.A if split == "A" else self.B
         a = choose_alpha(scores[sl], target, confidence)
-        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores[sl]), self.predictor)
+        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores[sl]), self.predictor,
+                      *self.reach)
 
     def fraction(self, m: Margin, split: str = "A") -> float:
         from covert.detection import power_fraction

@@ -25,7 +25,8 @@ class CUConfig:
     simulation); the CU's clock runs that much faster, so the tracker and predictor see sim time.
     radar_*: the radar stand-in between the receiver and the tracker (sigma 0 and p_detect 1 pass
     reports through unchanged, for SITL or real vehicles). nodes_*: uniform ground nodes unless
-    nodes_file (CSV id,e_m,n_m[,u_m]) is given. margin_file: a calibrated covert.adaptive.Margin
+    nodes_file (CSV id,e_m,n_m[,u_m]) is given. checkpoints: extra checkpoint files of
+    `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
     (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint.
     """
@@ -40,7 +41,9 @@ class CUConfig:
     radar_p_detect: float = 1.0
     radar_seed: int = 0
     predictor: str = "gkae"
+    checkpoints: tuple = ()
     fallback_predictor: str = "ct"
+    torch_threads: int = 1
     allocator: str = "fixed"
     lambda_: float = 0.5
     margin_file: str | None = None
@@ -54,6 +57,7 @@ class CUConfig:
     key: str | None = None
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "checkpoints", tuple(str(c) for c in self.checkpoints))
         checks = [
             (self.rate_hz > 0, f"rate_hz must be > 0 ticks per second, got {self.rate_hz}"),
             (int(self.horizon_steps) >= 1, f"horizon_steps must be >= 1, got {self.horizon_steps}"),
@@ -92,6 +96,8 @@ class CUConfig:
         if unknown:
             raise ValueError(f"unknown configuration key(s) {unknown}; expected some of {sorted(names)}")
         d = dict(d)
+        if "checkpoints" in d:
+            d["checkpoints"] = tuple(str(c) for c in (d["checkpoints"] or ()))
         if d.get("key") == "<given>":
             d["key"] = None
         return cls(**d)

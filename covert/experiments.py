@@ -40,7 +40,8 @@ _NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
 
 def add_arguments(parser) -> None:
     parser.add_argument("--runs", type=int, default=500, help="held-out test runs (default 500)")
-    parser.add_argument("--val-runs", type=int, default=2000, help="validation runs for margins and calibrated λ")
+    parser.add_argument("--val-runs", type=int, default=3000,
+                        help="validation runs for margins and calibrated λ (a third choose the margin's shape)")
     parser.add_argument("--seed", type=int, default=0, help="base seed of the test/validation seed blocks (0..9)")
     parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, default=None, help="write PNG and CSV figures into this folder")
@@ -50,7 +51,8 @@ def add_arguments(parser) -> None:
                         help="comma-separated predictor names; auto = gkae,lstm_ae,cv,ct,oracle (with "
                              "--figures all, also every other learned predictor that has a checkpoint)")
     parser.add_argument("--sigma", type=float, default=5.0, help="radar noise of the tracked inputs, m")
-    parser.add_argument("--lambda", dest="lambda_", type=float, default=0.6, help="headline descaling factor")
+    parser.add_argument("--lambda", dest="lambda_", metavar="LAMBDA", type=float, default=0.6,
+                        help="headline descaling factor, in (0, 1]")
     parser.add_argument("--target", type=float, default=0.01, help="the adaptive allocator's P_det target")
     parser.add_argument("--confidence", type=float, default=0.95,
                         help="confidence of the calibration's P_det bound (0 = plain conformal)")
@@ -128,9 +130,12 @@ def _bar(it, progress, desc):
     return tqdm(it, desc=desc, unit="step")
 
 
-def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: bool) -> tuple[dict, list, list]:
+def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: bool,
+                 v_max_m_s: float | None = None) -> tuple[dict, list, list]:
     """Fixed λ, calibrated fixed λ and the adaptive allocator at N = 25 for every predictor;
-    the frontier rows for FRONTIER_PREDICTORS. Returns (summary, headline rows, frontier rows)."""
+    the frontier rows for FRONTIER_PREDICTORS. Returns (summary, headline rows, frontier rows).
+    v_max_m_s: the swarm's top speed, the adaptive margins' reach bound (Algorithm 1 never
+    changes altitude, so the vertical reach is 0)."""
     lam = check_lambda(args.lambda_)
     conf = args.confidence if args.confidence > 0 else None
     n = 25
@@ -146,13 +151,14 @@ def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: 
         lam_c = calibrated_lambda(true_v, hat_v, args.target, conf)
         summary["fixed_calibrated"][name] = {"lambda": lam_c, "target": args.target,
                                              **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
-        cal = Calibrator(pv, val.true_p, vn, predictor=name)
+        cal = Calibrator(pv, val.true_p, vn, predictor=name, v_max_m_s=v_max_m_s, vz_max_m_s=0.0)
         margin = cal.margin(args.target, conf)
         tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
         if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
             args.plots.mkdir(parents=True, exist_ok=True)
             margin.save(args.plots / f"margin_{name}.json")
         summary["adaptive"][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
+                                     "v_max_m_s": margin.v_max_m_s,
                                      "alpha": margin.alpha, "val_runs": margin.n_runs,
                                      "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
                                      **metrics(true_t, tx, tn, net_cfg)}
@@ -349,7 +355,7 @@ def run(args) -> int:
     raw, missing = forecasts(names, [test, val], 4, 3, cfg)
     preds = {k: tuple(v) for k, v in raw.items()}
     net_cfg = network.NetworkConfig()
-    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress)
+    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s)
     f5 = f6a = f6b = None
     if args.figures == "all":
         f5 = fig5_rows(test, preds, args.lambda_)

@@ -76,10 +76,11 @@ def _optional(module: str, missing: list[str]):
 class PredictorSelector:
     """The predictor for L tracked UAVs: `name` where it exists for that L and dims, else `fallback`.
 
-    Instances are cached per (name, L). `label(L)` is what goes in `/forecast` and the summary.
+    Instances are cached per (name, L); the name returned with each is what goes in `/forecast`
+    and the summary.
     """
 
-    def __init__(self, name: str, dims: int, fallback: str = "ct", registry=None, horizon_steps: int = 100):
+    def __init__(self, name: str, dims: int, fallback: str = "ct", registry=None, checkpoints=()):
         self.registry = registry or importlib.import_module("predict.registry")
         if name not in self.registry.NAMES:
             raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(self.registry.NAMES)}")
@@ -88,19 +89,55 @@ class PredictorSelector:
                              f"{', '.join(self.registry.PHYSICAL)}")
         self.name, self.dims, self.fallback = name, int(dims), fallback
         self._cache: dict[tuple[str, int], object] = {}
+        self._choice: dict[int, str] = {}
+        self.errors: dict[int, str] = {}  # L -> why the requested predictor could not serve it
+        for path in checkpoints:  # extra checkpoints of `name`, each serving its own L
+            from predict.checkpoint import load_predictor
+            pred = load_predictor(path, dims=self.dims)
+            if pred.method != name:
+                raise ValueError(f"checkpoint {path} holds {pred.method!r}, not the predictor {name!r}")
+            self._cache[(name, pred.n_uavs)] = self._warm(pred, pred.n_uavs)
+            self._choice[pred.n_uavs] = name
 
     def choose(self, n_uavs: int) -> str:
         L = max(1, int(n_uavs))
-        return self.name if self.name in self.registry.available(L, self.dims) else self.fallback
+        if L not in self._choice:  # checkpoints do not appear mid-run: look once per L
+            self._choice[L] = self.name if self.name in self.registry.available(L, self.dims) else self.fallback
+        return self._choice[L]
 
     def get(self, n_uavs: int):
-        """(predictor, label) for L = n_uavs."""
+        """(predictor, label) for L = n_uavs. A checkpoint that cannot be loaded (corrupt, made for
+        other dims) is reported once in `errors` and the fallback serves that L from then on."""
         L = max(1, int(n_uavs))
         name = self.choose(L)
         key = (name, L)
         if key not in self._cache:
-            self._cache[key] = self.registry.get_predictor(name, n_uavs=L, dims=self.dims)
+            try:
+                self._cache[key] = self._warm(self.registry.get_predictor(name, n_uavs=L, dims=self.dims), L)
+            except (ValueError, FileNotFoundError) as e:
+                if name == self.fallback:
+                    raise
+                self.errors[L] = f"{name} for L={L}: {e}"
+                self._choice[L] = self.fallback
+                return self.get(L)
         return self._cache[key], name
+
+    def fallback_for(self, n_uavs: int):
+        """(the fallback predictor for L, its name), cached like the others."""
+        L = max(1, int(n_uavs))
+        key = (self.fallback, L)
+        if key not in self._cache:
+            self._cache[key] = self.registry.get_predictor(self.fallback, n_uavs=L, dims=self.dims)
+        return self._cache[key], self.fallback
+
+    @staticmethod
+    def _warm(pred, L: int):
+        """One throw-away batch, so the first real tick does not pay torch's first-call set-up."""
+        if hasattr(pred, "model"):
+            z = np.zeros((1, 8, L, 3))
+            z[..., 0] = np.arange(L) * 50.0
+            pred.predict_batch(z, z + 1.0, 10)
+        return pred
 
 
 class CentralUnit:
@@ -138,7 +175,12 @@ class CentralUnit:
             tcfg = tmod.TrackerConfig(sigma_m=max(cfg.radar_sigma_m, 0.5))
             tracker = tmod.KalmanTracker(tcfg)
         if _optional("predict.registry", missing) is not None:
-            predictors = PredictorSelector(cfg.predictor, cfg.dims, cfg.fallback_predictor)
+            if cfg.predictor not in ("cv", "ct", "oracle"):  # a learned model: torch is in use
+                import torch
+                # a tiny model per tick: more threads only add hand-off latency (and the CPU is shared)
+                torch.set_num_threads(int(cfg.torch_threads))
+            predictors = PredictorSelector(cfg.predictor, cfg.dims, cfg.fallback_predictor,
+                                           checkpoints=cfg.checkpoints)
         if nodes is not None:
             if cfg.allocator == "fixed":
                 pmod = _optional("covert.power", missing)
@@ -232,7 +274,7 @@ class CentralUnit:
             # A learned model refused these tracks (e.g. out of its range): the fallback serves,
             # and the tick's label and counters say so.
             self.counters["predict_errors"] += 1
-            pred, label = self.predictors.registry.get_predictor(self.predictors.fallback), self.predictors.fallback
+            pred, label = self.predictors.fallback_for(len(tracks.tracks))
             fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
         if fc.predictor != label and not fc.predictor.startswith(label + ":"):
             fc = dataclasses.replace(fc, predictor=label)

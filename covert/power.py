@@ -25,7 +25,7 @@ ETA = 1.0  # Table III: air-ground path-loss exponent
 N0_DBM_HZ = -174.0  # Table III: noise spectral density
 LAMBDA = 0.5  # Table III: descaling factor
 
-_BLOCK_ELEMS = 1 << 17  # distances per block (~1 MiB of float64): fits in L2, measured fastest
+_BLOCK_ELEMS = 1 << 17  # distances per block of runs (~1 MiB of float64): fits in L2
 
 
 def check_power_params(p_max_w: float, p_det_w: float, eta: float) -> None:
@@ -91,15 +91,17 @@ def min_distance_m(nodes_p, uav_p) -> np.ndarray:
             a = A if shared else A[b0:b1]
             d2 = np.matmul(a, M[b0:b1])  # (cb, N, L·H)
             np.min(d2.reshape(b1 - b0, N, L, H), axis=2, out=out[b0:b1])
-    else:  # one big run: blocks of nodes
-        cn = max(1, _BLOCK_ELEMS // (L * H))
-        buf = np.empty((cn, L * H))
+    else:  # one big run: blocks of 16 nodes, laid out (L, n, H) so the minimum runs over long rows
+        cn = 16
+        Ml = np.ascontiguousarray(M.reshape(B, 5, L, H).transpose(0, 2, 1, 3))  # (B, L, 5, H)
+        buf = np.empty((L, cn, H))
         for b in range(B):
             a_all = A[0] if shared else A[b]
             for n0 in range(0, N, cn):
                 n1 = min(N, n0 + cn)
-                d2 = np.matmul(a_all[n0:n1], M[b], out=buf[: n1 - n0])  # (cn, L·H)
-                np.min(d2.reshape(n1 - n0, L, H), axis=1, out=out[b, n0:n1])
+                d2 = buf if n1 - n0 == cn else np.empty((L, n1 - n0, H))
+                np.matmul(a_all[None, n0:n1], Ml[b], out=d2)  # (L, n, H)
+                np.min(d2, axis=0, out=out[b, n0:n1])
     np.maximum(out, 0.0, out=out)  # rounding can make d² of a coincident pair slightly negative
     np.sqrt(out, out=out)
     return out.reshape(batch + (N, H))

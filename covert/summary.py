@@ -342,6 +342,7 @@ class SummaryAccumulator:
             **sc,
             "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+            "predictor": self.cfg.get("predictor"),
             "predictor_ticks": dict(sorted(self.predictor_ticks.items())),
             "ticks_with": {t: self.counts[t] for t in ("/tracks", "/forecast", "/power", "/cu/stats")},
         }
@@ -368,7 +369,10 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
         (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over {s.get('pdet_ticks')} plans"),
         ("mean used power fraction", _fmt(s.get("power_fraction"), ".3f")),
         ("tick latency p50 / p99", f"{_fmt(s.get('latency_p50_ms'), '.2f')} / {_fmt(s.get('latency_p99_ms'), '.2f')} ms"),
-        ("predictor per tick", ", ".join(f"{k}: {v}" for k, v in pt.items()) or "none"),
+        ("predictor per tick", ", ".join(
+            f"{k}: {v}" + (f" (fallback: no {s['predictor']} for that L)" if s.get("predictor") and
+                            k != s["predictor"] and not k.startswith(s["predictor"] + ":") else "")
+            for k, v in pt.items()) or "none"),
     ]
     w = max(len(r[0]) for r in rows)
     lines = [title, "-" * (w + 40)] + [f"{k:<{w}}  {v}" for k, v in rows]

@@ -61,6 +61,6 @@ def load_predictor(path, n_uavs: int | None = None, dims: int | None = None) -> 
         norm = Normaliser.from_state(ckpt["normalisation"])
     except (RuntimeError, TypeError, KeyError) as e:
         raise ValueError(f"checkpoint {path} does not rebuild its model: {e}") from e
-    info = {k: ckpt.get(k) for k in ("epochs", "epochs_by_phase", "best_val_eps_m2", "train_seconds", "data")}
+    info = {k: ckpt.get(k) for k in ("epochs", "epochs_by_phase", "best_val_eps_m2", "train_seconds", "data", "features")}
     return LearnedPredictor(ckpt["method"], model, norm, int(data["dims"]), int(data["n_uavs"]),
                             int(ckpt["horizon_steps"]), float(ckpt["dt_s"]), ckpt.get("val_rmse_by_step"), info)

@@ -18,8 +18,10 @@ import numpy as np
 import torch
 
 
-def node_features(hist_p, hist_v, dims: int, feat_steps: int, use_velocity: bool) -> np.ndarray:
-    """hist_p, hist_v: (B, W, L, 3) -> (B, L, F) raw features (W >= feat_steps is cut, smaller padded)."""
+def node_features(hist_p, hist_v, dims: int, feat_steps: int, use_velocity: bool, centroid: bool = False) -> np.ndarray:
+    """hist_p, hist_v: (B, W, L, 3) -> (B, L, F) raw features (W >= feat_steps is cut, smaller padded).
+    centroid=True gives the latest position relative to the swarm's horizontal centroid (x, y;
+    z stays absolute), so the features do not change under a horizontal shift of the swarm."""
     W = hist_p.shape[1]
     if W < feat_steps:  # pad by repeating the oldest tick
         pad = feat_steps - W
@@ -28,7 +30,11 @@ def node_features(hist_p, hist_v, dims: int, feat_steps: int, use_velocity: bool
     hp = hist_p[:, -feat_steps:, :, :dims]
     hv = hist_v[:, -feat_steps:, :, :dims]
     p0, v0 = hp[:, -1], hv[:, -1]  # (B, L, d)
-    parts = [p0, v0] if use_velocity else [p0]
+    p_in = p0
+    if centroid:
+        p_in = p0.copy()
+        p_in[..., :2] -= p0[..., :2].mean(axis=1, keepdims=True)
+    parts = [p_in, v0] if use_velocity else [p_in]
     for w in range(feat_steps - 2, -1, -1):  # newest older tick first
         parts.append(hp[:, w] - p0)
         if use_velocity:
@@ -55,12 +61,18 @@ class Normaliser:
     res_std: np.ndarray
 
     @classmethod
-    def fit(cls, feats: np.ndarray, residual: np.ndarray) -> "Normaliser":
-        """feats (B, L, F) training features; residual (B, L, H+1, d) true − base on training data."""
+    def fit(cls, feats: np.ndarray, residual: np.ndarray, isotropic_dims: int = 0) -> "Normaliser":
+        """feats (B, L, F) training features; residual (B, L, H+1, d) true − base on training data.
+        isotropic_dims=d: features are groups of d-vectors whose (x, y) get mean 0 and one pooled
+        std, so a rotation about z commutes with the normalisation (for rotation augmentation)."""
         f = feats.reshape(-1, feats.shape[-1])
-        std = f.std(axis=0)
+        mean, std = f.mean(axis=0), f.std(axis=0)
+        if isotropic_dims:
+            for g in range(0, f.shape[1], isotropic_dims):
+                mean[g:g + 2] = 0.0
+                std[g:g + 2] = np.sqrt(np.mean(f[:, g:g + 2] ** 2))
         res = np.sqrt(np.mean(residual**2, axis=(0, 1, 3)))
-        return cls(f.mean(axis=0), np.where(std < 1e-6, 1.0, std), np.maximum(res, 1e-3))
+        return cls(mean, np.where(std < 1e-6, 1.0, std), np.maximum(res, 1e-3))
 
     def to_state(self) -> dict:
         return {k: torch.as_tensor(np.asarray(getattr(self, k), np.float32)) for k in ("feat_mean", "feat_std", "res_std")}
@@ -79,3 +91,13 @@ def adjacency(hist_p, dims: int, radius_m: float) -> np.ndarray:
     d = np.sqrt(np.sum((p[:, :, None] - p[:, None, :]) ** 2, -1))
     a = (d <= radius_m) & ~np.eye(p.shape[1], dtype=bool)[None]
     return a.astype(np.float32)
+
+
+def rotate_xy(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, d: int) -> torch.Tensor:
+    """Rotate every d-vector group of the last axis about z: x (..., n·d); cos, sin broadcast to
+    x[..., 0] (e.g. (B, 1, 1) for a per-sample angle). Returns a new tensor."""
+    g = x.unflatten(-1, (-1, d))  # (..., n, d)
+    c, s = cos[..., None], sin[..., None]
+    x0, x1 = g[..., 0], g[..., 1]
+    out = torch.cat([torch.stack([c * x0 - s * x1, s * x0 + c * x1], -1), g[..., 2:]], -1)
+    return out.flatten(-2)

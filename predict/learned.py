@@ -51,12 +51,13 @@ class LearnedPredictor(BatchPredictor):
         self.params = n_params(model)
         self.epochs = int(self.info.get("epochs", 0))
         self.fallbacks = 0  # forecasts served by constant velocity because L differed
+        self.centroid = bool((self.info.get("features") or {}).get("centroid", False))
 
     def inputs(self, hist_p, hist_v):
         """Model inputs as tensors: GKAE (x (B,L,F), a (B,L,L)); recurrent (x (B,W,L·2d),)."""
         r, d = self.recipe, self.dims
         if r["kind"] == "gkae":
-            f = self.norm.norm(node_features(hist_p, hist_v, d, r["feat_steps"], r["use_velocity"]))
+            f = self.norm.norm(node_features(hist_p, hist_v, d, r["feat_steps"], r["use_velocity"], self.centroid))
             return torch.from_numpy(f), torch.from_numpy(adjacency(hist_p, d, EDGE_RADIUS_M))
         W = self.window_steps
         hp, hv = hist_p[:, -W:], hist_v[:, -W:]
@@ -64,7 +65,10 @@ class LearnedPredictor(BatchPredictor):
             pad = W - hp.shape[1]
             hp = np.concatenate([np.repeat(hp[:, :1], pad, 1), hp], 1)
             hv = np.concatenate([np.repeat(hv[:, :1], pad, 1), hv], 1)
-        x = np.concatenate([hp[..., :d], hv[..., :d]], -1)  # (B, W, L, 2d)
+        pos = hp[..., :d].copy()
+        if self.centroid:  # relative to the latest horizontal centroid, as node_features
+            pos[..., :2] -= hp[:, -1:, :, :2].mean(axis=2, keepdims=True)
+        x = np.concatenate([pos, hv[..., :d]], -1)  # (B, W, L, 2d)
         x = (x - self.norm.feat_mean[: 2 * d]) / self.norm.feat_std[: 2 * d]
         return (torch.from_numpy(x.reshape(x.shape[0], W, -1).astype(np.float32)),)
 

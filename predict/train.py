@@ -45,6 +45,41 @@ def _val_eps(pred: LearnedPredictor, val) -> tuple[float, np.ndarray]:
     return float(e[:, whole_second_steps(e.shape[1], pred.dt_s)].mean()), np.sqrt(e.mean(0))
 
 
+class _Augmenter:
+    """Random rotation about z (per sample) and random UAV order (per batch) of normalised inputs
+    and scaled targets; valid because features are d-vector groups with isotropic x, y scaling."""
+
+    def __init__(self, d: int, n_uavs: int, seed: int) -> None:
+        self.d, self.L = d, n_uavs
+        self.g = torch.Generator().manual_seed(seed + 12345)
+
+    def __call__(self, inputs, y, layout: str):
+        from predict.features import rotate_xy
+        b = inputs[0].shape[0]
+        th = torch.rand(b, generator=self.g) * (2 * np.pi)
+        c, s = torch.cos(th), torch.sin(th)
+        perm = torch.randperm(self.L, generator=self.g)
+        d = self.d
+        if layout == "gkae":  # x (b, L, F), a (b, L, L); y (b, L, ..., d)
+            x, a = inputs
+            x = rotate_xy(x, c[:, None], s[:, None], d)[:, perm]
+            a = a[:, perm][:, :, perm]
+            inputs = (x, a)
+        elif layout == "gkae_seq":  # x (b, T, L, F), a (b, T, L, L)
+            x, a = inputs
+            x = rotate_xy(x, c[:, None, None], s[:, None, None], d)[:, :, perm]
+            inputs = (x, a[:, :, perm][:, :, :, perm])
+        else:  # recurrent: x (b, W, L·2d)
+            (x,) = inputs
+            x = rotate_xy(x, c[:, None], s[:, None], d)
+            x = x.unflatten(-1, (self.L, 2 * d))[:, :, perm].flatten(-2)
+            inputs = (x,)
+        if y is not None:
+            shape = (b,) + (1,) * (y.dim() - 2)
+            y = rotate_xy(y, c.view(shape), s.view(shape), d)[:, perm]
+        return inputs, y
+
+
 class _Budget:
     def __init__(self, seconds: float, epochs: int) -> None:
         self.t_end, self.epochs = time.monotonic() + seconds, max(1, int(epochs))
@@ -56,10 +91,13 @@ class _Budget:
 def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, minutes: float = 5.0,
           epochs: int = 400, seed: int = 0, train_runs: int = 4000, windows_per_run: int = 8,
           val_runs: int = 400, horizon_steps: int = 100, batch_size: int = 256, lr: float = 2e-3,
-          tau: int = 10, progress: bool = True, swarm_cfg: SwarmConfig | None = None, logs=()) -> dict:
+          tau: int = 10, progress: bool = True, swarm_cfg: SwarmConfig | None = None, logs=(),
+          augment: bool = False) -> dict:
     """Train `method`; return the checkpoint dict (see predict.checkpoint). Stops at `epochs` or
     `minutes` (data generation included), whichever comes first. `logs`: recorded CU logs (MCAP
-    with /tracks and /truth) whose windows are added to the simulated training set."""
+    with /tracks and /truth) whose windows are added to the simulated training set.
+    augment: centroid-relative features and, per batch, a random rotation about z and a random
+    UAV order (exact symmetries of the swarm dynamics), in every phase."""
     if method not in RECIPES:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(RECIPES)}")
     if dims not in (2, 3):
@@ -86,15 +124,17 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
     val_set = make_eval_set(cfg, va_seeds, sigma_m, horizon_steps, WINDOW_STEPS)
     dt = cfg.dt_s
     # --- normalisation from the training set only
-    feats = node_features(train_set.hist_p, train_set.hist_v, dims, r["feat_steps"], r["use_velocity"])
+    feats = node_features(train_set.hist_p, train_set.hist_v, dims, r["feat_steps"], r["use_velocity"], augment)
     base = base_forecast(train_set.hist_p, train_set.hist_v, horizon_steps, dt, r["use_velocity"])
     truth = np.concatenate([train_set.true_p0[:, :, None], train_set.future_p], 2)  # (N, L, H+1, 3)
     residual = (truth - base)[..., :dims]
-    norm = Normaliser.fit(feats, residual)
+    norm = Normaliser.fit(feats, residual, isotropic_dims=dims if augment else 0)
     del base, truth
     kind, mcfg = _model_config(method, n_uavs, dims, feats.shape[-1], horizon_steps)
     model = build_model(kind, mcfg)
     pred = LearnedPredictor(method, model, norm, dims, n_uavs, horizon_steps, dt)
+    pred.centroid = augment
+    aug = _Augmenter(dims, n_uavs, seed) if augment else None
     # tensors for the end-to-end loss: y target = residual / s_k, k = 0..H
     s = norm.res_std.astype(np.float32)
     y_all = torch.from_numpy((residual / s[None, None, :, None]).astype(np.float32))  # (N, L, H+1, d)
@@ -131,9 +171,11 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
         bud = _Budget(fr[0] * remaining, max(1, round(fr[0] * epochs)))
         while bud.more(ep_by_phase[0]):
             for idx in batches():
-                x, a = inputs_all[0][idx], inputs_all[1][idx]
+                x, a, yt = inputs_all[0][idx], inputs_all[1][idx], y_all[idx, :, 0]
+                if aug:
+                    (x, a), yt = aug((x, a), yt, "gkae")
                 out0 = model.graph_decoder(model.graph_encoder(x, a))  # (b, L, d)
-                loss = torch.mean((out0 - y_all[idx, :, 0]) ** 2)
+                loss = torch.mean((out0 - yt) ** 2)
                 opt.zero_grad(); loss.backward(); opt.step()  # noqa: E702
             ep_by_phase[0] += 1
             if bar:
@@ -144,7 +186,8 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
         from predict.features import adjacency
         # node features and adjacency of the tracked graphs at t + Δt, Δt = 0..tau: (N, tau+1, L, F)
         fut_x = torch.from_numpy(np.stack([norm.norm(node_features(
-            seq_p[:, d:d + WINDOW_STEPS], seq_v[:, d:d + WINDOW_STEPS], dims, r["feat_steps"], r["use_velocity"]))
+            seq_p[:, d:d + WINDOW_STEPS], seq_v[:, d:d + WINDOW_STEPS], dims, r["feat_steps"], r["use_velocity"],
+            augment))
             for d in range(tau + 1)], 1))
         fut_a = torch.from_numpy(np.stack([adjacency(seq_p[:, d:d + WINDOW_STEPS], dims, 500.0)
                                            for d in range(tau + 1)], 1))
@@ -156,6 +199,8 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
             for idx in batches():
                 with torch.no_grad():
                     xb, ab = fut_x[idx], fut_a[idx]  # (b, tau+1, L, F), (b, tau+1, L, L)
+                    if aug:
+                        (xb, ab), _ = aug((xb, ab), None, "gkae_seq")
                     b_, t_ = xb.shape[:2]
                     hs = model.embed(xb.flatten(0, 1), ab.flatten(0, 1)).view(b_, t_, -1)  # (b, tau+1, L·G)
                 zs = model.advance(model.koopman_encoder(hs[:, 0]), tau)  # (b, tau+1, M)
@@ -182,8 +227,11 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
             for g in opt.param_groups:
                 g["lr"] = lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * frac)))
             steps = np.arange(1 + rng.integers(stride), horizon_steps + 1, stride)
-            y = pred.model_outputs(tuple(t[idx] for t in inputs_all), horizon_steps, steps)  # (b, S, L, d)
-            tgt = y_all[idx][:, :, steps].transpose(1, 2)  # (b, S, L, d)
+            inp, tgt = tuple(t[idx] for t in inputs_all), y_all[idx][:, :, steps]  # tgt (b, L, S, d)
+            if aug:
+                inp, tgt = aug(inp, tgt, "gkae" if is_gkae else "seq")
+            y = pred.model_outputs(inp, horizon_steps, steps)  # (b, S, L, d)
+            tgt = tgt.transpose(1, 2)  # (b, S, L, d)
             w = w_step[steps][None, :, None, None]
             loss = torch.mean(((y - tgt) * w) ** 2)
             opt.zero_grad(); loss.backward()  # noqa: E702
@@ -216,6 +264,7 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
         "val_rmse_by_step": torch.as_tensor(best["rmse"], dtype=torch.float32),
         "train_seconds": float(time.monotonic() - t_start),
         "params": n_params(model),
+        "features": {"centroid": bool(augment), "augment": bool(augment)},
         "training": {"minutes": float(minutes), "epochs_asked": int(epochs), "batch_size": batch_size, "lr": lr,
                      "tau": tau, "phases": list(fr), "end_to_end_finetune": is_gkae},
     }

@@ -2,7 +2,9 @@
 
 Same motion model, tuning and start-up as the live `KalmanTracker` (both use
 tracking/filters.py), vectorised over every (run, UAV) filter: B runs x L UAVs filters step
-together through T regular samples.
+together through T regular samples. With `TrackerConfig.swarm_aware` the L UAVs of a run are
+one swarm: each prediction steers by the Couzin rule on the run's estimates at the previous
+sample (tracking/steering.py), as the live tracker does with its identified tracks.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import numpy as np
 
 from tracking import filters as fl
 from tracking import motion as mo
+from tracking import steering
 from tracking.config import TrackerConfig
 
 
@@ -69,7 +72,7 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
     if progress:
         from tqdm import tqdm
         steps = tqdm(steps, desc="track_runs", unit="step")
-    x = P = mu = xv = Pv = None
+    x = P = mu = xv = Pv = pv = C = None
     xcv, Pcv = None, None
     for k in steps:
         z = z_all[:, k].reshape(N, 3)
@@ -81,7 +84,11 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
         else:
             if k == cfg.init_reports:
                 x, P, mu, xv, Pv = fl.imm_start(cfg, xcv, Pcv)
-            x, P, cbar = fl.imm_predict(cfg, x, P, mu, dt)
+            steer = None
+            if cfg.swarm_aware:   # each run is one swarm: the rule on the estimates at the last sample
+                phi_des, var_des = steering.steer_inputs(cfg, pv.reshape(B, L, 6), C.reshape(B, L, 6, 6))
+                steer = (phi_des.reshape(N), var_des.reshape(N), np.ones(N, bool))
+            x, P, cbar = fl.imm_predict(cfg, x, P, mu, dt, steer)
             x, P, mu = fl.imm_update(cfg, x, P, cbar, z)
             xv, Pv = fl.vert_predict(cfg, xv, Pv, dt)
             xv, Pv = fl.vert_update(cfg, xv, Pv, z)

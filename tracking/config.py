@@ -8,6 +8,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from link.swarm import SwarmConfig
+
+_SWARM = SwarmConfig()   # the paper's Couzin zones (Table III), the defaults of the swarm-aware mode
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -16,6 +20,15 @@ class TrackerConfig:
     Motion model (tracking/motion.py): state [x, y, speed, heading, turn_rate, z, vz] (ENU m,
     m/s, rad, rad/s, m, m/s). Three IMM modes: a free coordinated turn (turn rate a first-order
     Gauss-Markov process towards 0) and two turns held at +/- omega_max_rad_s.
+
+    Swarm-aware mode (`swarm_aware`, tracking/steering.py): the central unit tracks the whole
+    swarm, and under the paper's Couzin rule (link/swarm.py) each UAV turns towards
+    v_des = v_i + sum_rep (u_i - u_j) - sum_att (u_i - u_j) at up to omega_max. With it on,
+    IMM mode 0 is a 'steered' turn whose turn rate is that rule applied to the other tracks'
+    current estimates (zones `r_rep_m`, `r_ori_m`, `r_att_m`, distances in `swarm_dims`), with
+    the uncertainty of the estimates carried into the turn rate. It applies to identified tracks
+    (sysid >= 1); anonymous tracks keep the free mode. Turn it off (swarm_aware=False: mode 0 is
+    the free turn again) for vehicles that do not fly the rule (SITL missions, real aircraft).
 
     Track management (tracking/tracker.py): a track starts on a UAV's first report with a
     constant-velocity filter, switches to the IMM after `init_reports` reports, is 'coasting'
@@ -30,7 +43,7 @@ class TrackerConfig:
     tau_omega_free_s: float = 0.3         # free-mode turn rate: Gauss-Markov time constant, s
     sigma_omega_free_rad_s: float = 0.1   # ... and its stationary std, rad/s
     sigma_omega_sat_rad_s: float = 0.003  # turn-rate spread in the saturated modes, rad/s
-    q_vz_m2_s3: float = 1e-4              # vertical white-noise acceleration, (m/s)^2/s (altitude held)
+    q_vz_m2_s3: float = 1e-5              # vertical white-noise acceleration, (m/s)^2/s (altitude held)
     tau_sat_s: float = 7.0                # mean time in a saturated turn, s
     tau_free_s: float = 1.7               # mean time in the free mode, s
     p_flip: float = 0.7                   # share of leaving a saturated turn straight into the opposite one
@@ -46,12 +59,20 @@ class TrackerConfig:
     confirm_window: int = 5               # ... within this many of their first steps; a confirmed
     keep_hits: int = 2                    # anonymous track is dropped with fewer hits in its last window
     max_speed_m_s: float = 40.0           # anonymous tracks: a report farther than this speed allows is not theirs
+    swarm_aware: bool = True              # IMM mode 0 steered by the Couzin rule on the joint track state
+    r_rep_m: float = _SWARM.r_rep_m       # Couzin repulsion radius, m
+    r_ori_m: float = _SWARM.r_ori_m       # orientation radius, m
+    r_att_m: float = _SWARM.r_att_m       # attraction radius, m
+    swarm_dims: int = _SWARM.dims         # 3: zone distances in 3D, 2: horizontal only
+    sigma_steer_rad_s: float = 0.003      # steered mode: turn-rate spread added to the rule's own, rad/s
+    tau_steer_s: float = 60.0             # steered mode: mean time in it, s
+    p_to_steer: float = 0.95              # share of leaving a saturated turn into the steered mode
 
     def __post_init__(self) -> None:
         positive = ["sigma_m", "omega_max_rad_s", "tau_sat_s", "tau_free_s", "q_cv_m2_s3",
                     "init_speed_std_m_s", "speed_prior_std_m_s", "coast_after_s",
                     "delete_after_s", "gate_chi2", "max_speed_m_s", "sigma_omega_sat_rad_s",
-                    "tau_omega_free_s", "sigma_omega_free_rad_s"]
+                    "tau_omega_free_s", "sigma_omega_free_rad_s", "sigma_steer_rad_s", "tau_steer_s"]
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrackerConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -59,6 +80,13 @@ class TrackerConfig:
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("r_rep_m", "r_ori_m", "r_att_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.swarm_dims not in (2, 3):
+            raise ValueError(f"TrackerConfig.swarm_dims must be 2 or 3, got {self.swarm_dims!r}")
+        if not 0.0 <= self.p_to_steer <= 1.0:
+            raise ValueError(f"TrackerConfig.p_to_steer must be in [0, 1], got {self.p_to_steer!r}")
         if not 0.0 <= self.p_flip <= 1.0:
             raise ValueError(f"TrackerConfig.p_flip must be in [0, 1], got {self.p_flip!r}")
         if self.init_reports < 2:

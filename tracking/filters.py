@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracking import motion as mo
+from tracking import steering
 from tracking.config import TrackerConfig
 
 N_MODES = 3
@@ -25,18 +26,23 @@ _HIDX = np.array([mo.X, mo.Y])                # measured horizontal CT entries
 _LOG2PI = np.log(2.0 * np.pi)
 
 
-def mode_transition(cfg: TrackerConfig, dt_s) -> np.ndarray:
-    """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times."""
+def mode_transition(cfg: TrackerConfig, dt_s, steered=None) -> np.ndarray:
+    """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times. `steered`
+    (bool, broadcast against dt_s): rows whose mode 0 is the swarm-steered turn (sojourn
+    tau_steer_s; a saturated turn left goes to it with share p_to_steer) instead of the free turn
+    (tau_free_s; a saturated turn left goes to the opposite one with share p_flip)."""
     dt = np.asarray(dt_s, float)
+    st = np.zeros(dt.shape, bool) if steered is None else np.broadcast_to(np.asarray(steered, bool), dt.shape)
     stay_sat = np.exp(-dt / cfg.tau_sat_s)
-    stay_free = np.exp(-dt / cfg.tau_free_s)
+    stay_0 = np.where(st, np.exp(-dt / cfg.tau_steer_s), np.exp(-dt / cfg.tau_free_s))
+    to_0 = np.where(st, cfg.p_to_steer, 1.0 - cfg.p_flip)
     T = np.zeros(dt.shape + (N_MODES, N_MODES))
-    T[..., 0, 0] = stay_free
-    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_free)
+    T[..., 0, 0] = stay_0
+    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_0)
     for i, o in ((1, 2), (2, 1)):
         T[..., i, i] = stay_sat
-        T[..., i, 0] = (1.0 - stay_sat) * (1.0 - cfg.p_flip)
-        T[..., i, o] = (1.0 - stay_sat) * cfg.p_flip
+        T[..., i, 0] = (1.0 - stay_sat) * to_0
+        T[..., i, o] = (1.0 - stay_sat) * (1.0 - to_0)
     return T
 
 
@@ -84,14 +90,17 @@ def kalman_update(x, P, z, R, hidx):
     return x, _sym(P), loglik
 
 
-def imm_predict(cfg: TrackerConfig, x, P, mu, dt):
-    """IMM mixing and per-mode prediction. x (n, M, 5), P (n, M, 5, 5), mu (n, M), dt (n,).
+def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
+    """IMM mixing and per-mode prediction. x (n, M, 5), P (n, M, 5, 5), mu (n, M), dt (n,);
+    steer: None or (phi_des (n,), var_des (n,), steered (n,) bool) from
+    tracking.steering.desired_heading (rows with steered False keep the free mode 0).
     Returns the predicted x, P and cbar (n, M), the predicted mode probabilities."""
-    T = mode_transition(cfg, dt)                                   # (n, M, M)
+    steered = None if (steer is None or not cfg.swarm_aware) else steer[2]
+    T = mode_transition(cfg, dt, steered)                          # (n, M, M)
     cbar = np.einsum("ni,nij->nj", mu, T)                          # cbar = mu T
     om = T * mu[:, :, None] / np.maximum(cbar[:, None, :], 1e-300)  # omega[i, j]
     x0, P0 = _mix(om, x, P)
-    x1, P1 = mode_turn_rates(cfg, x0, P0, dt)
+    x1, P1 = mode_turn_rates(cfg, x0, P0, dt, None if steered is None else steer)
     xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 5), (n, M, 5, 5)
     Q = ct_mode_noise(cfg, dt)
     Pn = F @ P1 @ np.swapaxes(F, -1, -2) + Q                       # P = F P Fᵀ + Q
@@ -104,15 +113,24 @@ def ct_mode_noise(cfg: TrackerConfig, dt):
     return np.stack([Q, Q, Q], axis=1)
 
 
-def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt):
+def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt, steer=None):
     """Each mode's turn-rate stage on the mixed states (n, M, ...), in place: mode 0 relaxes
-    towards 0 (motion.relax_turn_rate), modes 1 and 2 hold +/- omega_max (motion.hold_turn_rate)."""
+    towards 0 (motion.relax_turn_rate) or, on rows steered by `steer` (see imm_predict), takes
+    the Couzin turn rate (steering.steer_turn_rate); modes 1 and 2 hold +/- omega_max
+    (motion.hold_turn_rate)."""
     W = mo.W
     a = np.exp(-dt / cfg.tau_omega_free_s)                         # (n,)
+    if steer is not None:
+        sx, sP = steering.steer_turn_rate(x0[:, 0].copy(), P0[:, 0].copy(), steer[0], steer[1], dt,
+                                          cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
     x0[:, 0, W] *= a
     P0[:, 0, W, :] *= a[:, None]
     P0[:, 0, :, W] *= a[:, None]
     P0[:, 0, W, W] += cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a)
+    if steer is not None:
+        st = np.asarray(steer[2], bool)
+        x0[:, 0] = np.where(st[:, None], sx, x0[:, 0])
+        P0[:, 0] = np.where(st[:, None, None], sP, P0[:, 0])
     x0[:, 1, W], x0[:, 2, W] = cfg.omega_max_rad_s, -cfg.omega_max_rad_s
     P0[:, 1:, W, :] = 0.0
     P0[:, 1:, :, W] = 0.0

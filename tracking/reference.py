@@ -14,17 +14,20 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from filterpy.kalman import update as kf_update
 
 from tracking import motion as mo
+from tracking import steering
 from tracking.config import TrackerConfig
 from tracking.filters import N_MODES, mode_transition
 
 
 class CTModeFilter(KalmanFilter):
-    """One IMM mode: turn-rate stage (mode 0 relaxes towards 0, modes 1/2 hold +/-omega_max),
-    then the exact coordinated-turn prediction. Set `dt_s` before `predict()`."""
+    """One IMM mode: turn-rate stage (mode 0 relaxes towards 0, or with `steer` set takes the
+    swarm-steered turn rate of tracking/steering.py; modes 1/2 hold +/-omega_max), then the
+    exact coordinated-turn prediction. Set `dt_s` (and `steer`) before `predict()`."""
 
     def __init__(self, cfg: TrackerConfig, mode: int):
         super().__init__(dim_x=mo.NX, dim_z=2)
         self.cfg, self.mode, self.dt_s = cfg, mode, 0.0
+        self.steer: tuple[float, float] | None = None    # (phi_des rad, var_des rad^2)
         self.H = np.zeros((2, mo.NX))
         self.H[[0, 1], [mo.X, mo.Y]] = 1.0
         self.R = cfg.sigma_m ** 2 * np.eye(2)
@@ -32,7 +35,12 @@ class CTModeFilter(KalmanFilter):
     def predict(self, u=None, B=None, F=None, Q=None):
         cfg, dt = self.cfg, np.asarray(self.dt_s, float)
         x, P = self.x[:, 0], self.P
-        if self.mode == 0:
+        if self.mode == 0 and self.steer is not None:
+            xs, Ps = steering.steer_turn_rate(x[None].copy(), P[None].copy(), np.array([self.steer[0]]),
+                                              np.array([self.steer[1]]), dt[None], cfg.omega_max_rad_s,
+                                              cfg.sigma_steer_rad_s)
+            x, P = xs[0], Ps[0]
+        elif self.mode == 0:
             x, P = mo.relax_turn_rate(x, P, dt, cfg.tau_omega_free_s, cfg.sigma_omega_free_rad_s)
         else:
             w = cfg.omega_max_rad_s if self.mode == 1 else -cfg.omega_max_rad_s
@@ -79,7 +87,17 @@ class FilterpyTrackFilter:
             modes.append(f)
         self.imm = IMMEstimator(modes, np.full(N_MODES, 1.0 / N_MODES), mode_transition(cfg, 0.1))
 
-    def update(self, z, dt_s: float) -> None:
+    def _set_dt(self, dt_s: float, steer) -> None:
+        """dt and the steering input (None: not steered) of the next IMM prediction."""
+        steer = steer if self.cfg.swarm_aware else None
+        for f in self.imm.filters:
+            f.dt_s, f.steer = dt_s, steer
+        self.imm.M = mode_transition(self.cfg, dt_s, steer is not None)
+        self.imm._compute_mixing_probabilities()          # mixing weights for this dt
+
+    def update(self, z, dt_s: float, steer=None) -> None:
+        """One report z (3,) dt_s after the last; steer: (phi_des, var_des) of the swarm-aware
+        mode (tracking.steering.desired_heading) or None."""
         z = np.asarray(z, float).reshape(3, 1)            # filterpy wants (dim_z, 1)
         if self.imm is None and self.n_updates >= self.cfg.init_reports:
             self._start_imm()
@@ -87,10 +105,7 @@ class FilterpyTrackFilter:
             self.cv.predict(F=mo.cv_transition(dt_s), Q=mo.cv_process_noise(self.cfg.q_cv_m2_s3, dt_s))
             self.cv.update(z)
         else:
-            for f in self.imm.filters:
-                f.dt_s = dt_s
-            self.imm.M = mode_transition(self.cfg, dt_s)
-            self.imm._compute_mixing_probabilities()      # mixing weights for this dt
+            self._set_dt(dt_s, steer)
             self.imm.predict()
             self.imm.update(z[:2])
             self._vert_predict(dt_s)
@@ -110,16 +125,13 @@ class FilterpyTrackFilter:
             return self.cv.x[:, 0].copy(), 0.5 * (self.cv.P + self.cv.P.T)
         return mo.ct_to_pv(self.imm.x[:, 0], self.imm.P, self.vert.x[:, 0], self.vert.P)
 
-    def predict_only(self, dt_s: float):
+    def predict_only(self, dt_s: float, steer=None):
         """Predict this filter dt_s ahead (call on a copy) and return [p, v] (6,) and its
         covariance; the IMM's prior is weighted by the predicted mode probabilities cbar."""
         if self.imm is None:
             self.cv.predict(F=mo.cv_transition(dt_s), Q=mo.cv_process_noise(self.cfg.q_cv_m2_s3, dt_s))
             return self.cv.x[:, 0].copy(), 0.5 * (self.cv.P + self.cv.P.T)
-        for f in self.imm.filters:
-            f.dt_s = dt_s
-        self.imm.M = mode_transition(self.cfg, dt_s)
-        self.imm._compute_mixing_probabilities()
+        self._set_dt(dt_s, steer)
         self.imm.predict()
         w = self.imm.cbar
         x = sum(wj * f.x[:, 0] for wj, f in zip(w, self.imm.filters))

@@ -14,6 +14,9 @@ in replay). Per step:
      `confirm_hits` of their first `confirm_window` steps;
   4. every track is predicted to t_ns for the output; tracks silent longer than
      `delete_after_s` are deleted.
+With TrackerConfig.swarm_aware the identified tracks (sysid >= 1) are one swarm whose
+estimates steer each other's predictions by the Couzin rule (tracking/steering.py);
+anonymous tracks neither steer nor are steered.
 Status: 'tentative' (start-up CV phase, or unconfirmed anonymous), 'confirmed', 'coasting'
 (silent longer than `coast_after_s`).
 """
@@ -62,6 +65,7 @@ class KalmanTracker:
         self.tracks: dict[int, _TrackRec] = {}
         self.stats: Counter = Counter({k: 0 for k in STAT_KEYS})
         self._next_anon = -1
+        self._t0_ns: int | None = None
         self.t_ns: int | None = None
 
     # ---- helpers -------------------------------------------------------------------------
@@ -76,7 +80,10 @@ class KalmanTracker:
         return z
 
     def _start(self, uav: int, z, t_ns: int, confirmed: bool = True) -> _TrackRec:
-        rec = _TrackRec(uav, self.bank.alloc(z), t_ns, t_ns, confirmed=confirmed)
+        if self._t0_ns is None:
+            self._t0_ns = t_ns                       # the banks' clock: s since the first track
+        slot = self.bank.alloc(z, (t_ns - self._t0_ns) * 1e-9, swarm=uav > 0)
+        rec = _TrackRec(uav, slot, t_ns, t_ns, confirmed=confirmed)
         self.tracks[uav] = rec
         return rec
 

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from covert.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
-                                 run_session)
+                                 run_session, sigterm_as_interrupt)
 
 NAME = "demo"
 HELP = "the whole pipeline with no set-up: a simulated swarm over MAVLink/UDP loopback, the CU against it"
@@ -42,42 +42,51 @@ def run(args) -> int:
         raise ValueError(f"--speedup must be > 0, got {args.speedup}")
     cfg = config_from_args(args, time_scale=float(args.speedup))
     fox = foxglove_address(args.foxglove)
+    sigterm_as_interrupt()
     dims = args.sim_dims or cfg.dims
     nodes = make_nodes(cfg)
     log = Path(args.log) if args.log else default_log("demo")
-    truth = TruthListener("127.0.0.1:0")
     wall_bound = args.duration / args.speedup + 60.0
-    proc = None
+    sim = {}  # the swarm process, started by make_source once the CU is ready
 
     def sim_exited() -> bool:
-        return proc is not None and proc.poll() is not None
+        return "proc" in sim and sim["proc"].poll() is not None
 
-    source = UdpMavlinkSource("udpin:127.0.0.1:0", cfg.rate_hz, cfg.time_scale, None, truth=truth,
-                              wait_first_s=60.0, stop_when=sim_exited, wall_timeout_s=wall_bound)
-    port, tport = source.address[1], truth.address[1]
-    cmd = [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
-           "--truth-out", f"127.0.0.1:{tport}", "--uavs", str(args.uavs), "--dims", str(dims),
-           "--duration", str(args.duration), "--rate", str(cfg.rate_hz), "--seed", str(args.seed),
-           "--speedup", str(args.speedup), f"--origin={cfg.origin}"]
+    def make_source():
+        truth = TruthListener("127.0.0.1:0")
+        source = UdpMavlinkSource("udpin:127.0.0.1:0", cfg.rate_hz, cfg.time_scale, None, truth=truth,
+                                  wait_first_s=60.0, stop_when=sim_exited, wall_timeout_s=wall_bound)
+        port, tport = source.address[1], truth.address[1]
+        cmd = [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+               "--truth-out", f"127.0.0.1:{tport}", "--uavs", str(args.uavs), "--dims", str(dims),
+               "--duration", str(args.duration), "--rate", str(cfg.rate_hz), "--seed", str(args.seed),
+               "--speedup", str(args.speedup), f"--origin={cfg.origin}"]
+        print(f"covert demo: CU ready on udpin:127.0.0.1:{port}; starting the swarm: {' '.join(cmd[2:])}", flush=True)
+        run_meta["sim"] = " ".join(cmd[3:])
+        sim["proc"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        return source
+
     print(f"covert demo: {args.uavs} UAVs ({dims}D, seed {args.seed}) for {args.duration:g} s at speedup "
-          f"{args.speedup:g}; CU on udpin:127.0.0.1:{port}, predictor {cfg.predictor}, {len(nodes)} nodes, "
-          f"lambda {cfg.lambda_:g}; log {log}", flush=True)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+          f"{args.speedup:g}; predictor {cfg.predictor}, {len(nodes)} nodes, lambda {cfg.lambda_:g}; log {log}",
+          flush=True)
+    run_meta = {"command": "demo", "uavs": args.uavs, "sim_dims": dims, "seed": args.seed,
+                "duration_s": args.duration, "speedup": args.speedup}
     try:
-        summary = run_session(cfg, source, log, nodes=nodes, quiet=args.quiet, plot=not args.no_plot, foxglove=fox,
-                              progress_total=int(args.duration * cfg.rate_hz), title="covert demo",
-                              run_meta={"command": "demo", "uavs": args.uavs, "sim_dims": dims, "seed": args.seed,
-                                        "duration_s": args.duration, "speedup": args.speedup,
-                                        "sim": " ".join(cmd[2:])})
+        summary = run_session(cfg, make_source, log, nodes=nodes, quiet=args.quiet, plot=not args.no_plot,
+                              foxglove=fox, progress_total=int(args.duration * cfg.rate_hz), title="covert demo",
+                              run_meta=run_meta)
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            sim_out, _ = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            sim_out, _ = proc.communicate()
-    if proc.returncode not in (0, None, -15):
+        proc = sim.get("proc")
+        sim_out = ""
+        if proc is not None:
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                sim_out, _ = proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                sim_out, _ = proc.communicate()
+    if proc is not None and proc.returncode not in (0, None, -15):
         print(f"covert demo: the swarm process failed (exit {proc.returncode}):\n{sim_out}", file=sys.stderr)
         return 1
     if summary.get("ticks", 0) == 0:

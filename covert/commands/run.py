@@ -25,7 +25,7 @@ HELP = "the central unit against any MAVLink stream: track, forecast, allocate, 
 _FLAG_FIELDS = {
     "rate": "rate_hz", "horizon_steps": "horizon_steps", "speedup": "time_scale", "origin": "origin",
     "dims": "dims", "radar_sigma": "radar_sigma_m", "radar_p_detect": "radar_p_detect",
-    "radar_seed": "radar_seed", "predictor": "predictor", "fallback_predictor": "fallback_predictor",
+    "radar_seed": "radar_seed", "predictor": "predictor", "checkpoints": "checkpoints", "fallback_predictor": "fallback_predictor",
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
 }
@@ -40,6 +40,8 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--config", default=None, metavar="TOML", help="configuration file ([cu] table; flags win)")
     g.add_argument("--predictor", default=None, help=f"forecaster (default {d.predictor}); gkae, gkae_paper, "
                    "gkae_positions, rnn, gru, lstm, bilstm, lstm_ae, cv, ct, oracle")
+    g.add_argument("--checkpoint", dest="checkpoints", action="append", default=None, metavar="PT",
+                   help="a checkpoint of the predictor for its L (repeatable; before the shipped ones)")
     g.add_argument("--fallback-predictor", default=None,
                    help=f"serves any number of UAVs the predictor has no checkpoint for (default {d.fallback_predictor})")
     g.add_argument("--lambda", dest="lambda_", type=float, default=None, metavar="X",
@@ -99,7 +101,7 @@ def default_log(command: str) -> Path:
 class _Progress:
     def __init__(self, total_ticks: int | None, desc: str, enabled: bool):
         self.bar = None
-        if enabled:
+        if enabled and sys.stderr.isatty():  # a bar in a log file is only noise
             from tqdm import tqdm
             self.bar = tqdm(total=total_ticks, unit="tick", desc=desc, leave=False, file=sys.stderr)
 
@@ -129,7 +131,9 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
                 out=print, foxglove=None) -> dict:
     """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
 
-    Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
+    source: a Source, or a callable that makes one; it is called once the CU is built (models
+    loaded and warmed up), so that no datagram waits in a socket buffer, to be stamped late, while
+    the CU starts. Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
     """
@@ -140,23 +144,33 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     cu = CentralUnit.from_config(cfg, nodes)
     for m in cu.missing:
         out(f"covert: stage not built in this checkout, skipped: {m}")
-    meta = {"cu": cfg.to_dict(), "run": dict(run_meta or {}), "missing_stages": cu.missing}
     acc = SummaryAccumulator(cfg.to_dict())
     log_path = Path(log_path)
-    wall0 = time.perf_counter()
     interrupted = False
-    progress = _Progress(progress_total, title, not quiet)
     fox = None
-    if foxglove is not None:
-        from covert.sinks import FoxgloveSink
-        try:
+    try:
+        if foxglove is not None:
+            from covert.sinks import FoxgloveSink
             fox = FoxgloveSink(*foxglove)
-        except ValueError:
+            out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (Foxglove's Map panel: /uav/*/fix)")
+        if callable(source):
+            source = source()
+    except BaseException:
+        if fox is not None:
+            fox.close()
+        if not callable(source):
             source.close()
-            cu.close()
-            raise
-        out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (open it in Foxglove; Map panel: /uav/*/fix)")
-    rec = McapRecorder(log_path, metadata=meta)
+        cu.close()
+        raise
+    progress = _Progress(progress_total, title, not quiet)
+    wall0 = time.perf_counter()
+    meta = {"cu": cfg.to_dict(), "run": dict(run_meta or {}), "missing_stages": cu.missing}
+    try:
+        rec = McapRecorder(log_path, metadata=meta)
+    except BaseException:
+        for c in (progress, source, cu) + ((fox,) if fox is not None else ()):
+            c.close()
+        raise
     try:
         sinks = [McapSink(rec), SummarySink(acc)] + ([fox] if fox is not None else [])
         started = {"done": False}
@@ -203,6 +217,19 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     return summary
 
 
+def sigterm_as_interrupt() -> None:
+    """Let SIGTERM end a run like Ctrl-C: the log is finished and the summary printed."""
+    import signal
+
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, _raise)
+    except ValueError:  # not the main thread (e.g. under a test runner's thread): leave it
+        pass
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--source", default="udpin:0.0.0.0:14550", metavar="CONN",
                         help="MAVLink connection string to listen to (default udpin:0.0.0.0:14550)")
@@ -221,22 +248,29 @@ def run(args) -> int:
     from link.connection import check_connection_string
 
     check_connection_string(args.source)
+    sigterm_as_interrupt()
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
     cfg = config_from_args(args)
     nodes = make_nodes(cfg)
     log = Path(args.log) if args.log else default_log("run")
-    truth = TruthListener(args.truth_in) if args.truth_in else None
-    if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
-        from covert.sources import TlogSource
-        source = TlogSource(args.source, cfg.rate_hz)
-    else:  # the clock starts with the stream: --duration counts from the first datagram
-        source = UdpMavlinkSource(args.source, cfg.rate_hz, cfg.time_scale, args.duration, truth=truth,
-                                  wait_first_s=float("inf"))
+    def make_source():
+        if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
+            from covert.sources import TlogSource
+            return TlogSource(args.source, cfg.rate_hz)
+        truth = TruthListener(args.truth_in) if args.truth_in else None
+        try:  # the clock starts with the stream: --duration counts from the first datagram
+            return UdpMavlinkSource(args.source, cfg.rate_hz, cfg.time_scale, args.duration, truth=truth,
+                                    wait_first_s=float("inf"))
+        except BaseException:
+            if truth is not None:
+                truth.close()
+            raise
+
     print(f"covert run: waiting for MAVLink on {args.source}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, "
           f"{len(nodes)} nodes, log {log}" + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
-    run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
+    run_session(cfg, make_source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
                 plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run",
                 foxglove=foxglove_address(args.foxglove))
     return 0

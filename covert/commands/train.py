@@ -20,6 +20,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed block 0..9 (train/val seeds from it)")
+    parser.add_argument("--augment", action="store_true",
+                        help="centroid-relative inputs, random rotations about z and UAV orders (symmetries of the dynamics)")
     parser.add_argument("--from-log", action="append", default=[], metavar="MCAP",
                         help="add the windows of a recorded CU log (/tracks + /truth) to the training data (repeatable)")
     parser.add_argument("--out", required=True, help="checkpoint path (.pt)")
@@ -37,7 +39,7 @@ def run(args) -> int:
     ckpt = train(args.method, dims=args.dims, n_uavs=args.uavs, sigma_m=args.sigma, minutes=args.minutes,
                  epochs=args.epochs, seed=args.seed, train_runs=args.train_runs,
                  windows_per_run=args.windows_per_run, val_runs=args.val_runs, batch_size=args.batch_size,
-                 lr=args.lr, progress=True, logs=args.from_log)
+                 lr=args.lr, progress=True, logs=args.from_log, augment=args.augment)
     path = save_checkpoint(ckpt, args.out)
     print(f"{args.method}: {ckpt['params']} params, {ckpt['epochs']} epochs {ckpt['epochs_by_phase']}, "
           f"best val eps_mean {ckpt['best_val_eps_m2']:.0f} m2, {ckpt['train_seconds']:.0f} s -> {path}")

@@ -84,21 +84,40 @@ def test_choose_alpha_counts():
     assert np.sum(scores[:50] > choose_alpha(scores[:50], 0.01, 0.95)) == 0
 
 
-def test_run_scores_are_the_detection_boundary(rng):
+@pytest.mark.parametrize("v_max", [None, 20.0])
+def test_run_scores_are_the_detection_boundary(rng, v_max):
     nodes, true = scene(rng, B=40)
     pred = true + rng.normal(0, 15, true.shape) * np.array([1, 1, 0.2])
     s_h, s_z = np.full(20, 10.0), np.full(20, 2.0)
-    sc = run_scores(pred, true, nodes, s_h, s_z)
+    sc = run_scores(pred, true, nodes, s_h, s_z, v_max_m_s=v_max)
     true_w = safe_power_w(nodes, true)
     for f, expect in ((1.001, False), (0.99, True)):
         a = sc * f
-        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z)).transmit_w(pred[b], nodes[b])
+        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z, v_max_m_s=v_max)).transmit_w(pred[b], nodes[b])
                        for b in range(40)])
         got = detected_run(true_w, tx, grid_s=0.1)
         np.testing.assert_array_equal(got[sc > 0], expect)
-    m = calibrate(pred, true, nodes, target=0.1, confidence=None, quantile=0.9)
+    m = calibrate(pred, true, nodes, target=0.1, confidence=None, quantile=0.9, v_max_m_s=v_max)
     tx = AdaptiveAllocator(m).transmit_w(pred, nodes)
     assert pdet(detected_run(true_w, tx, grid_s=0.1)).p <= 0.1 and m.quantile == 0.9 and m.n_runs == 40
+    assert m.v_max_m_s == v_max and Margin.from_json(m.to_json()).v_max_m_s == v_max
+
+
+def test_reach_bound_holds_for_uavs_no_faster_than_v_max(rng):
+    """Paths at 20 m/s, forecasts inside growing cylinders: the reach bound adds power, never a detection."""
+    B, L, H, dt = 60, 4, 50, 0.1
+    nodes = np.concatenate([rng.uniform(0, 500, (B, 25, 2)), np.zeros((B, 25, 1))], -1)
+    heading = rng.uniform(-np.pi, np.pi, (B, L, 1)) + np.cumsum(rng.uniform(-0.03, 0.03, (B, L, H)), -1)
+    step = 20.0 * dt * np.stack([np.cos(heading), np.sin(heading), np.zeros_like(heading)], -1)
+    true = np.concatenate([rng.uniform(0, 500, (B, L, 1, 2)), rng.uniform(50, 150, (B, L, 1, 1))], -1) + np.cumsum(step, 2)
+    r_h, r_z = np.linspace(5, 150, H), np.full(H, 3.0)
+    ang = rng.uniform(0, 2 * np.pi, (B, L, H))
+    rad = r_h * np.sqrt(rng.uniform(0, 1, (B, L, H)))
+    pred = true + np.stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-3, 3, (B, L, H))], -1)
+    plain = AdaptiveAllocator(Margin(dt, r_h, r_z)).transmit_w(pred, nodes)
+    reach = AdaptiveAllocator(Margin(dt, r_h, r_z, v_max_m_s=20.0)).transmit_w(pred, nodes)
+    assert np.all(reach >= plain) and reach.mean() > 1.05 * plain.mean()
+    assert not detected(safe_power_w(nodes, true) * (1 + 1e-9), reach).any()
 
 
 def test_bad_target_refused():

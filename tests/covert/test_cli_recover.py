@@ -13,19 +13,27 @@ from link.mcap_io import read_log
 from tests.conftest import free_udp_port
 
 
-def test_kill_9_during_a_live_run_then_recover(tmp_path):
+def _start(tmp_path):
     port = free_udp_port()
-    log, out = tmp_path / "live.mcap", tmp_path / "recovered.mcap"
+    log = tmp_path / "live.mcap"
     cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--duration", "60", "--log", str(log), "--predictor", "ct", "--quiet", "--no-plot"],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                             "--duration", "60", "--seed", "5"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t_end = time.monotonic() + 40
+    while time.monotonic() < t_end and (not log.exists() or log.stat().st_size < 20_000):
+        if cu.poll() is not None:
+            sim.kill()
+            raise AssertionError(cu.stdout.read().decode())
+        time.sleep(0.1)
+    return cu, sim, log
+
+
+def test_kill_9_during_a_live_run_then_recover(tmp_path):
+    out = tmp_path / "recovered.mcap"
+    cu, sim, log = _start(tmp_path)
     try:
-        t_end = time.monotonic() + 40
-        while time.monotonic() < t_end and (not log.exists() or log.stat().st_size < 20_000):
-            assert cu.poll() is None, cu.stdout.read().decode()
-            time.sleep(0.1)
         assert log.stat().st_size >= 20_000, "the CU wrote nothing in 40 s"
         time.sleep(2.3)
         t_kill_ns = time.time_ns()
@@ -45,5 +53,23 @@ def test_kill_9_during_a_live_run_then_recover(tmp_path):
     msgs = list(read_log(out, order="file"))
     assert {"/mavlink/in", "/tracks", "/forecast", "/power", "/cu/stats", "/nodes"} <= {m.topic for m in msgs}
     last_ns = max(m.t_ns for m in msgs)
+    print(f"kill -9: the recovered log ends {(t_kill_ns - last_ns) / 1e9:.2f} s before the kill")
     assert (t_kill_ns - last_ns) / 1e9 <= 1.5
     assert [m.sequence for m in msgs] == list(range(1, len(msgs) + 1))  # no hole before the torn tail
+
+
+def test_sigterm_ends_a_live_run_cleanly(tmp_path):
+    cu, sim, log = _start(tmp_path)
+    try:
+        time.sleep(1.0)
+        cu.send_signal(signal.SIGTERM)
+        out, _ = cu.communicate(timeout=30)
+    finally:
+        for p in (cu, sim):
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
+    assert cu.returncode == 0, out
+    assert b"covert run: summary" in out
+    (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]  # a finished file: no recover needed
+    assert summary["interrupted"] is True and summary["ticks"] > 10

@@ -162,7 +162,7 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
                 assert np.allclose(x["power_w"], y["power_w"], rtol=1e-6)
     n_in = sum(1 for _ in read_log(logs["live"], topics=["/mavlink/in"]))
     assert n_in == sum(len(st.datagrams) for st in scene) == sums["live"]["frames_in"]
-    offline = SummaryAccumulator({"horizon_steps": 20, "rate_hz": 10.0})
+    offline = SummaryAccumulator({"horizon_steps": 20, "rate_hz": 10.0, "predictor": "gkae"})
     for m in read_log(logs["live"], order="file"):
         offline.add(m.topic, m.t_ns, m.data)
     assert offline.result() == sums["live"]
@@ -196,3 +196,57 @@ def test_recorded_forecast_payload_is_the_forecasts_own_json():
                 assert np.array_equal(np.asarray(got[k]), np.asarray(ref[k]))
             else:
                 assert got[k] == ref[k]
+
+
+def test_a_checkpoint_that_cannot_load_falls_back_and_says_why():
+    class _Broken(_StubRegistry):
+        def get_predictor(self, name, n_uavs=4, dims=3):
+            if name == "gkae":
+                raise ValueError("checkpoint made for dims=2")
+            return super().get_predictor(name, n_uavs, dims)
+
+    sel = PredictorSelector("gkae", 3, "ct", registry=_Broken())
+    assert sel.get(4)[1] == "ct" and "dims=2" in sel.errors[4]
+    assert sel.get(4)[1] == "ct"
+
+
+def test_a_model_that_refuses_the_tracks_is_replaced_by_the_fallback_for_that_tick():
+    class _Refuses:
+        name = "gkae"
+
+        def forecast(self, tracks, horizon_steps=100, dt_s=0.1):
+            raise ValueError("outside the training range")
+
+        def reset(self):
+            pass
+
+    class _Reg(_StubRegistry):
+        def get_predictor(self, name, n_uavs=4, dims=3):
+            return _Refuses() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
+
+    cu, cfg = _cu(horizon_steps=10)
+    cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
+    ticks = [cu.tick(st.t_ns, st.datagrams) for st in _scene(5, lambda k: [1, 2, 3, 4])]
+    assert all(t.predictor == "ct" and t.plan is not None for t in ticks)
+    assert cu.counters["predict_errors"] == 5 and ticks[-1].stats["counters"]["predict_errors"] == 5
+
+
+def test_a_real_gkae_checkpoint_serves_its_l_and_the_rest_falls_back(tmp_path):
+    """A (tiny, quickly trained) GKAE for L = 3 given with --checkpoint: the ticks with 3 tracks are
+    forecast by it, the others by the shipped model for their L or the fallback."""
+    from covert.cli import main
+    ckpt = tmp_path / "gkae_L3_3d.pt"
+    assert main(["train", "--method", "gkae", "--uavs", "3", "--dims", "3", "--minutes", "1", "--epochs", "2",
+                 "--train-runs", "16", "--val-runs", "4", "--windows-per-run", "2", "--out", str(ckpt)]) == 0
+
+    def on_air(k):
+        return [1, 2, 3] if k < 40 else [1, 2, 3, 4]
+
+    cu, cfg = _cu(horizon_steps=20, checkpoints=(str(ckpt),))
+    ticks = [cu.tick(st.t_ns, st.datagrams) for st in _scene(60, on_air)]
+    for t in ticks:
+        L = len(t.tracks.tracks)
+        want = "gkae" if L == 3 or "gkae" in registry.available(L, 3) else "ct"
+        assert t.predictor == want, (L, t.predictor)
+        assert np.isfinite(t.forecast.p_enu_m).all() and t.forecast.p_enu_m.shape == (L, 20, 3)
+    assert {len(t.tracks.tracks) for t in ticks} == {3, 4}

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tracking import steering
 from tracking.batch import track_runs
 from tracking.config import TrackerConfig
 from tracking.reference import FilterpyTrackFilter
@@ -25,10 +26,13 @@ def test_shapes_and_reproducible(scene_small):
     assert np.all(np.linalg.eigvalsh(a.cov) > 0)
 
 
-def test_parity_with_filterpy_reference(scene_small):
-    """Every (run, UAV) of the batch equals the filterpy-object filter fed the same reports."""
+@pytest.mark.parametrize("swarm_aware", [False, True])
+def test_parity_with_filterpy_reference(scene_small, swarm_aware):
+    """Every (run, UAV) of the batch equals the filterpy-object filter fed the same reports
+    (and, swarm-aware, the same steering input: the Couzin rule on the batch's estimates of
+    the run at the previous sample)."""
     p, _ = scene_small
-    cfg = TrackerConfig()
+    cfg = TrackerConfig(swarm_aware=swarm_aware)
     r = track_runs(p[:, :120], 0.1, 5.0, seed=3, cfg=cfg, return_cov=True)
     worst = 0.0
     for b in range(p.shape[0]):
@@ -39,13 +43,24 @@ def test_parity_with_filterpy_reference(scene_small):
                 if f is None:
                     f = FilterpyTrackFilter(cfg, z)
                 else:
-                    f.update(z, 0.1)
+                    pv = np.concatenate([r.p_enu_m[b, k - 1], r.v_enu_m_s[b, k - 1]], axis=-1)
+                    phi, var = steering.steer_inputs(cfg, pv[None], r.cov[b, k - 1][None])
+                    f.update(z, 0.1, (phi[0, l], var[0, l]) if swarm_aware else None)
                 pv, C = f.estimate()
                 worst = max(worst, np.abs(pv[:3] - r.p_enu_m[b, k, l]).max(),
                             np.abs(pv[3:] - r.v_enu_m_s[b, k, l]).max(),
                             np.abs(C - r.cov[b, k, l]).max(),
                             np.abs(f.mode_prob - r.mode_prob[b, k, l]).max())
     assert worst < 1e-8
+
+
+def test_swarm_aware_steering_changes_the_estimates(scene_small):
+    """The steered mode is really used: the two settings give different tracks (same noise)."""
+    p, _ = scene_small
+    a = track_runs(p[:, :120], 0.1, 5.0, seed=3, cfg=TrackerConfig(swarm_aware=True))
+    b = track_runs(p[:, :120], 0.1, 5.0, seed=3, cfg=TrackerConfig(swarm_aware=False))
+    np.testing.assert_array_equal(a.z_enu_m, b.z_enu_m)
+    assert np.abs(a.v_enu_m_s[:, 20:] - b.v_enu_m_s[:, 20:]).max() > 0.1
 
 
 @pytest.mark.parametrize("bad, match", [
