@@ -123,8 +123,8 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
     return (str(path),), "gkae (default width, briefly trained here)"
 
 
-def bench_replay(duration_s: float, repeats: int):
-    """Record a 10 Hz L=4 run (the live code path) with the GKAE, then time `replay` of it."""
+def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae"):
+    """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it."""
     from covert.commands.replay import replay
     from covert.commands.run import run_session
 
@@ -145,8 +145,8 @@ def bench_replay(duration_s: float, repeats: int):
     speeds = []
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "live.mcap"
-        ckpts, label = gkae_checkpoint_l4(d)
-        cfg = CUConfig(predictor="gkae", checkpoints=ckpts)
+        ckpts, label = gkae_checkpoint_l4(d) if predictor == "gkae" else ((), predictor)
+        cfg = CUConfig(predictor=predictor, checkpoints=ckpts)
         run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
         for r in range(repeats):
             s = replay(log, Path(d) / f"replay{r}.mcap", plot=False, quiet=True, printer=lambda *a: None)
@@ -174,9 +174,12 @@ def main(argv=None) -> int:
     for name, label, p50, p99, r50, r99, goal in rows:
         print(f"{name:<14} {label:<34} {p50:8.2f} {p99:8.2f} {r50:9.2f} {r99:9.2f} {goal:9.0f}  "
               f"{'ok' if p99 < goal else 'MISSED'}")
-    speed, served = bench_replay(args.replay_s, args.repeats)
-    print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log (10 Hz, predictor {served}): "
-          f"{speed:.0f}x real time (median of {args.repeats}; goal >= 50x: {'ok' if speed >= 50 else 'MISSED'})")
+    print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log at 10 Hz (`covert replay`: pipeline, MCAP log, summary)")
+    for pred in ("gkae", "ct"):
+        speed, served = bench_replay(args.replay_s, args.repeats, pred)
+        print(f"  {served}: {speed:.0f}x real time (median of {args.repeats}; goal >= 50x with the GKAE: "
+              f"{'ok' if speed >= 50 else 'MISSED'})" if pred == "gkae" else
+              f"  {served} (for comparison): {speed:.0f}x real time")
     return 0
 
 

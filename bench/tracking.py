@@ -1,12 +1,13 @@
 """Tracking benchmark: time per tracker step for L = 4, 16, 64, 256 and the accuracy table.
 
-    python bench/tracking.py                 # full table (~1-2 min on 2 cores)
+    python bench/tracking.py                 # full table (~4-6 min on 2 shared cores)
     python bench/tracking.py --runs 40 --quick
 
 Prints medians of the per-step wall time (the live path: KalmanTracker.step with L reports,
 sigma = 5 m at 10 Hz) and, on held-out seeds (20000+), position/velocity RMSE after the first
 5 s and NEES consistency (share of samples inside the 95% chi^2 band) for sigma = 1, 5, 10 m,
-plus sigma = 5 m with 30% of the reports missing (through the radar model and the tracker).
+for the default swarm-aware tracker and for the single-target IMM (swarm_aware=False), plus
+sigma = 5 m with 30% of the reports missing (through the radar model and the tracker).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from tqdm import tqdm  # noqa: E402
 
 from link.swarm import SwarmConfig, init_state, rollout  # noqa: E402
 from tracking.batch import track_runs  # noqa: E402
+from tracking.config import TrackerConfig  # noqa: E402
 from tracking.metrics import nees, nees_in_band, rmse  # noqa: E402
 from tracking.radar import RadarConfig, RadarModel, truth_reports  # noqa: E402
 from tracking.tracker import KalmanTracker  # noqa: E402
@@ -49,19 +51,19 @@ def time_steps(L: int, n_steps: int, backend: str = "numpy") -> float:
     return 1e3 * float(np.median(times))
 
 
-def accuracy(p, v, sigma: float, seed: int) -> dict:
-    r = track_runs(p, 0.1, sigma, seed=seed, return_cov=True)
+def accuracy(p, v, sigma: float, seed: int, cfg: TrackerConfig | None = None) -> dict:
+    r = track_runs(p, 0.1, sigma, seed=seed, cfg=cfg, return_cov=True)
     e = np.concatenate([r.p_enu_m - p, r.v_enu_m_s - v], axis=-1)[:, K0:]
     C = r.cov[:, K0:]
     return {"pos": rmse(r.p_enu_m[:, K0:], p[:, K0:]), "vel": rmse(r.v_enu_m_s[:, K0:], v[:, K0:]),
             "nees_p": nees_in_band(nees(e[..., :3], C[..., :3, :3]), 3), "nees_pv": nees_in_band(nees(e, C), 6)}
 
 
-def accuracy_missing(p, v, p_detect: float) -> dict:
+def accuracy_missing(p, v, p_detect: float, cfg: TrackerConfig | None = None) -> dict:
     ep, ev, lost = [], [], 0
     for b in tqdm(range(p.shape[0]), desc=f"tracker p_detect={p_detect}", leave=False):
         radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=p_detect, seed=b))
-        tr = KalmanTracker()
+        tr = KalmanTracker(cfg)
         for k in range(p.shape[1]):
             ts = tr.step(k * DT_NS, radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[b, k])))
             if k >= K0:
@@ -143,15 +145,20 @@ def main(argv=None) -> int:
     n = int(round(a.seconds / cfg.dt_s))
     p, v = rollout(cfg, init_state(cfg, np.arange(20000, 20000 + a.runs)), n)
     print(f"\n== accuracy: {a.runs} held-out runs x {a.seconds:.0f} s, L = 4, 3D wrapped, 10 Hz, after 5 s ==")
-    print(f"{'case':>22} {'pos RMSE m':>11} {'vel RMSE m/s':>13} {'NEES p in 95%':>14} {'NEES pv in 95%':>15}")
-    for sigma in (1.0, 5.0, 10.0):
-        r = accuracy(p, v, sigma, seed=int(sigma * 1000))
-        print(f"{f'sigma = {sigma:g} m':>22} {r['pos']:11.3f} {r['vel']:13.3f} {r['nees_p']:14.3f} {r['nees_pv']:15.3f}")
+    print("swarm-aware tracker (the default), then the single-target IMM (swarm_aware=False)")
+    print(f"{'case':>32} {'pos RMSE m':>11} {'vel RMSE m/s':>13} {'NEES p in 95%':>14} {'NEES pv in 95%':>15}")
+    for label, tcfg in (("", None), (" (single-target)", TrackerConfig(swarm_aware=False))):
+        for sigma in (1.0, 5.0, 10.0):
+            r = accuracy(p, v, sigma, seed=int(sigma * 1000), cfg=tcfg)
+            case = f"sigma = {sigma:g} m{label}"
+            print(f"{case:>32} {r['pos']:11.3f} {r['vel']:13.3f} {r['nees_p']:14.3f} {r['nees_pv']:15.3f}")
     m_runs = max(1, a.runs // 5)
-    for pd in (1.0, 0.7):
-        r = accuracy_missing(p[:m_runs], v[:m_runs], pd)
-        label = f"5 m, {100 * (1 - pd):.0f}% missing"
-        print(f"{label:>22} {r['pos']:11.3f} {r['vel']:13.3f} {'':>14} {'':>15}  (tracker, {m_runs} runs, "
+    single = TrackerConfig(swarm_aware=False)
+    for pd, label, tcfg in ((1.0, "", None), (0.7, "", None), (1.0, " (single-target)", single),
+                            (0.7, " (single-target)", single)):
+        r = accuracy_missing(p[:m_runs], v[:m_runs], pd, tcfg)
+        label = f"5 m, {100 * (1 - pd):.0f}% missing{label}"
+        print(f"{label:>32} {r['pos']:11.3f} {r['vel']:13.3f} {'':>14} {'':>15}  (tracker, {m_runs} runs, "
               f"steps without all tracks: {r['lost_steps']})")
     if a.plot:
         plot_run(a.plot)

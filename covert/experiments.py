@@ -141,7 +141,7 @@ def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: 
     n = 25
     tn, vn = test.nodes_p[:, :n], val.nodes_p[:, :n]
     true_t, true_v = safe_power_w(tn, test.true_p), safe_power_w(vn, val.true_p)
-    summary = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}}
+    summary = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}, "adaptive_margin_only": {}}
     rows, frontier = [], []
     for name in _bar(list(preds), progress, "allocators"):
         pt, pv = preds[name]
@@ -151,28 +151,30 @@ def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: 
         lam_c = calibrated_lambda(true_v, hat_v, args.target, conf)
         summary["fixed_calibrated"][name] = {"lambda": lam_c, "target": args.target,
                                              **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
-        cal = Calibrator(pv, val.true_p, vn, predictor=name, v_max_m_s=v_max_m_s, vz_max_m_s=0.0)
-        margin = cal.margin(args.target, conf)
-        tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
-        if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
-            args.plots.mkdir(parents=True, exist_ok=True)
-            margin.save(args.plots / f"margin_{name}.json")
-        summary["adaptive"][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
-                                     "v_max_m_s": margin.v_max_m_s,
-                                     "alpha": margin.alpha, "val_runs": margin.n_runs,
-                                     "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
-                                     **metrics(true_t, tx, tn, net_cfg)}
-        for alloc, key in (("fixed", "fixed"), ("fixed_calibrated", "fixed_calibrated"), ("adaptive", "adaptive")):
+        cals = {}
+        for key, vmax in (("adaptive", v_max_m_s), ("adaptive_margin_only", None)):
+            cal = cals[key] = Calibrator(pv, val.true_p, vn, predictor=name, v_max_m_s=vmax, vz_max_m_s=0.0)
+            margin = cal.margin(args.target, conf)
+            tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
+            if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
+                args.plots.mkdir(parents=True, exist_ok=True)
+                margin.save(args.plots / f"margin_{name}{'' if key == 'adaptive' else '_margin_only'}.json")
+            summary[key][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
+                                  "v_max_m_s": margin.v_max_m_s, "alpha": margin.alpha, "val_runs": margin.n_runs,
+                                  "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
+                                  **metrics(true_t, tx, tn, net_cfg)}
+        for key in ("fixed", "fixed_calibrated", "adaptive", "adaptive_margin_only"):
             r = summary[key][name]
-            rows.append([name, alloc, r.get("lambda", r.get("target")), r["pdet"], *r["pdet_ci95"], r["pdet_0p1s"],
+            rows.append([name, key, r.get("lambda", r.get("target")), r["pdet"], *r["pdet_ci95"], r["pdet_0p1s"],
                          r["power_fraction"], r["rate_mbps"]])
         if name in FRONTIER_PREDICTORS:
             for lv in LAMBDA_SWEEP:
                 r = metrics(true_t, lv * hat_t, tn, net_cfg)
                 frontier.append([name, "fixed", lv, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
-            for tg in TARGET_SWEEP:
-                r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
-                frontier.append([name, "adaptive", tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+            for key, cal in cals.items():
+                for tg in TARGET_SWEEP:
+                    r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
+                    frontier.append([name, key, tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
     summary["reference"] = {"rate_mbps_truly_safe": float(network.rate_bps(true_t, tn, net_cfg).mean() / 1e6),
                             "rate_mbps_pmax": float(network.rate_bps(np.full_like(true_t, 20.0), tn, net_cfg).mean()
                                                     / 1e6)}
@@ -251,7 +253,7 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
                                 "power_fraction", "rate_mbps"], frontier)
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     for name in dict.fromkeys(r[0] for r in frontier):
-        for alloc, style in (("fixed", "--o"), ("adaptive", "-s")):
+        for alloc, style in (("fixed", "--o"), ("adaptive", "-s"), ("adaptive_margin_only", ":^")):
             pts = sorted((r[4], r[5], r[6]) for r in frontier if r[0] == name and r[1] == alloc)
             x = [max(p[0], 1e-3) for p in pts]
             ax[0].plot(x, [p[1] for p in pts], style, label=f"{name} {alloc}", ms=4)
@@ -274,7 +276,8 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
         for name in dict.fromkeys(r[0] for r in f5):
             pts = [r for r in f5 if r[0] == name]
             ax.errorbar([r[1] for r in pts], [r[3] for r in pts],
-                        yerr=[[r[3] - r[4] for r in pts], [r[5] - r[3] for r in pts]], marker="o", capsize=3, label=name)
+                        yerr=[[r[3] - r[4] for r in pts], [r[5] - r[3] for r in pts]], marker="o", capsize=3,
+                        label=name)
         ax.set_xlabel("ground nodes N")
         ax.set_ylabel("P_det (1 s grid, 10 s)")
         ax.set_title("Fig. 5: P_det vs N, λ = 0.6")
@@ -364,7 +367,8 @@ def run(args) -> int:
     files = write_plots(args.plots, rows, frontier, f5, f6a, f6b) if args.plots else []
     out = {"config": {"runs": args.runs, "val_runs": args.val_runs, "seed": args.seed, "sigma_m": args.sigma,
                       "n_uavs": 4, "dims": 3, "wrap_heading": True, "n_nodes": 25, "horizon_s": 10.0,
-                      "figures": args.figures, "tracker": test.es.tracker, "network": asdict(net_cfg), "seconds": round(time.time() - t0, 1)},
+                      "figures": args.figures, "tracker": test.es.tracker, "network": asdict(net_cfg),
+                      "val_seed_skip": VAL_SKIP, "seconds": round(time.time() - t0, 1)},
            **summary, "ratios": ratios(summary["fixed"]), "missing": missing,
            "figures": {"fig5": f5, "fig6a": f6a, "fig6b": f6b}, "plots": files}
     if args.json:
@@ -372,10 +376,11 @@ def run(args) -> int:
         args.json.write_text(json.dumps(out, indent=1))
     print(f"held-out runs: {args.runs} test, {args.val_runs} validation; L=4 3D wrapped, σ={args.sigma} m; "
           f"N=25; {time.time() - t0:.0f} s")
-    print(f"{'predictor':10s} {'allocator':17s} {'λ/target':>8s} {'P_det 1s':>9s} {'95% CI':>15s} "
+    print(f"{'predictor':10s} {'allocator':20s} {'λ/target':>8s} {'P_det 1s':>9s} {'95% CI':>15s} "
           f"{'P_det .1s':>9s} {'power':>6s} {'Mbit/s':>7s}")
     for r in rows:
-        print(f"{r[0]:10s} {r[1]:17s} {r[2]:8.3f} {r[3]:9.4f} [{r[4]:.4f},{r[5]:.4f}] {r[6]:9.4f} {r[7]:6.3f} {r[8]:7.2f}")
+        print(f"{r[0]:10s} {r[1]:20s} {r[2]:8.3f} {r[3]:9.4f} [{r[4]:.4f},{r[5]:.4f}] {r[6]:9.4f} "
+              f"{r[7]:6.3f} {r[8]:7.2f}")
     for k, v in out["ratios"].items():
         print(f"{k}: {'n/a' if v is None else f'{v:.3f}'}")
     for k, v in missing.items():

@@ -368,7 +368,9 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
         (f"forecast error eps_mean vs {ref}", f"{_fmt(s.get('forecast_eps_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
         (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over {s.get('pdet_ticks')} plans"),
         ("mean used power fraction", _fmt(s.get("power_fraction"), ".3f")),
-        ("tick latency p50 / p99", f"{_fmt(s.get('latency_p50_ms'), '.2f')} / {_fmt(s.get('latency_p99_ms'), '.2f')} ms"),
+        ("tick latency p50 / p99", f"{_fmt(s.get('latency_p50_ms'), '.2f')} / {_fmt(s.get('latency_p99_ms'), '.2f')} ms"
+         + (f" ({s['source_stats']['late_ticks']} late ticks)" if (s.get("source_stats") or {}).get("late_ticks")
+            else "")),
         ("predictor per tick", ", ".join(
             f"{k}: {v}" + (f" (fallback: no {s['predictor']} for that L)" if s.get("predictor") and
                             k != s["predictor"] and not k.startswith(s["predictor"] + ":") else "")

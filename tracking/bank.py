@@ -63,7 +63,7 @@ class NumpyBank(_SwarmSlots):
 
     def _grow(self, cap: int) -> None:
         old = self._cap
-        M = fl.N_MODES
+        M = fl.n_modes(self.cfg)
 
         def ext(a, shape):
             b = np.zeros((cap,) + shape)
@@ -155,7 +155,8 @@ class NumpyBank(_SwarmSlots):
 
     def mode_prob(self, slot: int) -> np.ndarray:
         if self.n_updates[slot] <= self.cfg.init_reports:
-            return np.full(fl.N_MODES, 1.0 / fl.N_MODES)
+            M = fl.n_modes(self.cfg)
+            return np.full(M, 1.0 / M)
         return self.mu[slot].copy()
 
 

@@ -24,7 +24,8 @@ class TrackedRuns:
 
     p_enu_m, v_enu_m_s: (B, T, L, 3), ENU m and m/s. cov: (B, T, L, 6, 6) over [p, v], or None
     when not asked for. z_enu_m: (B, T, L, 3) the noisy measurements fed to the filters.
-    mode_prob: (B, T, L, 3) IMM mode probabilities [free, +turn, -turn] (1/3 each during start-up).
+    mode_prob: (B, T, L, M) IMM mode probabilities [free, +turn, -turn] and, swarm-aware (M = 4),
+    steered (1/M each during start-up).
     """
 
     p_enu_m: np.ndarray
@@ -64,7 +65,8 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
     rng = np.random.default_rng(seed)
     z_all = p + sigma_m * rng.standard_normal(p.shape)
     out_pv = np.empty((B, T, L, 6))
-    out_mu = np.empty((B, T, L, fl.N_MODES))
+    M = fl.n_modes(cfg)
+    out_mu = np.empty((B, T, L, M))
     out_cov = np.empty((B, T, L, 6, 6)) if return_cov else None
     dt = np.full(N, float(dt_s))
 
@@ -94,13 +96,13 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
             xv, Pv = fl.vert_update(cfg, xv, Pv, z)
         if k < cfg.init_reports:
             pv, C = xcv, Pcv
-            m = np.full((N, fl.N_MODES), 1.0 / fl.N_MODES)
+            m = np.full((N, M), 1.0 / M)
         else:
             xc, Pc = fl.imm_combine(x, P, mu)
             pv, C = mo.ct_to_pv(xc, Pc, xv, Pv)
             m = mu
         out_pv[:, k] = pv.reshape(B, L, 6)
-        out_mu[:, k] = m.reshape(B, L, fl.N_MODES)
+        out_mu[:, k] = m.reshape(B, L, M)
         if return_cov:
             out_cov[:, k] = C.reshape(B, L, 6, 6)
     return TrackedRuns(out_pv[..., :3], out_pv[..., 3:], out_cov, z_all, out_mu)

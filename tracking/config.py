@@ -24,11 +24,14 @@ class TrackerConfig:
     Swarm-aware mode (`swarm_aware`, tracking/steering.py): the central unit tracks the whole
     swarm, and under the paper's Couzin rule (link/swarm.py) each UAV turns towards
     v_des = v_i + sum_rep (u_i - u_j) - sum_att (u_i - u_j) at up to omega_max. With it on,
-    IMM mode 0 is a 'steered' turn whose turn rate is that rule applied to the other tracks'
-    current estimates (zones `r_rep_m`, `r_ori_m`, `r_att_m`, distances in `swarm_dims`), with
-    the uncertainty of the estimates carried into the turn rate. It applies to identified tracks
-    (sysid >= 1); anonymous tracks keep the free mode. Turn it off (swarm_aware=False: mode 0 is
-    the free turn again) for vehicles that do not fly the rule (SITL missions, real aircraft).
+    the IMM has a fourth mode, a 'steered' turn whose turn rate is that rule applied to the
+    other tracks' current estimates (zones `r_rep_m`, `r_ori_m`, `r_att_m`, distances in
+    `swarm_dims`), with the uncertainty of the estimates carried into the turn rate; mean time
+    in it `tau_steer_s`, and any other mode left goes to it with share `p_to_steer`. It
+    applies to identified tracks (sysid >= 1); for anonymous tracks it is a second free mode.
+    The free mode stays, so vehicles that do not fly the rule are still tracked about as well
+    as by the 3-mode IMM; swarm_aware=False gives exactly that IMM (and saves ~1/3 of the time).
+    The zone defaults are link.swarm.SwarmConfig's: pass the swarm's own if it differs.
 
     Track management (tracking/tracker.py): a track starts on a UAV's first report with a
     constant-velocity filter, switches to the IMM after `init_reports` reports, is 'coasting'
@@ -66,7 +69,7 @@ class TrackerConfig:
     swarm_dims: int = _SWARM.dims         # 3: zone distances in 3D, 2: horizontal only
     sigma_steer_rad_s: float = 0.003      # steered mode: turn-rate spread added to the rule's own, rad/s
     tau_steer_s: float = 60.0             # steered mode: mean time in it, s
-    p_to_steer: float = 0.95              # share of leaving a saturated turn into the steered mode
+    p_to_steer: float = 0.95              # share of leaving another mode into the steered mode
 
     def __post_init__(self) -> None:
         positive = ["sigma_m", "omega_max_rad_s", "tau_sat_s", "tau_free_s", "q_cv_m2_s3",

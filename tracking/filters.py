@@ -2,7 +2,10 @@
 
 Each filter starts as a constant-velocity (CV) Kalman filter and, after `init_reports`
 reports, becomes a 3-mode IMM of coordinated-turn EKFs (tracking/motion.py):
-  mode 0: free turn (turn rate Gauss-Markov towards 0), mode 1: held at +omega_max, mode 2: at -omega_max.
+  mode 0: free turn (turn rate Gauss-Markov towards 0), mode 1: held at +omega_max, mode 2: at
+  -omega_max, and with TrackerConfig.swarm_aware a fourth, mode 3 (STEERED): the swarm-steered
+  turn, the Couzin rule on the other tracks' estimates (tracking/steering.py). The free mode
+  stays, so vehicles that do not fly the rule are tracked as well as by the 3-mode IMM.
 The IMM runs on the horizontal state; altitude is one vertical CV filter per track (exact:
 the parts never correlate, and the vertical factor of each mode's likelihood is the same in
 every mode, so it cancels from the mode probabilities). The measurement is the ENU position
@@ -21,28 +24,40 @@ from tracking import motion as mo
 from tracking import steering
 from tracking.config import TrackerConfig
 
-N_MODES = 3
+N_MODES = 3                                   # the single-target modes: free, +turn, -turn
+STEERED = 3                                   # the swarm-aware mode's index
 _HIDX = np.array([mo.X, mo.Y])                # measured horizontal CT entries
 _LOG2PI = np.log(2.0 * np.pi)
 
 
-def mode_transition(cfg: TrackerConfig, dt_s, steered=None) -> np.ndarray:
-    """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times. `steered`
-    (bool, broadcast against dt_s): rows whose mode 0 is the swarm-steered turn (sojourn
-    tau_steer_s; a saturated turn left goes to it with share p_to_steer) instead of the free turn
-    (tau_free_s; a saturated turn left goes to the opposite one with share p_flip)."""
+def n_modes(cfg: TrackerConfig) -> int:
+    """IMM modes: 3 (free, +turn, -turn), and the steered turn (STEERED) when swarm-aware."""
+    return N_MODES + 1 if cfg.swarm_aware else N_MODES
+
+
+def mode_transition(cfg: TrackerConfig, dt_s) -> np.ndarray:
+    """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times (tau_free_s,
+    tau_sat_s, tau_steer_s). A saturated turn left goes to the opposite one with share p_flip,
+    else to the free turn. Swarm-aware (4 modes): any other mode left goes to the steered turn
+    with share p_to_steer (the rest as before, the free mode's to the saturated turns), and the
+    steered turn left goes to the other three alike."""
     dt = np.asarray(dt_s, float)
-    st = np.zeros(dt.shape, bool) if steered is None else np.broadcast_to(np.asarray(steered, bool), dt.shape)
-    stay_sat = np.exp(-dt / cfg.tau_sat_s)
-    stay_0 = np.where(st, np.exp(-dt / cfg.tau_steer_s), np.exp(-dt / cfg.tau_free_s))
-    to_0 = np.where(st, cfg.p_to_steer, 1.0 - cfg.p_flip)
-    T = np.zeros(dt.shape + (N_MODES, N_MODES))
-    T[..., 0, 0] = stay_0
-    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_0)
+    M = n_modes(cfg)
+    stay_free, stay_sat = np.exp(-dt / cfg.tau_free_s), np.exp(-dt / cfg.tau_sat_s)
+    to_st = cfg.p_to_steer if M > N_MODES else 0.0
+    T = np.zeros(dt.shape + (M, M))
+    T[..., 0, 0] = stay_free
+    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_free) * (1.0 - to_st)
     for i, o in ((1, 2), (2, 1)):
         T[..., i, i] = stay_sat
-        T[..., i, 0] = (1.0 - stay_sat) * to_0
-        T[..., i, o] = (1.0 - stay_sat) * (1.0 - to_0)
+        T[..., i, 0] = (1.0 - stay_sat) * (1.0 - cfg.p_flip) * (1.0 - to_st)
+        T[..., i, o] = (1.0 - stay_sat) * cfg.p_flip * (1.0 - to_st)
+    if M > N_MODES:
+        stay_st = np.exp(-dt / cfg.tau_steer_s)
+        T[..., 0, STEERED] = (1.0 - stay_free) * to_st
+        T[..., 1, STEERED] = T[..., 2, STEERED] = (1.0 - stay_sat) * to_st
+        T[..., STEERED, STEERED] = stay_st
+        T[..., STEERED, :N_MODES] = ((1.0 - stay_st) / N_MODES)[..., None]
     return T
 
 
@@ -93,14 +108,14 @@ def kalman_update(x, P, z, R, hidx):
 def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
     """IMM mixing and per-mode prediction. x (n, M, 5), P (n, M, 5, 5), mu (n, M), dt (n,);
     steer: None or (phi_des (n,), var_des (n,), steered (n,) bool) from
-    tracking.steering.desired_heading (rows with steered False keep the free mode 0).
+    tracking.steering.desired_heading (rows with steered False, or steer None, run the
+    STEERED mode as a second free mode).
     Returns the predicted x, P and cbar (n, M), the predicted mode probabilities."""
-    steered = None if (steer is None or not cfg.swarm_aware) else steer[2]
-    T = mode_transition(cfg, dt, steered)                          # (n, M, M)
+    T = mode_transition(cfg, dt)                                   # (n, M, M)
     cbar = np.einsum("ni,nij->nj", mu, T)                          # cbar = mu T
     om = T * mu[:, :, None] / np.maximum(cbar[:, None, :], 1e-300)  # omega[i, j]
     x0, P0 = _mix(om, x, P)
-    x1, P1 = mode_turn_rates(cfg, x0, P0, dt, None if steered is None else steer)
+    x1, P1 = mode_turn_rates(cfg, x0, P0, dt, steer)
     xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 5), (n, M, 5, 5)
     Q = ct_mode_noise(cfg, dt)
     Pn = F @ P1 @ np.swapaxes(F, -1, -2) + Q                       # P = F P Fᵀ + Q
@@ -110,31 +125,34 @@ def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
 def ct_mode_noise(cfg: TrackerConfig, dt):
     """Q (n, M, 5, 5): the same process noise in every mode (turn rates differ in their stages)."""
     Q = mo.ct_process_noise(cfg, dt)
-    return np.stack([Q, Q, Q], axis=1)
+    return np.repeat(Q[:, None], n_modes(cfg), axis=1)
 
 
 def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt, steer=None):
     """Each mode's turn-rate stage on the mixed states (n, M, ...), in place: mode 0 relaxes
-    towards 0 (motion.relax_turn_rate) or, on rows steered by `steer` (see imm_predict), takes
-    the Couzin turn rate (steering.steer_turn_rate); modes 1 and 2 hold +/- omega_max
-    (motion.hold_turn_rate)."""
+    towards 0 (motion.relax_turn_rate), modes 1 and 2 hold +/- omega_max
+    (motion.hold_turn_rate); the steered mode (swarm-aware) takes the Couzin turn rate
+    (steering.steer_turn_rate) on the rows steered by `steer` (see imm_predict) and relaxes like
+    mode 0 on the others."""
     W = mo.W
     a = np.exp(-dt / cfg.tau_omega_free_s)                         # (n,)
-    if steer is not None:
-        sx, sP = steering.steer_turn_rate(x0[:, 0].copy(), P0[:, 0].copy(), steer[0], steer[1], dt,
-                                          cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
-    x0[:, 0, W] *= a
-    P0[:, 0, W, :] *= a[:, None]
-    P0[:, 0, :, W] *= a[:, None]
-    P0[:, 0, W, W] += cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a)
-    if steer is not None:
+    free = [0] + ([STEERED] if x0.shape[1] > N_MODES else [])
+    if len(free) > 1 and steer is not None:
+        sx, sP = steering.steer_turn_rate(x0[:, STEERED].copy(), P0[:, STEERED].copy(), steer[0], steer[1],
+                                          dt, cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
+    for j in free:
+        x0[:, j, W] *= a
+        P0[:, j, W, :] *= a[:, None]
+        P0[:, j, :, W] *= a[:, None]
+        P0[:, j, W, W] += cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a)
+    if len(free) > 1 and steer is not None:
         st = np.asarray(steer[2], bool)
-        x0[:, 0] = np.where(st[:, None], sx, x0[:, 0])
-        P0[:, 0] = np.where(st[:, None, None], sP, P0[:, 0])
+        x0[:, STEERED] = np.where(st[:, None], sx, x0[:, STEERED])
+        P0[:, STEERED] = np.where(st[:, None, None], sP, P0[:, STEERED])
     x0[:, 1, W], x0[:, 2, W] = cfg.omega_max_rad_s, -cfg.omega_max_rad_s
-    P0[:, 1:, W, :] = 0.0
-    P0[:, 1:, :, W] = 0.0
-    P0[:, 1:, W, W] = cfg.sigma_omega_sat_rad_s ** 2
+    P0[:, 1:3, W, :] = 0.0
+    P0[:, 1:3, :, W] = 0.0
+    P0[:, 1:3, W, W] = cfg.sigma_omega_sat_rad_s ** 2
     return x0, P0
 
 
@@ -202,9 +220,10 @@ def imm_start(cfg: TrackerConfig, xcv, Pcv):
         z = np.full((n, 1), cfg.speed_prior_m_s)
         R = np.array([[cfg.speed_prior_std_m_s ** 2]])
         x, P, _ = kalman_update(x, P, z, R, np.array([mo.S]))
-    xm = np.repeat(x[:, None, :], N_MODES, axis=1)
-    Pm = np.repeat(P[:, None, :, :], N_MODES, axis=1)
-    mu = np.full((x.shape[0], N_MODES), 1.0 / N_MODES)
+    M = n_modes(cfg)
+    xm = np.repeat(x[:, None, :], M, axis=1)
+    Pm = np.repeat(P[:, None, :, :], M, axis=1)
+    mu = np.full((x.shape[0], M), 1.0 / M)
     return xm, Pm, mu, xv, Pv
 
 

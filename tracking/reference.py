@@ -16,13 +16,14 @@ from filterpy.kalman import update as kf_update
 from tracking import motion as mo
 from tracking import steering
 from tracking.config import TrackerConfig
-from tracking.filters import N_MODES, mode_transition
+from tracking.filters import STEERED, mode_transition, n_modes
 
 
 class CTModeFilter(KalmanFilter):
-    """One IMM mode: turn-rate stage (mode 0 relaxes towards 0, or with `steer` set takes the
-    swarm-steered turn rate of tracking/steering.py; modes 1/2 hold +/-omega_max), then the
-    exact coordinated-turn prediction. Set `dt_s` (and `steer`) before `predict()`."""
+    """One IMM mode: turn-rate stage (mode 0 relaxes towards 0; modes 1/2 hold +/-omega_max;
+    mode STEERED takes the swarm-steered turn rate of tracking/steering.py when `steer` is set,
+    else relaxes like mode 0), then the exact coordinated-turn prediction. Set `dt_s` (and
+    `steer`) before `predict()`."""
 
     def __init__(self, cfg: TrackerConfig, mode: int):
         super().__init__(dim_x=mo.NX, dim_z=2)
@@ -35,12 +36,12 @@ class CTModeFilter(KalmanFilter):
     def predict(self, u=None, B=None, F=None, Q=None):
         cfg, dt = self.cfg, np.asarray(self.dt_s, float)
         x, P = self.x[:, 0], self.P
-        if self.mode == 0 and self.steer is not None:
+        if self.mode == STEERED and self.steer is not None:
             xs, Ps = steering.steer_turn_rate(x[None].copy(), P[None].copy(), np.array([self.steer[0]]),
                                               np.array([self.steer[1]]), dt[None], cfg.omega_max_rad_s,
                                               cfg.sigma_steer_rad_s)
             x, P = xs[0], Ps[0]
-        elif self.mode == 0:
+        elif self.mode in (0, STEERED):
             x, P = mo.relax_turn_rate(x, P, dt, cfg.tau_omega_free_s, cfg.sigma_omega_free_rad_s)
         else:
             w = cfg.omega_max_rad_s if self.mode == 1 else -cfg.omega_max_rad_s
@@ -81,18 +82,19 @@ class FilterpyTrackFilter:
             x, P = kf_update(x, P, np.array([[cfg.speed_prior_m_s]]),
                              np.array([[cfg.speed_prior_std_m_s ** 2]]), H)
         modes = []
-        for m in range(N_MODES):
+        M = n_modes(cfg)
+        for m in range(M):
             f = CTModeFilter(cfg, m)
             f.x, f.P = x.copy(), P.copy()
             modes.append(f)
-        self.imm = IMMEstimator(modes, np.full(N_MODES, 1.0 / N_MODES), mode_transition(cfg, 0.1))
+        self.imm = IMMEstimator(modes, np.full(M, 1.0 / M), mode_transition(cfg, 0.1))
 
     def _set_dt(self, dt_s: float, steer) -> None:
         """dt and the steering input (None: not steered) of the next IMM prediction."""
         steer = steer if self.cfg.swarm_aware else None
         for f in self.imm.filters:
             f.dt_s, f.steer = dt_s, steer
-        self.imm.M = mode_transition(self.cfg, dt_s, steer is not None)
+        self.imm.M = mode_transition(self.cfg, dt_s)
         self.imm._compute_mixing_probabilities()          # mixing weights for this dt
 
     def update(self, z, dt_s: float, steer=None) -> None:
@@ -117,7 +119,8 @@ class FilterpyTrackFilter:
 
     @property
     def mode_prob(self) -> np.ndarray:
-        return np.full(N_MODES, 1.0 / N_MODES) if self.imm is None else np.asarray(self.imm.mu)
+        M = n_modes(self.cfg)
+        return np.full(M, 1.0 / M) if self.imm is None else np.asarray(self.imm.mu)
 
     def estimate(self):
         """Posterior [p, v] (6,) and its covariance (6, 6)."""

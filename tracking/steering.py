@@ -136,7 +136,8 @@ def steer_inputs(cfg, pv, C):
 
 def steer_among(cfg, pv, C, t_s, member, rows):
     """`desired_heading` for the tracks `rows` (indices, (Q,)) among every member track, each
-    neighbour extrapolated at constant velocity from its own time to the row's time.
+    neighbour extrapolated at constant velocity from its own time to the row's time (its position
+    variance grown by lag^2 times its velocity variance).
     pv (n, 6), C (n, 6, 6), t_s (n,) s: every track's latest estimate and its time; member (n,)
     bool. Returns phi_des, var_des (Q,)."""
     rows = np.asarray(rows, int)
@@ -144,7 +145,11 @@ def steer_among(cfg, pv, C, t_s, member, rows):
     var_v = 0.5 * (C[:, 3, 3] + C[:, 4, 4])
     nb = np.flatnonzero(member)
     lag = t_s[rows][:, None] - t_s[nb][None, :]                    # (Q, M) s
-    pn = pv[nb, :3][None] + lag[..., None] * pv[nb, 3:][None]
+    if np.any(lag != 0):
+        pn = pv[nb, :3][None] + lag[..., None] * pv[nb, 3:][None]
+        var_pn = var_p[nb][None] + lag * lag * var_v[nb][None]
+    else:                                                          # all at one time: (1, M)
+        pn, var_pn = pv[nb, :3][None], var_p[nb][None]
     pair = nb[None, :] != rows[:, None]
     return desired_heading(cfg, pv[rows, :3], pv[rows, 3:], var_p[rows], var_v[rows], pn,
-                           pv[nb, 3:][None], var_p[nb][None], var_v[nb][None], pair)
+                           pv[nb, 3:][None], var_pn, var_v[nb][None], pair)

@@ -32,8 +32,9 @@ def evaluate_log(path, warmup_s: float = 5.0) -> tuple[dict, dict | None, Summar
             live = m.data
         acc.add(m.topic, m.t_ns, m.data)
     res = acc.result()
-    if live is not None:
+    if live is not None:  # what only the live source knew: the sender's count, late ticks
         res["sim_sent"] = live.get("sim_sent")
+        res["source_stats"] = live.get("source_stats")
     return res, live, acc
 
 

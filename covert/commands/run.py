@@ -54,7 +54,8 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
                        help=f"N ground nodes uniform over the area (default {d.nodes_n})")
     nodes.add_argument("--nodes-file", default=None, metavar="CSV", help="ground nodes from a CSV: id,e_m,n_m[,u_m]")
     g.add_argument("--node-seed", type=int, default=None, help="seed of the uniform nodes (default 0)")
-    g.add_argument("--origin", default=None, metavar="LAT,LON,ALT", help=f"site origin (default {d.origin})")
+    g.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
+                   help=f"site origin (default {d.origin}); write --origin=LAT,... when LAT is negative")
     g.add_argument("--publish", default=None, metavar="CONN",
                    help=publish_help or "send the power plans to udpout:HOST:PORT (default: do not publish)")
     g.add_argument("--key", default=None, metavar="FILE|PASSPHRASE", help="MAVLink2 signing key for published plans")
@@ -189,6 +190,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
             interrupted = True
         summary = acc.result()
         summary["sim_sent"] = getattr(source, "sim_sent", None)
+        summary["source_stats"] = {k: int(v) for k, v in getattr(source, "stats", {}).items()}
         summary["interrupted"] = interrupted
         if acc.t_last is not None:
             sr = summary_record(summary, acc.t_last)

@@ -93,8 +93,8 @@ def test_run_scores_are_the_detection_boundary(rng, v_max):
     true_w = safe_power_w(nodes, true)
     for f, expect in ((1.001, False), (0.99, True)):
         a = sc * f
-        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z, v_max_m_s=v_max)).transmit_w(pred[b], nodes[b])
-                       for b in range(40)])
+        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z, v_max_m_s=v_max))
+                       .transmit_w(pred[b], nodes[b]) for b in range(40)])
         got = detected_run(true_w, tx, grid_s=0.1)
         np.testing.assert_array_equal(got[sc > 0], expect)
     m = calibrate(pred, true, nodes, target=0.1, confidence=None, quantile=0.9, v_max_m_s=v_max)
@@ -109,7 +109,8 @@ def test_reach_bound_holds_for_uavs_no_faster_than_v_max(rng):
     nodes = np.concatenate([rng.uniform(0, 500, (B, 25, 2)), np.zeros((B, 25, 1))], -1)
     heading = rng.uniform(-np.pi, np.pi, (B, L, 1)) + np.cumsum(rng.uniform(-0.03, 0.03, (B, L, H)), -1)
     step = 20.0 * dt * np.stack([np.cos(heading), np.sin(heading), np.zeros_like(heading)], -1)
-    true = np.concatenate([rng.uniform(0, 500, (B, L, 1, 2)), rng.uniform(50, 150, (B, L, 1, 1))], -1) + np.cumsum(step, 2)
+    start = np.concatenate([rng.uniform(0, 500, (B, L, 1, 2)), rng.uniform(50, 150, (B, L, 1, 1))], -1)
+    true = start + np.cumsum(step, 2)
     r_h, r_z = np.linspace(5, 150, H), np.full(H, 3.0)
     ang = rng.uniform(0, 2 * np.pi, (B, L, H))
     rad = r_h * np.sqrt(rng.uniform(0, 1, (B, L, H)))

@@ -54,7 +54,8 @@ def test_mavsdk_vehicles_are_tracked_and_predicted(tmp_path):
         t0 = time.monotonic()
         k = 0
         while cu.poll() is None and time.monotonic() - t0 < 40:
-            t_s = k * 0.1  # vehicle time; published every 0.1 s / speedup of wall time
+            # vehicle time follows the wall clock (x speedup), so a late publish is late, not slow
+            t_s = (time.monotonic() - t0) * speedup
             for sid, _, tel in vehicles:
                 p, v = _state(sid, t_s)
                 lat, lon, alt = enu_to_geodetic(p, origin)

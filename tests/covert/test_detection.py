@@ -85,7 +85,8 @@ def test_bad_inputs_refused():
 
 @pytest.fixture(scope="module")
 def held_out():
-    """120 held-out test runs (L = 4, 3D wrapped, σ = 5 m tracks), forecasts by cv and the oracle."""
+    """120 held-out test runs (L = 4, 3D wrapped, σ = 5 m tracks), forecasts by cv, the oracle and
+    the shipped GKAE checkpoint."""
     from link.swarm import SwarmConfig
     from predict.data import make_eval_set, split_seeds
     from predict.registry import get_predictor
@@ -93,7 +94,7 @@ def held_out():
     es = make_eval_set(SwarmConfig(), split_seeds("test", 120, 0), sigma_m=5.0, horizon_steps=100)
     rng = np.random.default_rng(7)
     nodes = np.concatenate([rng.uniform(0, 500, (len(es), 50, 2)), np.zeros((len(es), 50, 1))], -1)
-    pred = {n: get_predictor(n, 4, 3).predict_batch(es.hist_p, es.hist_v, 100) for n in ("cv", "oracle")}
+    pred = {n: get_predictor(n, 4, 3).predict_batch(es.hist_p, es.hist_v, 100) for n in ("cv", "oracle", "gkae")}
     return es, nodes, pred
 
 
@@ -103,6 +104,7 @@ def test_pdet_trends_on_held_out_runs(held_out):
     true_w = safe_power_w(n25, es.future_p)
     p = {n: pdet(detected_run(true_w, 0.6 * safe_power_w(n25, pred[n]))).p for n in pred}
     assert p["oracle"] < 0.5 * p["cv"]  # the better forecast is detected far less often
+    assert p["oracle"] < p["gkae"] < 0.75 * p["cv"]  # GKAE sits between the bar and the floor
     lam_curve = [pdet(detected_run(true_w, lam * safe_power_w(n25, pred["cv"]))).p for lam in (0.3, 0.6, 0.9)]
     assert lam_curve[0] <= lam_curve[1] <= lam_curve[2] and lam_curve[0] < lam_curve[2]
     # more nodes (nested sets) and a longer operation can only add detections

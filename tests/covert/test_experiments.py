@@ -23,6 +23,7 @@ def test_headline_outputs(tmp_path):
         assert 0.5 < f["power_fraction"] < 0.7 and f["rate_mbps"] > 0
         assert a["target"] == 0.01 and 0 <= a["pdet"] <= 1 and 0 < a["power_fraction"] <= 1
         assert d["fixed_calibrated"][name]["lambda"] < 0.6
+        assert d["adaptive"][name]["v_max_m_s"] == 20.0 and d["adaptive_margin_only"][name]["v_max_m_s"] is None
     assert d["fixed"]["oracle"]["pdet"] < d["fixed"]["cv"]["pdet"]
     # learned predictors are either evaluated or listed as missing, never silently dropped
     for name in ("gkae", "lstm_ae"):
@@ -31,7 +32,7 @@ def test_headline_outputs(tmp_path):
     rows = list(csv.DictReader((tmp_path / "p" / "headline.csv").open()))
     assert {r["predictor"] for r in rows} >= {"cv", "ct", "oracle"}
     front = list(csv.DictReader((tmp_path / "p" / "frontier.csv").open()))
-    assert {r["allocator"] for r in front} == {"fixed", "adaptive"}
+    assert {r["allocator"] for r in front} == {"fixed", "adaptive", "adaptive_margin_only"}
     assert (tmp_path / "p" / "frontier.png").stat().st_size > 10_000
 
 

@@ -128,3 +128,18 @@ def test_kill_9_then_recover_keeps_all_but_the_last_1_5_s(tmp_path):
     msgs = list(read_log(out))
     assert [m.data["i"] for m in msgs] == list(range(len(msgs)))  # nothing missing before the tail
     assert read_metadata(out) == {"who": "writer"}
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_numpy_payloads_round_trip_with_and_without_orjson(tmp_path, monkeypatch, fast):
+    import numpy as np
+
+    import link.mcap_io as mio
+    if not fast:
+        monkeypatch.setattr(mio, "_orjson", None)
+    a = np.array([[1.5e-5, 20.0], [0.1 + 0.2, -3.0]])
+    path = tmp_path / "np.mcap"
+    with McapRecorder(path) as rec:
+        rec.write_json("/power", "covert.PowerPlan", SCHEMA, {"power_w": a, "node": [1, 2], "n": np.int64(3)}, 5)
+    (m,) = list(read_log(path))
+    assert m.data == {"power_w": a.tolist(), "node": [1, 2], "n": 3}

@@ -2,7 +2,7 @@
 the wrapped 3D swarm, errors after the first 5 s.
 
 Issue 3 bars, all met with the default (swarm-aware) tracker: position RMSE <= 2.5 m
-(measured 1.70 m), velocity RMSE <= 3 m/s (0.97 m/s; references: tuned CT UKF 3.9, CV 7.0),
+(measured 1.71 m), velocity RMSE <= 3 m/s (0.96 m/s; references: tuned CT UKF 3.9, CV 7.0),
 the [p, v] NEES (6 dof, per sample) in its 95% band on >= 90% of steps (0.93; position-only
 NEES 0.96). With swarm_aware=False (a single-target model: it sees a turn reversal only
 after it happened) the same scene gives 2.34 m, 3.13 m/s and 0.82: held to its own bars.
@@ -86,8 +86,8 @@ def test_thirty_percent_missing_reports(scene_eval):
     full = _run_tracker(p, v, RadarConfig(sigma_m=5.0))
     miss = _run_tracker(p, v, RadarConfig(sigma_m=5.0, p_detect=0.7))
     assert np.all(miss[2] == 4)                     # every UAV keeps its track
-    assert full[0] < miss[0] <= 1.4 * full[0]       # graceful: measured ~+20%
-    assert full[1] < miss[1] <= 1.5 * full[1]       # measured ~+30% (0.94 -> 1.22 m/s)
+    assert full[0] < miss[0] <= 1.4 * full[0]       # graceful: measured +21% (1.73 -> 2.09 m)
+    assert full[1] < miss[1] <= 1.5 * full[1]       # measured +31% (0.92 -> 1.20 m/s)
 
 
 def test_clutter_starts_no_lasting_false_tracks(scene_eval):
@@ -98,3 +98,30 @@ def test_clutter_starts_no_lasting_false_tracks(scene_eval):
     assert np.mean([x.false for x in g]) < 0.5      # in m^2 of GOSPA(c = 20 m, p = 2)
     assert np.mean([x.n_false > 0 for x in g]) < 0.01
     assert pos <= 2.6
+
+
+def _rule_free_scene(seed, runs=8, steps=400):
+    """UAVs that do NOT fly the Couzin rule: 20 m/s, a turn rate in +/-0.15 rad/s (or straight)
+    redrawn every 10 s. (p, v) (runs, steps, 4, 3)."""
+    rng = np.random.default_rng(seed)
+    p, v = np.zeros((2, runs, steps, 4, 3))
+    pos = np.concatenate([rng.uniform(0, 500, (runs, 4, 2)), np.full((runs, 4, 1), 100.0)], axis=-1)
+    phi = rng.uniform(-np.pi, np.pi, (runs, 4))
+    for k in range(steps):
+        if k % 100 == 0:
+            w = rng.uniform(-0.15, 0.15, (runs, 4)) * (rng.random((runs, 4)) < 0.6)
+        phi = phi + 0.1 * w
+        v[:, k] = np.stack([20 * np.cos(phi), 20 * np.sin(phi), np.zeros_like(phi)], axis=-1)
+        pos = pos + 0.1 * v[:, k]
+        p[:, k] = pos
+    return p, v
+
+
+def test_swarm_aware_mode_does_no_harm_off_the_rule():
+    """Vehicles that ignore the rule: the free and held-turn modes take over, so the default
+    (swarm-aware) tracker is about as good as the single-target one (measured 3.35 vs 3.46 m/s)."""
+    p, v = _rule_free_scene(9500)
+    on = _figures(p, v, track_runs(p, 0.1, 5.0, seed=9500, return_cov=True))
+    off = _figures(p, v, track_runs(p, 0.1, 5.0, seed=9500, return_cov=True, cfg=TrackerConfig(swarm_aware=False)))
+    assert on[0] <= 1.05 * off[0] and on[1] <= 1.1 * off[1]
+    assert on[3] >= off[3] - 0.05

@@ -107,12 +107,19 @@ def test_cv_step_matches_filterpy_procedural():
         np.testing.assert_allclose(Pu[i], Pr, atol=1e-9)
 
 
-def test_mode_transition_rows_sum_to_one_and_identity_at_zero():
-    cfg = TrackerConfig()
+@pytest.mark.parametrize("swarm_aware, M", [(False, 3), (True, 4)])
+def test_mode_transition_rows_sum_to_one_and_identity_at_zero(swarm_aware, M):
+    cfg = TrackerConfig(swarm_aware=swarm_aware)
+    assert fl.n_modes(cfg) == M
     T = fl.mode_transition(cfg, np.array([0.0, 0.1, 5.0]))
+    assert T.shape == (3, M, M)
     np.testing.assert_allclose(T.sum(axis=-1), 1.0)
-    np.testing.assert_allclose(T[0], np.eye(3))
+    np.testing.assert_allclose(T[0], np.eye(M))
     assert T[2, 1, 2] > T[1, 1, 2] > 0
+    if swarm_aware:   # leaving any mode mostly goes to the steered one, which is left slowly
+        leave = 1.0 - np.diag(T[1])[:3]
+        np.testing.assert_allclose(T[1, :3, fl.STEERED], cfg.p_to_steer * leave)
+        assert T[1, fl.STEERED, fl.STEERED] > T[1, 1, 1]
 
 
 def test_covariance_conversions_are_symmetric_positive_definite():

@@ -63,6 +63,9 @@ def test_steer_among_extrapolates_neighbours_to_the_tracks_time():
     t_late = np.array([1.5, 1.0, 1.0])
     phi_late, _ = steering.steer_among(cfg, pv, C, t_late, member, [0])
     np.testing.assert_allclose(phi_late, np.arctan2(-260.0, 20.0))
+    _, var_now = steering.steer_among(cfg, pv, C, t, member, [1])
+    _, var_late = steering.steer_among(cfg, pv, C, np.array([1.0, 1.5, 1.0]), member, [1])
+    assert var_late > var_now      # an older neighbour is less certain
 
 
 def _stage(m_rad, var_phi, var_des, phi=0.3, sigma=0.0):

@@ -183,3 +183,22 @@ def test_radar_latency_is_compensated_by_prediction(scene_small):
             lag.append(np.linalg.norm(p[1, k - 3] - p[1, k], axis=1))
             assert all(t.last_update_ns == (k - 3) * DT_NS for t in ts.tracks)
     assert np.sqrt(np.mean(np.square(err))) < 4.0 < np.mean(lag)
+
+
+def test_only_identified_tracks_form_the_swarm(scene_small):
+    """Swarm-aware steering uses the identified tracks only: anonymous tracks (sysid 0, e.g.
+    clutter) are no swarm members, and a deleted track's slot leaves the swarm."""
+    from tracking.radar import clutter_report
+
+    p, _ = scene_small
+    tr = KalmanTracker(TrackerConfig(delete_after_s=1.0))
+    for k in range(40):
+        t = k * DT_NS
+        reps = truth_reports(t, p[0, k, :3]) + [clutter_report(t, p[0, k, 3])]
+        if k >= 20:
+            reps = [r for r in reps if r.sysid != 3]          # UAV 3 falls silent
+        tr.step(t, reps)
+    assert 3 not in tr.tracks and any(u < 0 for u in tr.tracks)
+    members = {u: bool(tr.bank.member[r.slot]) for u, r in tr.tracks.items()}
+    assert all(m == (u > 0) for u, m in members.items())
+    assert int(tr.bank.member.sum()) == 2                     # UAVs 1 and 2
