@@ -14,6 +14,7 @@ from pathlib import Path
 from link.geodesy import Origin
 
 ALLOCATORS = ("fixed", "adaptive")
+ON_ERROR = ("continue", "stop")
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,10 @@ class CUConfig:
     `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
     (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint.
+    on_sink_error: a sink (the MCAP log) fails mid-run (disk full, I/O error): "stop" (default:
+    finish cleanly, exit status 2) or "continue" (warn loudly, drop that sink, count it in
+    /cu/stats and the summary). publish_on_error: sending power limits fails (destination
+    unreachable): "continue" (default: warn loudly, count) or "stop" (finish the log, exit 2).
     """
 
     rate_hz: float = 10.0
@@ -55,6 +60,8 @@ class CUConfig:
     nodes_file: str | None = None
     publish: str | None = None
     key: str | None = None
+    on_sink_error: str = "stop"
+    publish_on_error: str = "continue"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "checkpoints", tuple(str(c) for c in self.checkpoints))
@@ -68,6 +75,9 @@ class CUConfig:
             (self.allocator in ALLOCATORS, f"allocator {self.allocator!r}: expected one of {ALLOCATORS}"),
             (0 < self.lambda_ <= 1, f"lambda must be in (0, 1], got {self.lambda_}"),
             (self.nodes_n >= 1 or self.nodes_file, f"nodes must be >= 1, got {self.nodes_n}"),
+            (self.on_sink_error in ON_ERROR, f"on_sink_error {self.on_sink_error!r}: expected one of {ON_ERROR}"),
+            (self.publish_on_error in ON_ERROR,
+             f"publish_on_error {self.publish_on_error!r}: expected one of {ON_ERROR}"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -27,6 +27,12 @@ import numpy as np
 from covert.config import CUConfig
 from link.codec import Decoder
 
+try:
+    from covert.publish import PublishError
+except ImportError:  # publishing not built in this checkout: nothing can raise it
+    class PublishError(ValueError):
+        pass
+
 
 @dataclass(frozen=True, eq=False)
 class Tick:
@@ -36,7 +42,8 @@ class Tick:
     observed: what the radar model passed to the tracker; truth: simulation truth dicts (may be
     empty); tracks: TrackSet | None; forecast: Forecast | None; plan: PowerPlan | None;
     out_frames: bytes sent to the ground nodes; stats: the `/cu/stats` dict; predictor: the name
-    that served the forecast (None: no forecast this tick).
+    that served the forecast (None: no forecast this tick); stop: why the run must stop after
+    this tick (a publish failure with publish_on_error "stop"), else None.
     """
 
     t_ns: int
@@ -51,6 +58,7 @@ class Tick:
     out_frames: tuple
     stats: dict
     predictor: str | None
+    stop: str | None = None
 
     @cached_property
     def records(self) -> list:
@@ -157,7 +165,7 @@ class CentralUnit:
         self.allocator, self.publisher = allocator, publisher
         self.missing = list(missing)
         self.counters: Counter = Counter(ticks=0, datagrams=0, positions=0, observed=0, forecasts=0, plans=0,
-                                         out_frames=0, predict_errors=0, publish_errors=0)
+                                         out_frames=0, predict_errors=0, publish_errors=0, sink_errors=0)
         self.predictor_ticks: Counter = Counter()
         self._k = 0
 
@@ -198,7 +206,8 @@ class CentralUnit:
                 key = None
                 if cfg.key:
                     key = importlib.import_module("link.signing").load_key(cfg.key)
-                publisher = pub.PowerPublisher(cfg.publish, key)
+                on_error = "raise" if cfg.publish_on_error == "stop" else "continue"
+                publisher = pub.PowerPublisher(cfg.publish, key, on_error=on_error)
         return cls(cfg, nodes, radar=radar, tracker=tracker, predictors=predictors, allocator=allocator,
                    publisher=publisher, missing=missing)
 
@@ -232,8 +241,12 @@ class CentralUnit:
             plan = self.allocator.allocate(forecast, self.nodes)
         lap("allocate_ms")
         out = ()
+        stop = None
         if plan is not None and self.publisher is not None:
-            out = tuple(self.publisher.publish(plan))
+            try:
+                out = tuple(self.publisher.publish(plan))
+            except PublishError as e:  # publish_on_error "stop": this tick is still recorded, then the run stops
+                stop = str(e)
             self.counters["publish_errors"] = int(self.publisher.stats.get("send_errors", 0))
         lap("publish_ms")
         lat["total_ms"] = round((time.perf_counter() - t_start) * 1e3, 4)
@@ -261,7 +274,7 @@ class CentralUnit:
             "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **dec},
         }
         return Tick(int(t_ns), k, tuple(datagrams), tuple(reports), tuple(observed), tuple(truth), tracks, forecast,
-                    plan, out, stats, label)
+                    plan, out, stats, label, stop)
 
     def _forecast(self, tracks):
         H, dt = self.cfg.horizon_steps, self.cfg.dt_s
@@ -285,9 +298,14 @@ class CentralUnit:
             self.publisher.close()
 
 
+class RunStopped(Exception):
+    """A tick asked the run to stop (`Tick.stop`); raised by run_loop after the sinks took that tick."""
+
+
 def run_loop(source, cu: CentralUnit, sinks=(), progress=None) -> int:
     """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
-    progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run."""
+    progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run.
+    Raises RunStopped after a tick whose `stop` is set (that tick is in every sink)."""
     n = 0
     for st in source.ticks():
         tick = cu.tick(st.t_ns, st.datagrams, st.truth)
@@ -296,4 +314,6 @@ def run_loop(source, cu: CentralUnit, sinks=(), progress=None) -> int:
         if progress is not None:
             progress(tick)
         n += 1
+        if tick.stop is not None:
+            raise RunStopped(tick.stop)
     return n

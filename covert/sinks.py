@@ -4,6 +4,7 @@ agrees with the summary printed at the end of the run.
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,21 +105,67 @@ def summary_record(summary: dict, t_ns: int) -> LogRec:
     return LogRec("/cu/summary", int(t_ns), summary, "covert.CuSummary", SUMMARY_SCHEMA)
 
 
-class McapSink:
-    """Writes every record of every tick to a `link.mcap_io.McapRecorder` (which it does not own)."""
+class SinkFailed(Exception):
+    """A sink failed and the configuration says stop (`CUConfig.on_sink_error = "stop"`); one line."""
 
-    def __init__(self, recorder):
+
+def _stderr_warning(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class McapSink:
+    """Writes every record of every tick to a `link.mcap_io.McapRecorder` (which it does not own).
+
+    A write that fails (OSError: disk full, file too large, I/O error) is handled per `on_error`:
+    "stop" raises SinkFailed (the session then finishes cleanly and exits 2); "continue" warns
+    once, loudly, through `warn` (default: stderr), drops this sink (later records are not
+    written) and carries on. Either way `on_failure(message)` is called once (the CU counts it in
+    /cu/stats `sink_errors`) and `error` holds the message.
+    """
+
+    def __init__(self, recorder, on_error: str = "stop", on_failure=None, warn=None):
+        if on_error not in ("continue", "stop"):
+            raise ValueError(f"on_error {on_error!r}: expected 'continue' or 'stop'")
         self.recorder = recorder
+        self.on_error = on_error
+        self.on_failure = on_failure
+        self.warn = warn or _stderr_warning
+        self.error: str | None = None
+        self.dropped = False
 
     def put(self, rec: LogRec) -> None:
-        if rec.schema_name is None:
-            self.recorder.write_raw(rec.topic, rec.payload, rec.t_ns, rec.sender)
-        else:
-            self.recorder.write_json(rec.topic, rec.schema_name, rec.json_schema, rec.payload, rec.t_ns)
+        if self.dropped:
+            return
+        try:
+            if rec.schema_name is None:
+                self.recorder.write_raw(rec.topic, rec.payload, rec.t_ns, rec.sender)
+            else:
+                self.recorder.write_json(rec.topic, rec.schema_name, rec.json_schema, rec.payload, rec.t_ns)
+        except OSError as e:
+            self.failed(e)
+
+    def failed(self, e: BaseException) -> None:
+        """Handle a failure of this sink (also one raised by closing the recorder)."""
+        if self.error is not None:  # reported already (a second error of a dropped/stopping sink)
+            return
+        path = getattr(self.recorder, "path", "?")
+        self.error = (e.strerror if isinstance(e, OSError) and e.strerror else None) or str(e)
+        self.dropped = True
+        if self.on_failure is not None:
+            self.on_failure(self.error)
+        if self.on_error == "stop":
+            raise SinkFailed(f"stopped: {self.error} (--on-log-error stop); what was flushed before can be "
+                             f"salvaged with `covert recover {path} OUT.mcap`")
+        self.warn(f"WARNING: THE LOG IS NO LONGER BEING WRITTEN: {self.error}. The CU CARRIES ON WITHOUT IT "
+                  f"(--on-log-error continue); salvage what was flushed with `covert recover {path} OUT.mcap`")
 
     def write(self, tick) -> None:
+        if self.dropped:
+            return
         for rec in tick.records:
             self.put(rec)
+            if self.dropped:
+                return
 
 
 class SummarySink:

@@ -332,6 +332,10 @@ class SummaryAccumulator:
             "positions": c.get("decoder_positions"),
             "rejected": c.get("decoder_rejected"),
             "sysid_collisions": c.get("decoder_sysid_collisions"),
+            "restarts": c.get("decoder_restarts"),
+            "out_of_order": c.get("decoder_out_of_order"),
+            "publish_errors": c.get("publish_errors"),
+            "sink_errors": c.get("sink_errors"),
             "frames_out": self.counts["/mavlink/out"],
             "sim_sent": self.sim_sent,
             "uavs_tracked": self.uavs_last,
@@ -361,8 +365,14 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
     rows = [
         ("duration (source clock)", f"{_fmt(s.get('duration_s'), '.1f')} s, {s.get('ticks')} ticks"),
         ("frames in / decoded / rejected", f"{s.get('frames_in')} / {_fmt(s.get('frames_decoded'))} / {_fmt(s.get('rejected'))}"),
+        ("sysid collisions / restarts / out-of-order", f"{_fmt(s.get('sysid_collisions'))} / "
+         f"{_fmt(s.get('restarts'))} / {_fmt(s.get('out_of_order'))}" + (
+             "   <- SYSID COLLISION: a second sender used a UAV's sysid (spoofed or misconfigured UAV)"
+             if s.get("sysid_collisions") else "")),
         ("frames sent by the swarm", _fmt(s.get("sim_sent"))),
         ("frames out (power plans)", _fmt(s.get("frames_out"))),
+        ("publish errors / sink errors", f"{_fmt(s.get('publish_errors'))} / {_fmt(s.get('sink_errors'))}"
+         + (f"   <- dropped: {'; '.join(s['sinks_dropped'])}" if s.get("sinks_dropped") else "")),
         ("UAVs tracked (end / max / ids)", f"{s.get('uavs_tracked')} / {s.get('uavs_tracked_max')} / {s.get('uav_ids')}"),
         ("tracking RMSE vs truth", f"{_fmt(s.get('tracking_rmse_m'), '.2f')} m"),
         (f"forecast error eps_mean vs {ref}", f"{_fmt(s.get('forecast_eps_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
@@ -376,6 +386,10 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
                             k != s["predictor"] and not k.startswith(s["predictor"] + ":") else "")
             for k, v in pt.items()) or "none"),
     ]
+    if s.get("stopped"):
+        rows.insert(0, ("STOPPED EARLY", s["stopped"]))
+    if s.get("interrupted"):
+        rows.insert(0, ("interrupted", "yes (Ctrl-C / SIGTERM): the log was finished"))
     w = max(len(r[0]) for r in rows)
     lines = [title, "-" * (w + 40)] + [f"{k:<{w}}  {v}" for k, v in rows]
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import select
 import socket
 import struct
+import sys
 import time
 from dataclasses import dataclass
 
@@ -77,10 +78,39 @@ def check_connection_string(conn: str) -> str:
     return ep.path if ep.kind == "tlog" else f"{ep.kind}:{ep.host}:{ep.port}"
 
 
+# The kernel's arrival stamp of each datagram (Linux SO_TIMESTAMPNS = SCM_TIMESTAMPNS = 35: a
+# struct timespec on CLOCK_REALTIME, the clock of time.time_ns() that the CU runs on). Python's
+# socket module does not name it; other platforms fall back to the time the datagram is read.
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@qq")
+_ANC_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
 def _udp_socket() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
     return s
+
+
+def enable_kernel_timestamps(s: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram on arrival (SO_TIMESTAMPNS); False where unsupported."""
+    if _SO_TIMESTAMPNS is None or not hasattr(s, "recvmsg") or not _ANC_BYTES:
+        return False
+    try:
+        s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def kernel_time_ns(ancdata) -> int | None:
+    """The SO_TIMESTAMPNS arrival time (int ns, CLOCK_REALTIME) in recvmsg ancillary data, or None."""
+    for level, kind, blob in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(blob) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(blob)
+            if sec > 0:
+                return sec * 1_000_000_000 + nsec
+    return None
 
 
 class _Stream:
@@ -102,6 +132,9 @@ class MavlinkReceiver:
     """Receive MAVLink bytes from any connection string; `recv(timeout_s)` returns what arrived.
 
     `address` is the bound (host, port) for udpin/tcpin (useful with port 0).
+    UDP datagrams are stamped with the kernel's arrival time (SO_TIMESTAMPNS, on the CLOCK_REALTIME
+    of time.time_ns()), so a CU that reads its socket late under load still times each frame when
+    it arrived; `kernel_timestamps` says whether the platform gave that (else: the time read).
     """
 
     def __init__(self, conn: str, max_batch: int = 4096):
@@ -113,6 +146,7 @@ class MavlinkReceiver:
         self._file = None
         self._hb_at = 0.0
         self._hb_seq = 0
+        self.kernel_timestamps = False
         try:
             self._open(self.endpoint)
         except OSError as e:
@@ -123,9 +157,11 @@ class MavlinkReceiver:
     def _open(self, ep: Endpoint) -> None:
         if ep.kind in ("udpin", "udp"):
             self._sock = _udp_socket()
+            self.kernel_timestamps = enable_kernel_timestamps(self._sock)
             self._sock.bind((ep.host, ep.port))
         elif ep.kind == "udpout":
             self._sock = _udp_socket()
+            self.kernel_timestamps = enable_kernel_timestamps(self._sock)
             self._sock.bind(("0.0.0.0", 0))
             self._heartbeat()
         elif ep.kind == "tcp":
@@ -166,13 +202,18 @@ class MavlinkReceiver:
         if not r:
             return out
         s.setblocking(False)
+        stamped = self.kernel_timestamps
         try:
             while len(out) < self.max_batch:
                 try:
-                    data, addr = s.recvfrom(65535)
+                    if stamped:
+                        data, anc, _flags, addr = s.recvmsg(65535, _ANC_BYTES)
+                    else:
+                        data, addr = s.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
                     break
-                out.append(Datagram(time.time_ns(), data, addr))
+                t_ns = (kernel_time_ns(anc) if stamped else None) or time.time_ns()
+                out.append(Datagram(t_ns, data, addr))
         finally:
             s.setblocking(True)
         return out

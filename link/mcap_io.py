@@ -12,6 +12,14 @@ time has passed since the last flush, checked at every write. A writer killed wi
 loses at most the last `flush_interval_s` of messages plus the time to the next write; `recover`
 salvages every complete chunk of such a file.
 
+Write failures (a full disk, a file-size limit, a device that went away): the first OSError
+while writing marks the recorder broken and is raised as `LogWriteError` (an OSError) naming the
+file; later writes raise it again at once without touching the file, and `close()` then only
+releases the file (what was flushed before the failure is salvaged by `recover`). `close()` raises
+at most once in a recorder's life and never while the recorder is already broken.
+`check_log_path(path)` probes a path before a run starts, so an unwritable one is a one-line
+error before anything runs.
+
 Times are integer nanoseconds (log time = publish time = the record's `t_ns`).
 """
 from __future__ import annotations
@@ -60,6 +68,48 @@ CONFIG_METADATA = "covert.config"
 PROFILE = "covert"
 _MSG_OVERHEAD_B = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log/publish time
 _REG_OVERHEAD_B = 64  # a schema or channel record's fixed fields and length prefixes, rounded up
+
+
+class LogWriteError(OSError):
+    """Writing the log failed (disk full, read-only, file too large, I/O error); one line."""
+
+
+def check_log_path(path, create_folder: bool = True):
+    """Probe that a log can be written at `path` before a run starts; returns it as a Path.
+
+    The folder is created when missing (create_folder) -- an error if it cannot be -- and the file
+    is opened and a few bytes written and flushed, so a read-only place, a folder that is a file
+    and a full device (/dev/full) all fail here. A probe file that did not exist before is removed
+    again. Raises ValueError (one line: the path and the reason).
+    """
+    import pathlib
+    p = pathlib.Path(os.fspath(path))
+    folder = p.parent if str(p.parent) else pathlib.Path(".")
+    try:
+        if p.is_dir():
+            raise IsADirectoryError(21, "is a folder, expected a .mcap file path")
+        if folder.exists() and not folder.is_dir():
+            raise NotADirectoryError(20, f"Not a directory: {str(folder)!r} is a file")
+        if create_folder:
+            os.makedirs(folder, exist_ok=True)
+        elif not folder.is_dir():
+            raise FileNotFoundError(2, f"the folder {str(folder)!r} does not exist")
+        existed = p.exists()
+        with open(p, "ab") as f:  # append: probing an existing file does not truncate it
+            if p.is_file():  # a regular file: leave its bytes as they were
+                size = f.tell()
+                f.write(b"\x89MCAP0\r\n")
+                f.flush()
+                os.fsync(f.fileno())
+                f.truncate(size)
+            else:  # a device (/dev/full, /dev/null): a real write shows whether it takes data
+                f.write(b"\x89MCAP0\r\n")
+                f.flush()
+        if not existed and p.is_file():
+            p.unlink()
+    except OSError as e:
+        raise ValueError(f"cannot write the log {str(p)!r}: {e.strerror or e}; choose another --log") from None
+    return p
 
 
 def _sender_text(sender) -> str:
@@ -120,8 +170,19 @@ class McapRecorder:
         self.counts: dict[str, int] = {}
         self.flushes = 0
         self._closed = False
+        self.error: str | None = None  # the first write failure, once the recorder is broken
         if metadata:
             self._writer.add_metadata(CONFIG_METADATA, {str(k): json.dumps(v, default=str) for k, v in metadata.items()})
+
+    @property
+    def broken(self) -> bool:
+        """True once a write to the file failed (see LogWriteError)."""
+        return self.error is not None
+
+    def _fail(self, e: OSError) -> LogWriteError:
+        if self.error is None:
+            self.error = f"writing the log {self.path!r} failed: {e.strerror or e}"
+        return LogWriteError(getattr(e, "errno", None) or 5, self.error)
 
     # -- context manager -------------------------------------------------------------------
     def __enter__(self) -> "McapRecorder":
@@ -149,11 +210,14 @@ class McapRecorder:
         if cid is None:
             schema_b = b"" if schema_name in self._schemas else json.dumps(json_schema).encode()
             self._make_room(len(data) + len(schema_b) + len(schema_name) + len(topic) + 2 * _REG_OVERHEAD_B)
-            sid = self._schemas.get(schema_name)
-            if sid is None:
-                sid = self._writer.register_schema(schema_name, "jsonschema", schema_b)
-                self._schemas[schema_name] = sid
-            cid = self._writer.register_channel(topic, "json", sid)
+            try:
+                sid = self._schemas.get(schema_name)
+                if sid is None:
+                    sid = self._writer.register_schema(schema_name, "jsonschema", schema_b)
+                    self._schemas[schema_name] = sid
+                cid = self._writer.register_channel(topic, "json", sid)
+            except OSError as e:
+                raise self._fail(e) from None
             self._channels[(topic, "")] = cid
             self._pending_b += len(schema_b) + len(schema_name) + len(topic) + 2 * _REG_OVERHEAD_B
         self._add(cid, topic, data, t_ns)
@@ -164,12 +228,17 @@ class McapRecorder:
         cid = self._channels.get((topic, s))
         if cid is None:
             self._make_room(len(data) + len(topic) + len(s) + 2 * _REG_OVERHEAD_B)
-            cid = self._writer.register_channel(topic, RAW_ENCODING, 0, {"sender": s} if s else {})
+            try:
+                cid = self._writer.register_channel(topic, RAW_ENCODING, 0, {"sender": s} if s else {})
+            except OSError as e:
+                raise self._fail(e) from None
             self._channels[(topic, s)] = cid
             self._pending_b += len(topic) + len(s) + 2 * _REG_OVERHEAD_B
         self._add(cid, topic, bytes(data), t_ns)
 
     def _make_room(self, size: int) -> None:
+        if self.error is not None:
+            raise LogWriteError(5, self.error)
         if self._pending_b and self._pending_b + size > self.chunk_size:
             self.flush()
 
@@ -180,28 +249,50 @@ class McapRecorder:
         self._make_room(size)
         t = int(t_ns)
         self._seq += 1
-        self._writer.add_message(cid, t, data, t, self._seq & 0xFFFFFFFF)  # sequence: write order
+        if self.error is not None:
+            raise LogWriteError(5, self.error)
+        try:
+            self._writer.add_message(cid, t, data, t, self._seq & 0xFFFFFFFF)  # sequence: write order
+        except OSError as e:
+            raise self._fail(e) from None
         self._pending_b += size
         self.counts[topic] = self.counts.get(topic, 0) + 1
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
 
     def flush(self) -> None:
-        """End the chunk in progress and push everything to the file (no fsync)."""
-        self._writer.flush()
+        """End the chunk in progress and push everything to the file (no fsync).
+        Raises LogWriteError if the file does not take it (the recorder is then broken)."""
+        if self.error is not None:
+            raise LogWriteError(5, self.error)
+        try:
+            self._writer.flush()
+        except OSError as e:
+            raise self._fail(e) from None
         self._pending_b = 0
         self._last_flush = time.monotonic()
         self.flushes += 1
 
     def close(self) -> None:
-        """Finish the file (summary, index); always closes the file, even if finishing fails."""
+        """Finish the file (summary, index) and close it. Idempotent; raises LogWriteError at
+        most once, only when finishing is what fails, and never for a recorder already broken
+        (its error is in `error`)."""
         if self._closed:
             return
         self._closed = True
+        failure = None
+        if self.error is None:
+            try:
+                self._writer.finish()
+            except OSError as e:
+                failure = self._fail(e)
         try:
-            self._writer.finish()
-        finally:
-            self._file.close()
+            self._file.close()  # a broken file's buffer cannot be flushed: the OS file is closed anyway
+        except OSError as e:
+            if failure is None and self.error is None:
+                failure = self._fail(e)
+        if failure is not None:
+            raise failure from None
 
 
 @dataclass(frozen=True)

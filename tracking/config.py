@@ -18,8 +18,9 @@ class TrackerConfig:
     """Motion model, IMM and track-management settings. Units are in the names.
 
     Motion model (tracking/motion.py): state [x, y, speed, heading, turn_rate, z, vz] (ENU m,
-    m/s, rad, rad/s, m, m/s). Three IMM modes: a free coordinated turn (turn rate a first-order
-    Gauss-Markov process towards 0) and two turns held at +/- omega_max_rad_s.
+    m/s, rad, rad/s, m, m/s). Three IMM modes (four when swarm-aware, below): a free
+    coordinated turn (turn rate a first-order Gauss-Markov process towards 0) and two turns
+    held at +/- omega_max_rad_s.
 
     Swarm-aware mode (`swarm_aware`, tracking/steering.py): the central unit tracks the whole
     swarm, and under the paper's Couzin rule (link/swarm.py) each UAV turns towards
@@ -30,7 +31,7 @@ class TrackerConfig:
     in it `tau_steer_s`, and any other mode left goes to it with share `p_to_steer`. It
     applies to identified tracks (sysid >= 1); for anonymous tracks it is a second free mode.
     The free mode stays, so vehicles that do not fly the rule are still tracked about as well
-    as by the 3-mode IMM; swarm_aware=False gives exactly that IMM (and saves ~1/3 of the time).
+    as by the 3-mode IMM; swarm_aware=False gives exactly that IMM (and is 25-35% faster).
     The zone defaults are link.swarm.SwarmConfig's: pass the swarm's own if it differs.
 
     Track management (tracking/tracker.py): a track starts on a UAV's first report with a
@@ -62,7 +63,7 @@ class TrackerConfig:
     confirm_window: int = 5               # ... within this many of their first steps; a confirmed
     keep_hits: int = 2                    # anonymous track is dropped with fewer hits in its last window
     max_speed_m_s: float = 40.0           # anonymous tracks: a report farther than this speed allows is not theirs
-    swarm_aware: bool = True              # IMM mode 0 steered by the Couzin rule on the joint track state
+    swarm_aware: bool = True              # a 4th IMM mode steered by the Couzin rule on the joint track state
     r_rep_m: float = _SWARM.r_rep_m       # Couzin repulsion radius, m
     r_ori_m: float = _SWARM.r_ori_m       # orientation radius, m
     r_att_m: float = _SWARM.r_att_m       # attraction radius, m

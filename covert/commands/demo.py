@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from link.mcap_io import check_log_path
 from covert.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
                                  run_session, sigterm_as_interrupt)
 
@@ -45,7 +46,7 @@ def run(args) -> int:
     sigterm_as_interrupt()
     dims = args.sim_dims or cfg.dims
     nodes = make_nodes(cfg)
-    log = Path(args.log) if args.log else default_log("demo")
+    log = check_log_path(Path(args.log) if args.log else default_log("demo"))  # before anything runs
     wall_bound = args.duration / args.speedup + 60.0
     sim = {}  # the swarm process, started by make_source once the CU is ready
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from covert.commands.run import default_log, run_session
 from covert.config import CUConfig
 from covert.sources import McapReplaySource
-from link.mcap_io import read_log, read_metadata
+from link.mcap_io import check_log_path, read_log, read_metadata
 
 NAME = "replay"
 HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
@@ -66,6 +66,7 @@ def run(args) -> int:
     out = Path(args.log) if args.log else default_log("replay")
     if out.resolve() == Path(args.log_in).resolve():
         raise ValueError("--log must differ from the log being replayed")
+    check_log_path(out)
     s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet)
     if s.get("speed_x"):
         print(f"replayed {s['duration_s']:.1f} s of log in {s['wall_s']:.2f} s: {s['speed_x']:.0f}x real time")

@@ -12,11 +12,12 @@ import sys
 import time
 from pathlib import Path
 
-from covert.config import ALLOCATORS, CUConfig, load_toml
-from covert.loop import CentralUnit, run_loop
-from covert.sinks import LogRec, McapSink, SummarySink, nodes_record, summary_record
+from covert.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
+from covert.loop import CentralUnit, RunStopped, run_loop
+from covert.cli import CliError
+from covert.sinks import McapSink, SinkFailed, SummarySink, nodes_record, summary_record
 from covert.summary import SummaryAccumulator, format_table
-from link.mcap_io import McapRecorder
+from link.mcap_io import McapRecorder, check_log_path
 
 NAME = "run"
 HELP = "the central unit against any MAVLink stream: track, forecast, allocate, publish, record to MCAP"
@@ -28,6 +29,7 @@ _FLAG_FIELDS = {
     "radar_seed": "radar_seed", "predictor": "predictor", "checkpoints": "checkpoints", "fallback_predictor": "fallback_predictor",
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
+    "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
 
 
@@ -59,6 +61,12 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--publish", default=None, metavar="CONN",
                    help=publish_help or "send the power plans to udpout:HOST:PORT (default: do not publish)")
     g.add_argument("--key", default=None, metavar="FILE|PASSPHRASE", help="MAVLink2 signing key for published plans")
+    g.add_argument("--on-log-error", choices=ON_ERROR, default=None,
+                   help=f"a log write fails mid-run (disk full): stop cleanly with exit status 2, or continue "
+                        f"without the log, warning loudly (default {d.on_sink_error})")
+    g.add_argument("--on-publish-error", choices=ON_ERROR, default=None,
+                   help=f"sending power limits fails (destination unreachable): continue, warning loudly and "
+                        f"counting, or stop cleanly with exit status 2 (default {d.publish_on_error})")
     g.add_argument("--rate", type=float, default=None, metavar="HZ", help=f"ticks per second (default {d.rate_hz:g})")
     g.add_argument("--horizon-steps", type=int, default=None, help=f"forecast steps (default {d.horizon_steps})")
     g.add_argument("--dims", type=int, choices=(2, 3), default=None, help=f"2D or 3D predictors (default {d.dims})")
@@ -127,9 +135,18 @@ def foxglove_address(text: str | None):
     return host or "127.0.0.1", int(port)
 
 
+class SessionStopped(CliError, ValueError):  # ValueError too: `python -m covert.cli` has its own CliError
+    """The run stopped early as configured (a failed log write with on_sink_error "stop", a failed
+    publish with publish_on_error "stop"): the message is one line; `summary` is what was printed."""
+
+    def __init__(self, message: str, summary: dict | None = None):
+        super().__init__(message)
+        self.summary = summary or {}
+
+
 def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict | None = None, plot: bool = True,
                 progress_total: int | None = None, quiet: bool = False, title: str = "covert central unit",
-                out=print, foxglove=None) -> dict:
+                out=print, foxglove=None, warn=None) -> dict:
     """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
 
     source: a Source, or a callable that makes one; it is called once the CU is built (models
@@ -137,7 +154,14 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     the CU starts. Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
+
+    Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log
+    write that fails mid-run is handled per `cfg.on_sink_error` (covert.sinks.McapSink), a failed
+    publish per `cfg.publish_on_error`; "stop" closes everything that can be closed, prints the
+    summary and raises SessionStopped (one line; `covert` exits 2). `warn`: where the loud
+    warnings go (default stderr).
     """
+    log_path = check_log_path(log_path)
     nodes = nodes if nodes is not None else make_nodes(cfg)
     # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
     # built from the log allocates from the same positions as the live run.
@@ -146,8 +170,8 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     for m in cu.missing:
         out(f"covert: stage not built in this checkout, skipped: {m}")
     acc = SummaryAccumulator(cfg.to_dict())
-    log_path = Path(log_path)
     interrupted = False
+    stopped: str | None = None
     fox = None
     try:
         if foxglove is not None:
@@ -172,8 +196,14 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
         for c in (progress, source, cu) + ((fox,) if fox is not None else ()):
             c.close()
         raise
+
+    def sink_failed(msg: str) -> None:
+        cu.counters["sink_errors"] += 1
+
+    mcap = McapSink(rec, cfg.on_sink_error, on_failure=sink_failed, warn=warn)
+    summary: dict = {}
     try:
-        sinks = [McapSink(rec), SummarySink(acc)] + ([fox] if fox is not None else [])
+        sinks = [mcap, SummarySink(acc)] + ([fox] if fox is not None else [])
         started = {"done": False}
 
         class _NodesFirst:  # /nodes once, just before the first tick's records
@@ -188,34 +218,58 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
             run_loop(source, cu, [_NodesFirst(), *sinks], progress=progress)
         except KeyboardInterrupt:
             interrupted = True
+        except SinkFailed as e:
+            stopped = str(e)
+        except RunStopped as e:
+            stopped = f"stopped: {e} (--on-publish-error stop)"
         summary = acc.result()
         summary["sim_sent"] = getattr(source, "sim_sent", None)
         summary["source_stats"] = {k: int(v) for k, v in getattr(source, "stats", {}).items()}
         summary["interrupted"] = interrupted
+        summary["publish_errors"] = int(cu.counters["publish_errors"])
+        summary["sink_errors"] = int(cu.counters["sink_errors"])
+        summary["stopped"] = stopped
         if acc.t_last is not None:
             sr = summary_record(summary, acc.t_last)
-            for s in sinks:
-                s.put(sr)
+            try:
+                for s in sinks:
+                    s.put(sr)
+            except SinkFailed as e:
+                stopped = stopped or str(e)
     finally:
         progress.close()
-        rec.close()
+        try:
+            rec.close()  # never raises for a recorder that already failed; at most once otherwise
+        except OSError as e:
+            try:
+                mcap.failed(e)
+            except SinkFailed as e2:
+                stopped = stopped or str(e2)
         if fox is not None:
             fox.close()
         source.close()
         cu.close()
     wall = time.perf_counter() - wall0
+    summary["stopped"] = stopped
+    summary["sink_errors"] = int(cu.counters["sink_errors"])
+    summary["sinks_dropped"] = [f"mcap log: {mcap.error}"] if mcap.error else []
     summary["log"] = str(log_path)
     summary["wall_s"] = round(wall, 3)
     summary["speed_x"] = round(summary["duration_s"] / wall, 2) if summary.get("duration_s") else None
     summary["missing_stages"] = cu.missing
     png = None
-    if plot and acc.t_first is not None:
+    if plot and acc.t_first is not None and stopped is None:
         from covert.plots import plot_run  # matplotlib only when a plot is made
-
-        png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
+        try:
+            png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
+        except OSError as e:  # the disk that failed the log may fail the picture too: say so, carry on
+            out(f"covert: WARNING: could not write the plot: {e.strerror or e}")
     summary["png"] = None if png is None else str(png)
     out(format_table(summary, title=f"{title}: summary"))
-    out(f"log: {log_path}" + (f"   plot: {png}" if png else ""))
+    out(f"log: {log_path}" + (f" (INCOMPLETE: {mcap.error}; salvage it with `covert recover`)" if mcap.error else "")
+        + (f"   plot: {png}" if png else ""))
+    if stopped is not None:
+        raise SessionStopped(stopped, summary)
     return summary
 
 
@@ -255,7 +309,8 @@ def run(args) -> int:
         raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
     cfg = config_from_args(args)
     nodes = make_nodes(cfg)
-    log = Path(args.log) if args.log else default_log("run")
+    log = check_log_path(Path(args.log) if args.log else default_log("run"))  # before anything runs
+
     def make_source():
         if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
             from covert.sources import TlogSource

@@ -124,3 +124,107 @@ def test_run_from_a_tlog_uses_the_files_clock(tmp_path, capsys):
     assert tracks[0].t_ns == t0_us * 1000 and [t["uav"] for t in tracks[-1].data["tracks"]] == [1, 2, 3]
     assert sum(1 for _ in read_log(log, topics=["/mavlink/in"])) == 120 * 3 + 12 * 3
     assert "predictor per tick" in capsys.readouterr().out
+
+
+def _write_tlog(path, n_ticks=120, uavs=(1, 2, 3), seed=4):
+    import struct
+
+    from link.codec import encode_global_position_int_batch, encode_heartbeat
+    from link.geodesy import Origin
+    from link.swarm import Swarm, SwarmConfig
+
+    sw = Swarm(SwarmConfig(n_uavs=len(uavs)), seed=seed)
+    with open(path, "wb") as f:
+        for k in range(n_ticks):
+            frames = encode_global_position_int_batch(list(uavs), k * 100, sw.p_m, sw.v_m_s, Origin(), [k] * len(uavs))
+            if k % 10 == 0:
+                frames += [encode_heartbeat(s) for s in uavs]
+            for fr in frames:
+                f.write(struct.pack(">Q", 1_750_000_000_000_000 + k * 100_000) + fr)
+            sw.step()
+    return path
+
+
+@pytest.mark.parametrize("where", ["/dev/full", "/sys/x.mcap", "in-a-file"])
+def test_unwritable_log_is_a_one_line_error_before_anything_runs(where, tmp_path, capsys):
+    tlog = _write_tlog(tmp_path / "f.tlog", n_ticks=20)
+    log = str(tmp_path / "afile" / "x.mcap") if where == "in-a-file" else where
+    (tmp_path / "afile").write_bytes(b"")
+    assert main(["run", "--source", str(tlog), "--log", log, "--quiet", "--no-plot", "--predictor", "cv"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""  # nothing started: no "waiting for MAVLink", no summary
+    assert "cannot write the log" in cap.err and len(cap.err.strip().splitlines()) == 1
+
+
+def _limited_file_size(limit_b):
+    import resource
+
+    def pre():  # the kernel refuses writes past limit_b with EFBIG (Python ignores SIGXFSZ)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_b, limit_b))
+    return pre
+
+
+@pytest.mark.parametrize("policy", ["stop", "continue"])
+def test_a_log_that_fails_mid_run_stops_cleanly_or_is_dropped_loudly(policy, tmp_path):
+    tlog = _write_tlog(tmp_path / "f.tlog")  # 12 s, 3 UAVs
+    log = tmp_path / "x.mcap"
+    p = subprocess.run([sys.executable, "-m", "covert.cli", "run", "--source", str(tlog), "--log", str(log), "--quiet",
+                        "--no-plot", "--predictor", "cv", "--on-log-error", policy], capture_output=True, text=True,
+                       timeout=120, preexec_fn=_limited_file_size(60_000))
+    assert "Traceback" not in p.stdout + p.stderr, p.stdout + p.stderr
+    if policy == "stop":
+        assert p.returncode == 2
+        err = p.stderr.strip().splitlines()
+        assert len(err) == 1 and "stopped: writing the log" in err[0] and "File too large" in err[0]
+        assert "STOPPED EARLY" in p.stdout and "covert recover" in err[0]
+    else:
+        assert p.returncode == 0, p.stdout + p.stderr
+        assert p.stderr.count("WARNING: THE LOG IS NO LONGER BEING WRITTEN") == 1
+        assert "120 ticks" in p.stdout or "121 ticks" in p.stdout  # the CU ran to the end of the stream
+        (row,) = [ln for ln in p.stdout.splitlines() if ln.startswith("publish errors / sink errors")]
+        assert row.split()[-1].endswith("File too large") or "/ 1 " in row
+    assert 0 < log.stat().st_size <= 60_000
+
+
+def test_a_spoofed_uav_shows_in_the_printed_summary_as_a_sysid_collision(tmp_path):
+    """Two real UDP senders, the second using UAV 1's sysid, against the live UDP source."""
+    import threading
+    import time
+
+    import numpy as np
+
+    from covert.commands.run import run_session
+    from covert.sources import UdpMavlinkSource
+    from link.codec import encode_global_position_int
+    from link.geodesy import Origin
+
+    src = UdpMavlinkSource("udpin:127.0.0.1:0", 10.0, 1.0, duration_s=1.5, wait_first_s=10.0)
+    stop = threading.Event()
+
+    def senders():
+        real, spoof = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+        k = 0
+        while not stop.is_set() and k < 100:
+            for sid in (1, 2):
+                real.sendto(encode_global_position_int(sid, 100 * k, np.array([100.0 * sid + k, 50, 40]),
+                                                       np.array([10.0, 0, 0]), Origin(), seq=k & 0xFF), src.address)
+            spoof.sendto(encode_global_position_int(1, 100 * k, np.array([400.0, 400, 40]), np.zeros(3), Origin(),
+                                                    seq=k & 0xFF), src.address)
+            k += 1
+            time.sleep(0.05)
+        real.close()
+        spoof.close()
+
+    th = threading.Thread(target=senders, daemon=True)
+    th.start()
+    lines: list[str] = []
+    try:
+        s = run_session(CUConfig(predictor="cv", nodes_n=3, horizon_steps=10), src, tmp_path / "spoof.mcap",
+                        plot=False, quiet=True, out=lines.append)
+    finally:
+        stop.set()
+        th.join(5)
+    table = "\n".join(lines)
+    assert s["sysid_collisions"] > 0
+    (row,) = [ln for ln in table.splitlines() if ln.startswith("sysid collisions / restarts / out-of-order")]
+    assert row.split()[6] == str(s["sysid_collisions"]) and "SYSID COLLISION" in row

@@ -250,3 +250,42 @@ def test_a_real_gkae_checkpoint_serves_its_l_and_the_rest_falls_back(tmp_path):
         assert t.predictor == want, (L, t.predictor)
         assert np.isfinite(t.forecast.p_enu_m).all() and t.forecast.p_enu_m.shape == (L, 20, 3)
     assert {len(t.tracks.tracks) for t in ticks} == {3, 4}
+
+
+class _PacedSource(_ListSource):
+    """Ticks a few ms apart, so an ICMP port-unreachable has time to come back between sends."""
+
+    def ticks(self):
+        import time
+        for st in self._ticks:
+            time.sleep(0.005)
+            yield st
+
+
+def _closed_udp_port():
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("policy", ["continue", "stop"])
+def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(policy, tmp_path, capsys):
+    from covert.commands.run import SessionStopped, run_session
+    cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
+                   key="test-passphrase", publish_on_error=policy)
+    log, lines = tmp_path / "pub.mcap", []
+    src = _PacedSource(_scene(30, lambda k: [1, 2]))
+    if policy == "continue":
+        s = run_session(cfg, src, log, plot=False, quiet=True, out=lines.append)
+        assert s["ticks"] == 30 and s["publish_errors"] >= 1  # carried on to the end, counted
+        assert capsys.readouterr().err.count("WARNING: publish to udpout:127.0.0.1:") == 1  # loud, once
+    else:
+        with pytest.raises(SessionStopped, match="^stopped: publish to udpout:127.0.0.1:.*refused.*stop"):
+            run_session(cfg, src, log, plot=False, quiet=True, out=lines.append)
+    (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]  # the log was finished
+    stats = [m.data for m in read_log(log, topics=["/cu/stats"])]
+    assert summary["publish_errors"] >= 1 and (summary["stopped"] is None) == (policy == "continue")
+    assert summary["ticks"] == len(stats) and (len(stats) == 30 if policy == "continue" else len(stats) < 30)
+    (row,) = [ln for ln in "\n".join(lines).splitlines() if ln.startswith("publish errors / sink errors")]
+    assert row.split()[5] == str(summary["publish_errors"])

@@ -192,3 +192,17 @@ def test_every_transport_yields_the_same_reports(transport, tmp_path, origin, rn
     reports = [r for d in _through(transport, frames, tmp_path) for r in dec.feed(d.data, d.t_ns, d.sender)]
     assert [(r.sysid, r.time_boot_ms, tuple(r.p_enu_m)) for r in reports] == expected
     assert dec.stats["rejected"] == 0
+
+
+def test_udp_datagrams_carry_the_kernels_arrival_time_not_the_read_time():
+    """Stamped on arrival (SO_TIMESTAMPNS, CLOCK_REALTIME like time.time_ns()): a datagram read
+    0.2 s late is still timed when it came in."""
+    with MavlinkReceiver("udpin:127.0.0.1:0") as rx, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        assert rx.kernel_timestamps  # Linux has it; elsewhere the receiver falls back to the read time
+        t_send = time.time_ns()
+        tx.sendto(encode_heartbeat(3), rx.address)
+        time.sleep(0.2)
+        (d,) = rx.recv(1.0)
+        t_read = time.time_ns()
+    assert 0 <= d.t_ns - t_send < 50_000_000  # arrival: right after the send ...
+    assert t_read - d.t_ns >= 190_000_000  # ... not when the CU got round to reading it

@@ -143,3 +143,35 @@ def test_numpy_payloads_round_trip_with_and_without_orjson(tmp_path, monkeypatch
         rec.write_json("/power", "covert.PowerPlan", SCHEMA, {"power_w": a, "node": [1, 2], "n": np.int64(3)}, 5)
     (m,) = list(read_log(path))
     assert m.data == {"power_w": a.tolist(), "node": [1, 2], "n": 3}
+
+
+def test_a_full_disk_breaks_the_recorder_once_and_close_never_raises_twice():
+    from link.mcap_io import LogWriteError
+    rec = McapRecorder("/dev/full")  # a real device that refuses every write with ENOSPC
+    rec.write(_rec(0, 1))
+    with pytest.raises(LogWriteError, match="/dev/full.*No space left"):
+        rec.flush()
+    assert rec.broken
+    with pytest.raises(LogWriteError):  # later writes fail at once, without touching the file
+        rec.write(_rec(1, 2))
+    rec.close()  # the failure was reported: closing only releases the file
+    rec.close()
+    rec2 = McapRecorder("/dev/full")
+    rec2.write(_rec(0, 1))
+    with pytest.raises(LogWriteError, match="No space left"):  # finishing is the first write that fails
+        rec2.close()
+    rec2.close()  # ... and is reported once
+
+
+def test_check_log_path_refuses_unwritable_places_and_leaves_good_ones_alone(tmp_path):
+    from link.mcap_io import check_log_path
+    afile = tmp_path / "afile"
+    afile.write_bytes(b"keep")
+    for bad, why in (("/dev/full", "No space left"), ("/sys/x.mcap", "ermission denied"),
+                     (afile / "x.mcap", "Not a directory"), (tmp_path, "is a folder")):
+        with pytest.raises(ValueError, match=f"cannot write the log .*{why}"):
+            check_log_path(bad)
+    check_log_path(afile)
+    assert afile.read_bytes() == b"keep"  # probing an existing file does not change it
+    new = tmp_path / "sub" / "new.mcap"
+    assert check_log_path(new) == new and new.parent.is_dir() and not new.exists()
