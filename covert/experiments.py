@@ -217,6 +217,8 @@ def fig6a_rows(test: Scene, preds: dict) -> list:
 
 
 def fig6b_rows(args, lam: float, progress: bool) -> list:
+    """P_det against L for several V_max with oracle forecasts (re-simulated at each cell's own
+    L and V_max), plus any learned predictor with a checkpoint for that L at the trained 20 m/s."""
     from link.swarm import SwarmConfig
     from predict.registry import available
 
@@ -224,12 +226,13 @@ def fig6b_rows(args, lam: float, progress: bool) -> list:
     for v in _bar(V_SWEEP, progress, "Fig 6b speeds"):
         for L in L_SWEEP:
             cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
-            name = "gkae" if (v == 20.0 and "gkae" in available(L, 3)) else "oracle"
+            names = ["oracle"] + (["gkae"] if v == 20.0 and "gkae" in available(L, 3) else [])
             sc = make_scene(cfg, "test", min(args.runs, args.fig6b_runs), args.seed, args.sigma, n_max=25)
-            preds, _ = forecasts([name], [sc], L, 3, cfg)
+            preds, _ = forecasts(names, [sc], L, 3, cfg)
             true_w = safe_power_w(sc.nodes_p, sc.true_p)
-            r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, preds[name][0])))
-            rows.append([L, v, name, lam, r.p, r.lo, r.hi])
+            for name, (p,) in preds.items():
+                r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, p)))
+                rows.append([L, v, name, lam, r.p, r.lo, r.hi])
     return rows
 
 
@@ -308,13 +311,15 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
     if f6b:
         _csv(out / "fig6b_pdet_vs_uavs.csv", ["n_uavs", "v_max_m_s", "predictor", "lambda", "pdet", "lo", "hi"], f6b)
         fig, ax = plt.subplots(figsize=(6, 4))
-        for v in V_SWEEP:
-            pts = [r for r in f6b if r[1] == v]
-            ax.plot([r[0] for r in pts], [r[4] for r in pts], marker="o", label=f"V_max={v:g} m/s")
+        for name in dict.fromkeys(r[2] for r in f6b):
+            for v in V_SWEEP:
+                pts = [r for r in f6b if r[1] == v and r[2] == name]
+                if pts:
+                    ax.plot([r[0] for r in pts], [r[4] for r in pts], marker="o" if name == "oracle" else "*",
+                            ms=5 if name == "oracle" else 12, label=f"{name}, V_max={v:g} m/s")
         ax.set_xlabel("UAVs L")
         ax.set_ylabel("P_det (1 s grid, 10 s)")
-        used = ", ".join(sorted({r[2] for r in f6b}))
-        ax.set_title(f"Fig. 6b: P_det vs L, λ = 0.6, N = 25 ({used})")
+        ax.set_title("Fig. 6b: P_det vs L, λ = 0.6, N = 25")
         ax.legend()
         ax.grid(alpha=0.3)
         fig.tight_layout()
