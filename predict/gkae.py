@@ -107,12 +107,32 @@ class GKAE(nn.Module):
         return self.K / torch.clamp(norm, min=1.0)
 
     def advance(self, z, n_steps: int):
-        """z (B, M) -> (B, n_steps + 1, M): K^k z for k = 0..n_steps."""
-        zs = [z]
-        Kt = self.koopman_matrix().t()
-        for _ in range(n_steps):
-            zs.append(zs[-1] @ Kt)
-        return torch.stack(zs, 1)
+        """z (B, M) -> (B, n_steps + 1, M): K^k z for k = 0..n_steps.
+
+        In inference (no grad) the powers (K^k)ᵀ are computed once per K and horizon and cached,
+        so a forecast is one einsum instead of n_steps small matmuls (the CU's hot path)."""
+        if torch.is_grad_enabled():
+            zs = [z]
+            Kt = self.koopman_matrix().t()
+            for _ in range(n_steps):
+                zs.append(zs[-1] @ Kt)
+            return torch.stack(zs, 1)
+        flat = self._powers(n_steps)  # (M, (n_steps + 1)·M)
+        return (z @ flat).unflatten(1, (n_steps + 1, z.shape[1]))  # (B, n_steps + 1, M)
+
+    def _powers(self, n_steps: int) -> torch.Tensor:
+        """(M, (n_steps + 1)·M): [(K^0)ᵀ | (K^1)ᵀ | ...] side by side, cached until K changes,
+        so z @ it gives every z·(K^k)ᵀ in one matmul."""
+        key = (self.K._version, self.K.data_ptr(), n_steps)
+        cache = getattr(self, "_power_cache", None)
+        if cache is None or cache[0] != key:
+            Kt = self.koopman_matrix().t()
+            pows = [torch.eye(Kt.shape[0], dtype=Kt.dtype)]
+            for _ in range(n_steps):
+                pows.append(pows[-1] @ Kt)
+            cache = (key, torch.cat(pows, dim=1))
+            self._power_cache = cache
+        return cache[1]
 
     def forward(self, x, a, n_steps: int, steps=None):
         """Outputs y (B, len(steps), L, out_dims) at the given steps (default 0..n_steps)."""
