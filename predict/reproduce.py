@@ -100,10 +100,12 @@ def _plots(res, by_L, test, preds, dims, outdir):
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, s in sorted(res.items(), key=lambda kv: -kv[1]["eps_mean_m2"]):
+    colours = plt.cm.tab20(np.linspace(0, 1, 20))
+    for i, (name, s) in enumerate(sorted(res.items(), key=lambda kv: -kv[1]["eps_mean_m2"])):
         t, e, c = np.array(s["dt_s"]), np.array(s["eps_by_dt_m2"]), np.array(s["ci95_by_dt_m2"])
-        ax.plot(t, e, marker="o", ms=3, label=name)
-        ax.fill_between(t, e - c, e + c, alpha=0.2)
+        col = colours[(2 * i) % 20 + (i // 10)]
+        ax.plot(t, e, marker="o", ms=3, label=name, color=col, ls="--" if name in ("cv", "ct", "oracle") else "-")
+        ax.fill_between(t, np.maximum(e - c, 1e-3), e + c, alpha=0.2, color=col)
     ax.set(xlabel="Δt (s)", ylabel="ε_pred (m²)", yscale="log", title="Prediction error against Δt (95% CI)")
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout(); fig.savefig(outdir / "fig4b_error_vs_dt.png", dpi=120); plt.close(fig)  # noqa: E702
