@@ -10,9 +10,8 @@ determined by their seed, so disjoint seed ranges give disjoint train / validati
 
 with `i < SEED_STRIDE` (100 000) so the three ranges never overlap.
 
-Tracking: `tracking.batch.track_runs` (the project's vectorised Kalman tracker) when it is
-importable, otherwise `_standin_track_runs` below, a plain vectorised constant-velocity Kalman
-filter with the same interface (kept only as a fallback; `TRACKER_NAME` says which one ran).
+Tracking: `tracking.batch.track_runs`, the project's vectorised tracker (the same motion model
+and tuning as the live `KalmanTracker`), so predictors learn from what the CU will see.
 Frames: ENU metres about the site origin; velocities m/s; dt = the swarm's Δt (0.1 s).
 """
 from __future__ import annotations
@@ -22,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from link.swarm import SwarmConfig, init_state, rollout
+from tracking.batch import track_runs
 
 TRAIN_SEED0 = 0
 VAL_SEED0 = 1_000_000
@@ -79,57 +79,8 @@ class EvalSet:
                        dict(self.meta))
 
 
-@dataclass(frozen=True, eq=False)
-class _Tracked:
-    p_enu_m: np.ndarray
-    v_enu_m_s: np.ndarray
-    cov: np.ndarray | None = None
+TRACKER_NAME = "tracking.batch.track_runs"
 
-
-def _standin_track_runs(p_true, dt_s, sigma_m, seed, cfg=None) -> _Tracked:
-    """TEMPORARY stand-in for `tracking.batch.track_runs`: radar noise N(0, σ²) per axis on every
-    tick, then a constant-velocity Kalman filter per axis (white-noise acceleration, q = 10 m²/s³).
-
-    p_true: (B, T, L, 3). Every track sees the same measurement schedule, so the covariance and
-    gain sequence are shared by all tracks and axes and computed once.
-    """
-    rng = np.random.default_rng(int(seed))
-    B, T, L, _ = p_true.shape
-    z = p_true + rng.normal(0.0, sigma_m, size=p_true.shape)
-    q = 10.0
-    F = np.array([[1.0, dt_s], [0.0, 1.0]])
-    Q = q * np.array([[dt_s**3 / 3, dt_s**2 / 2], [dt_s**2 / 2, dt_s]])
-    R = sigma_m**2
-    P = np.diag([R, 20.0**2])
-    xp = z[:, 0].copy()
-    xv = np.zeros_like(xp)
-    out_p = np.empty_like(p_true)
-    out_v = np.empty_like(p_true)
-    out_p[:, 0], out_v[:, 0] = xp, xv
-    for t in range(1, T):
-        # x = F x ; P = F P Fᵀ + Q
-        xp = xp + dt_s * xv
-        P = F @ P @ F.T + Q
-        # K = P Hᵀ (H P Hᵀ + R)⁻¹ with H = [1, 0]
-        k = P[:, 0] / (P[0, 0] + R)
-        innov = z[:, t] - xp
-        xp = xp + k[0] * innov
-        xv = xv + k[1] * innov
-        P = P - np.outer(k, P[0])
-        P = (P + P.T) / 2
-        out_p[:, t], out_v[:, t] = xp, xv
-    return _Tracked(out_p, out_v, None)
-
-
-def _tracker():
-    try:
-        from tracking.batch import track_runs  # the project's tracker, once it exists
-        return track_runs, "tracking.batch.track_runs"
-    except ImportError:
-        return _standin_track_runs, "predict.data._standin_track_runs (CV Kalman stand-in)"
-
-
-TRACKER_NAME = _tracker()[1]
 
 
 def make_eval_set(swarm_cfg: SwarmConfig, seeds, sigma_m: float = 5.0, horizon_steps: int = 100,
@@ -154,7 +105,7 @@ def make_eval_set(swarm_cfg: SwarmConfig, seeds, sigma_m: float = 5.0, horizon_s
     lo_k, hi_k = int(round(lo / dt)), int(round(hi / dt))
     if lo_k < window_steps - 1 or hi_k < lo_k:
         raise ValueError(f"t0_range_s {t0_range_s} must satisfy {(window_steps - 1) * dt} <= lo <= hi")
-    track_fn, tracker_name = _tracker()
+    track_fn, tracker_name = track_runs, TRACKER_NAME
     W, H, F = window_steps, horizon_steps, track_future_steps
     t0_k = np.stack([np.random.default_rng([int(s), 17]).integers(lo_k, hi_k + 1, size=windows_per_run)
                      for s in seeds])  # (R, windows)
