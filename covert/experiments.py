@@ -236,6 +236,15 @@ def fig6b_rows(args, lam: float, progress: bool) -> list:
     return rows
 
 
+def _save(fig, path) -> None:
+    """Lay out, write the PNG and free the figure."""
+    import matplotlib.pyplot as plt  # already loaded (Agg) by the plotting function that calls this
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _csv(path: Path, header, rows) -> None:
     with path.open("w") as f:
         f.write(",".join(header) + "\n")
@@ -269,9 +278,7 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
         a.grid(alpha=0.3)
     ax[0].legend(fontsize=7)
     fig.suptitle("Allocator frontier: fixed λ vs uncertainty-aware margins (L=4, N=25, σ=5 m)")
-    fig.tight_layout()
-    fig.savefig(out / "frontier.png", dpi=120)
-    plt.close(fig)
+    _save(fig, out / "frontier.png")
     files += ["headline.csv", "frontier.csv", "frontier.png"]
     if f5:
         _csv(out / "fig5_pdet_vs_nodes.csv", ["predictor", "n_nodes", "lambda", "pdet", "lo", "hi"], f5)
@@ -286,9 +293,7 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
         ax.set_title("Fig. 5: P_det vs N, λ = 0.6")
         ax.legend()
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / "fig5_pdet_vs_nodes.png", dpi=120)
-        plt.close(fig)
+        _save(fig, out / "fig5_pdet_vs_nodes.png")
         files += ["fig5_pdet_vs_nodes.csv", "fig5_pdet_vs_nodes.png"]
     if f6a:
         _csv(out / "fig6a_pdet_vs_horizon.csv", ["predictor", "lambda", "horizon_s", "pdet", "lo", "hi"], f6a)
@@ -304,9 +309,7 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
         axs[0][0].set_ylabel("P_det (1 s grid)")
         axs[0][0].legend(fontsize=7)
         fig.suptitle("Fig. 6a: P_det vs horizon (N = 25)")
-        fig.tight_layout()
-        fig.savefig(out / "fig6a_pdet_vs_horizon.png", dpi=120)
-        plt.close(fig)
+        _save(fig, out / "fig6a_pdet_vs_horizon.png")
         files += ["fig6a_pdet_vs_horizon.csv", "fig6a_pdet_vs_horizon.png"]
     if f6b:
         _csv(out / "fig6b_pdet_vs_uavs.csv", ["n_uavs", "v_max_m_s", "predictor", "lambda", "pdet", "lo", "hi"], f6b)
@@ -322,9 +325,7 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
         ax.set_title("Fig. 6b: P_det vs L, λ = 0.6, N = 25")
         ax.legend()
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(out / "fig6b_pdet_vs_uavs.png", dpi=120)
-        plt.close(fig)
+        _save(fig, out / "fig6b_pdet_vs_uavs.png")
         files += ["fig6b_pdet_vs_uavs.csv", "fig6b_pdet_vs_uavs.png"]
     return files
 

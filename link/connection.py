@@ -128,7 +128,31 @@ class _Stream:
         return out
 
 
-class MavlinkReceiver:
+class _Handles:
+    """What a receiver and a sender share: one socket or one file, closed once; a context manager."""
+
+    _sock = None
+    _file = None
+
+    def _close_handles(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def close(self) -> None:
+        self._close_handles()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MavlinkReceiver(_Handles):
     """Receive MAVLink bytes from any connection string; `recv(timeout_s)` returns what arrived.
 
     `address` is the bound (host, port) for udpin/tcpin (useful with port 0).
@@ -282,21 +306,10 @@ class MavlinkReceiver:
         for c in list(self._clients):
             c.close()
         self._clients.clear()
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    def __enter__(self) -> "MavlinkReceiver":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self._close_handles()
 
 
-class MavlinkSender:
+class MavlinkSender(_Handles):
     """Send MAVLink bytes to any connection string. `stats`: sent, bytes, dropped (frames that had
     no one to go to: udpin before any peer was heard, tcpin before a client connected)."""
 
@@ -373,15 +386,4 @@ class MavlinkSender:
             if c is not self._sock:
                 c.close()
         self._clients = []
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    def __enter__(self) -> "MavlinkSender":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self._close_handles()
