@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import multiprocessing
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -65,6 +66,22 @@ class Tick:
         """The tick as log records, built once and shared by every sink (see covert.sinks)."""
         from covert.sinks import tick_records
         return tick_records(self)
+
+
+@dataclass(eq=False)
+class _Front:
+    """What a tick's first half (decode, radar, tracker) made; `stage_counters` are the decoder's,
+    radar's and tracker's counters right after it, `front_s` its duration (s)."""
+
+    t_ns: int
+    datagrams: tuple
+    truth: tuple
+    reports: tuple
+    observed: tuple
+    tracks: object | None
+    lat: dict
+    stage_counters: dict
+    front_s: float
 
 
 class Sink(Protocol):
@@ -213,6 +230,53 @@ class CentralUnit:
 
     def tick(self, t_ns: int, datagrams, truth=()) -> Tick:
         """Run one tick at source time t_ns (int ns) over the datagrams received since the last."""
+        front = self._front(t_ns, datagrams, truth)
+        c = time.perf_counter()
+        forecast, label = None, None
+        if front.tracks is not None and self.predictors is not None:
+            forecast, label = self._forecast(front.tracks)
+        front.lat["predict_ms"] = round((time.perf_counter() - c) * 1e3, 4)
+        return self._back(front, forecast, label)
+
+    def tick_many(self, items) -> list[Tick]:
+        """Replay's batched form of `tick`: items [(t_ns, datagrams, truth)] in time order.
+
+        Every stage runs tick by tick as in `tick` (the tracker, each predictor's history, the
+        allocator, the publisher, in the same order) except the forecast model, which is called
+        once for all the ticks that share a predictor. The results are the live ones within float
+        rounding (a float32 model rounds a batch differently from one window: ~1e-7 relative,
+        ~0.2 mm at 10 s); `/cu/stats` predict_ms is then each tick's share of the batched call and
+        `batched` says how many shared it."""
+        return self.tick_fronts([self._front(t, d, tr) for t, d, tr in items])
+
+    def tick_fronts(self, fronts) -> list[Tick]:
+        """The rest of `tick_many` for fronts made by `_front`: forecast, then `back_fronts`."""
+        return self.back_fronts(fronts, self.forecast_fronts(fronts))
+
+    def forecast_fronts(self, fronts) -> tuple:
+        """The batched forecasts of `tick_many`: (results [(forecast, label)], refused indices,
+        each tick's share of the time in ms). In a pipelined replay this runs in the tracking
+        process (see run_loop) and the result travels with the fronts."""
+        c = time.perf_counter()
+        results, refused = [(None, None)] * len(fronts), set()
+        if self.predictors is not None:
+            results, refused = self._forecast_many([f.tracks for f in fronts])
+        return results, refused, round((time.perf_counter() - c) * 1e3 / max(1, len(fronts)), 4)
+
+    def back_fronts(self, fronts, forecasts) -> list[Tick]:
+        """Allocate, publish and record each front with its forecast from `forecast_fronts`."""
+        results, refused, share = forecasts
+        out = []
+        for i, (f, (forecast, label)) in enumerate(zip(fronts, results)):
+            f.lat["predict_ms"] = share
+            self.counters["predict_errors"] += i in refused  # counted tick by tick, as `tick` does
+            out.append(self._back(f, forecast, label, batched=len(fronts)))
+            if out[-1].stop is not None:  # the run stops after this tick: nothing later is allocated or published
+                break
+        return out
+
+    def _front(self, t_ns: int, datagrams, truth) -> "_Front":
+        """Decode, radar model, tracker step; with the stages' counters as they are after it."""
         lat: dict[str, float] = {}
         t_start = c = time.perf_counter()
 
@@ -232,14 +296,24 @@ class CentralUnit:
         lap("radar_ms")
         tracks = self.tracker.step(t_ns, observed) if self.tracker is not None else None
         lap("track_ms")
-        forecast, label = None, None
-        if tracks is not None and self.predictors is not None:
-            forecast, label = self._forecast(tracks)
-        lap("predict_ms")
+        dec = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
+        for prefix, stage in (("radar", self.radar), ("tracker", self.tracker)):
+            st = getattr(stage, "stats", None)
+            if isinstance(st, dict):
+                dec.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
+        return _Front(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
+                      dec, time.perf_counter() - t_start)
+
+    def _back(self, f: "_Front", forecast, label, batched: int = 1) -> Tick:
+        """Allocate, publish, count, and make the tick record."""
+        lat = f.lat
+        t_start = c = time.perf_counter()
         plan = None
         if forecast is not None and self.allocator is not None and self.nodes is not None:
             plan = self.allocator.allocate(forecast, self.nodes)
-        lap("allocate_ms")
+        now = time.perf_counter()
+        lat["allocate_ms"] = round((now - c) * 1e3, 4)
+        c = now
         out = ()
         stop = None
         if plan is not None and self.publisher is not None:
@@ -248,32 +322,30 @@ class CentralUnit:
             except PublishError as e:  # publish_on_error "stop": this tick is still recorded, then the run stops
                 stop = str(e)
             self.counters["publish_errors"] = int(self.publisher.stats.get("send_errors", 0))
-        lap("publish_ms")
-        lat["total_ms"] = round((time.perf_counter() - t_start) * 1e3, 4)
+        lat["publish_ms"] = round((time.perf_counter() - c) * 1e3, 4)
+        lat["total_ms"] = round((f.front_s + time.perf_counter() - t_start) * 1e3 + lat["predict_ms"], 4)
 
         k = self._k
         self._k += 1
         cn = self.counters
         cn["ticks"] += 1
-        cn["datagrams"] += len(datagrams)
-        cn["positions"] += len(reports)
-        cn["observed"] += len(observed)
+        cn["datagrams"] += len(f.datagrams)
+        cn["positions"] += len(f.reports)
+        cn["observed"] += len(f.observed)
         cn["forecasts"] += forecast is not None
         cn["plans"] += plan is not None
         cn["out_frames"] += len(out)
         if label is not None:
             self.predictor_ticks[label] += 1
-        dec = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
-        for prefix, stage in (("radar", self.radar), ("tracker", self.tracker)):
-            st = getattr(stage, "stats", None)
-            if isinstance(st, dict):
-                dec.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
+        tracks = f.tracks
         stats = {
-            "t_ns": int(t_ns), "tick": k, "datagrams_tick": len(datagrams), "positions_tick": len(reports),
+            "t_ns": f.t_ns, "tick": k, "datagrams_tick": len(f.datagrams), "positions_tick": len(f.reports),
             "tracks": 0 if tracks is None else len(tracks.tracks), "predictor": label,
-            "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **dec},
+            "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **f.stage_counters},
         }
-        return Tick(int(t_ns), k, tuple(datagrams), tuple(reports), tuple(observed), tuple(truth), tracks, forecast,
+        if batched > 1:
+            stats["batched"] = int(batched)
+        return Tick(f.t_ns, k, f.datagrams, f.reports, f.observed, f.truth, tracks, forecast,
                     plan, out, stats, label, stop)
 
     def _forecast(self, tracks):
@@ -286,12 +358,61 @@ class CentralUnit:
                 raise
             # A learned model refused these tracks (e.g. out of its range): the fallback serves,
             # and the tick's label and counters say so.
-            self.counters["predict_errors"] += 1
-            pred, label = self.predictors.fallback_for(len(tracks.tracks))
-            fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
+            return self._fallback(tracks)
+        return self._labelled(fc, label)
+
+    def _fallback(self, tracks, count: bool = True):
+        self.counters["predict_errors"] += count
+        pred, label = self.predictors.fallback_for(len(tracks.tracks))
+        fc = pred.forecast(tracks, horizon_steps=self.cfg.horizon_steps, dt_s=self.cfg.dt_s)
+        return self._labelled(fc, label)
+
+    @staticmethod
+    def _labelled(fc, label):
         if fc.predictor != label and not fc.predictor.startswith(label + ":"):
             fc = dataclasses.replace(fc, predictor=label)
         return fc, fc.predictor  # e.g. "gkae", "ct", or the model's own "gkae:cv_fallback"
+
+    def _forecast_many(self, tracks_list) -> tuple[list, set]:
+        """(forecast, label) per TrackSet (None, None where there are no tracks), and the indices
+        where the model refused and the fallback served (not yet counted in predict_errors): each
+        predictor's history is taken tick by tick, then one model call per (predictor, L) group."""
+        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
+        results: list = [(None, None)] * len(tracks_list)
+        refused: set = set()
+        groups: dict[int, tuple] = {}  # id(predictor) -> (predictor, label, [(index, window)])
+        for i, tracks in enumerate(tracks_list):
+            if tracks is None:
+                continue
+            pred, label = self.predictors.get(len(tracks.tracks))
+            try:
+                if not hasattr(pred, "forecast_windows"):  # a predictor with only the one-tick verb
+                    results[i] = self._labelled(pred.forecast(tracks, horizon_steps=H, dt_s=dt), label)
+                    continue
+                w = pred.window(tracks, horizon_steps=H, dt_s=dt)
+            except ValueError:
+                if label == self.predictors.fallback:
+                    raise
+                results[i] = self._fallback(tracks, count=False)
+                refused.add(i)
+                continue
+            if not isinstance(w, tuple):  # no UAV tracked: an empty forecast, no model call
+                results[i] = self._labelled(w, label)
+                continue
+            groups.setdefault(id(pred), (pred, label, []))[2].append((i, w))
+        for pred, label, members in groups.values():
+            try:
+                fcs = pred.forecast_windows([w for _, w in members], horizon_steps=H, dt_s=dt)
+            except ValueError:
+                if label == self.predictors.fallback:
+                    raise
+                for i, _ in members:  # as `tick` would have: the fallback serves each of them, in order
+                    results[i] = self._fallback(tracks_list[i], count=False)
+                    refused.add(i)
+                continue
+            for (i, _), fc in zip(members, fcs):
+                results[i] = self._labelled(fc, label)
+        return results, refused
 
     def close(self) -> None:
         if self.publisher is not None:
@@ -302,13 +423,21 @@ class RunStopped(Exception):
     """A tick asked the run to stop (`Tick.stop`); raised by run_loop after the sinks took that tick."""
 
 
-def run_loop(source, cu: CentralUnit, sinks=(), progress=None) -> int:
+def run_loop(source, cu: CentralUnit, sinks=(), progress=None, batch: int = 1, pipeline: bool = False) -> int:
     """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
     progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run.
-    Raises RunStopped after a tick whose `stop` is set (that tick is in every sink)."""
+    Raises RunStopped after a tick whose `stop` is set (that tick is in every sink).
+
+    For a replay only (each tick's output waits for up to `batch` ticks): batch > 1 hands the
+    ticks to `CentralUnit.tick_many` `batch` at a time, so the forecast model is called once per
+    batch; pipeline=True (with batch > 1, where the OS can fork) also moves the source, decoder,
+    radar model, tracker and forecasts to a forked child process (as torch's DataLoader workers
+    are) that sends their results over a pipe while this process allocates, publishes and feeds
+    the sinks: two cores work on one replay. The results are those of `tick_many` either way."""
     n = 0
-    for st in source.ticks():
-        tick = cu.tick(st.t_ns, st.datagrams, st.truth)
+
+    def emit(tick) -> None:
+        nonlocal n
         for s in sinks:
             s.write(tick)
         if progress is not None:
@@ -316,4 +445,82 @@ def run_loop(source, cu: CentralUnit, sinks=(), progress=None) -> int:
         n += 1
         if tick.stop is not None:
             raise RunStopped(tick.stop)
+
+    if batch <= 1:
+        for st in source.ticks():
+            emit(cu.tick(st.t_ns, st.datagrams, st.truth))
+        return n
+    if pipeline and "fork" in multiprocessing.get_all_start_methods():
+        _run_pipelined(source, cu, emit, batch)
+        return n
+    buf: list = []
+    for st in source.ticks():
+        buf.append((st.t_ns, st.datagrams, st.truth))
+        if len(buf) >= batch:
+            for tick in cu.tick_many(buf):
+                emit(tick)
+            buf = []
+    for tick in cu.tick_many(buf) if buf else ():
+        emit(tick)
     return n
+
+
+def _front_worker(source, cu: CentralUnit, batch: int, conn) -> None:
+    """The child of a pipelined replay: iterate the source, run each tick's first half (decode,
+    radar, tracker) and, `batch` ticks at a time, their forecasts; send ("fronts", fronts,
+    forecasts) per batch, then ("end", source stats); ("error", exception) if anything fails."""
+    import os
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it finishes the log and stops us
+    try:
+        buf = []
+        for st in source.ticks():
+            buf.append(cu._front(st.t_ns, st.datagrams, st.truth))
+            if len(buf) >= batch:
+                conn.send(("fronts", buf, cu.forecast_fronts(buf)))
+                buf = []
+        if buf:
+            conn.send(("fronts", buf, cu.forecast_fronts(buf)))
+        conn.send(("end", {k: int(v) for k, v in (getattr(source, "stats", None) or {}).items()}))
+    except BaseException as e:  # noqa: BLE001 -- every failure goes to the parent, which raises it
+        try:
+            conn.send(("error", e))
+        except Exception:  # noqa: BLE001 -- an exception that does not pickle: its text
+            conn.send(("error", RuntimeError(f"{type(e).__name__}: {e}")))
+    finally:
+        conn.close()
+        # No interpreter shutdown: the forked copies of the parent's open log and stdout buffers
+        # must not be flushed a second time from here.
+        os._exit(0)
+
+
+def _run_pipelined(source, cu: CentralUnit, emit, batch: int) -> None:
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_front_worker, args=(source, cu, batch, send), daemon=True, name="covert-replay-front")
+    proc.start()
+    send.close()
+    try:
+        while True:
+            try:
+                kind, payload, *forecasts = recv.recv()
+            except EOFError:
+                proc.join(timeout=5)
+                raise RuntimeError(f"the replay's tracking process ended without a result (exit code "
+                                   f"{proc.exitcode})") from None
+            if kind == "fronts":
+                for tick in cu.back_fronts(payload, forecasts[0]):
+                    emit(tick)
+            elif kind == "end":
+                st = getattr(source, "stats", None)
+                if st is not None:
+                    for k, v in payload.items():  # the child iterated the source: its counts, here
+                        st[k] = v
+                return
+            else:
+                raise payload
+    finally:
+        recv.close()
+        if proc.is_alive():
+            proc.terminate()
+        proc.join(timeout=5)

@@ -39,11 +39,15 @@ class BatchPredictor:
     def predict_batch(self, hist_p, hist_v, horizon_steps: int = 100) -> np.ndarray:
         raise NotImplementedError
 
-    def _forecast_p(self, hp, hv, horizon_steps: int) -> tuple[np.ndarray, str]:
-        return self.predict_batch(hp, hv, horizon_steps)[0], self.name
+    def _forecast_p_batch(self, hp, hv, horizon_steps: int) -> tuple[np.ndarray, str]:
+        """(B, W, L, 3) windows -> (positions (B, L, H, 3), the name that served them)."""
+        return self.predict_batch(hp, hv, horizon_steps), self.name
 
-    def forecast(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Forecast:
-        """tracks: a TrackSet. Returns a Forecast with p_enu_m (L, H, 3) in sysid order."""
+    def window(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1):
+        """Take `tracks` (a TrackSet) into the history; return this tick's window
+        (t_ns, uavs, hist_p (W, L, 3), hist_v (W, L, 3)), or an empty Forecast when L = 0.
+        `forecast` is `window` then `forecast_windows`; a replay calls `window` tick by tick
+        and `forecast_windows` once for many ticks (one model call for all of them)."""
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
         if self.dt_s is not None and abs(dt_s - self.dt_s) > 1e-9:
@@ -52,16 +56,27 @@ class BatchPredictor:
         if uavs != self._uavs:
             self._hist.clear()
             self._uavs = uavs
-        L = len(uavs)
-        if L == 0:
+        if not uavs:
             return Forecast(int(tracks.t_ns), self.name, float(dt_s), (), np.zeros((0, horizon_steps, 3)))
         self._hist.append((tracks.positions(), tracks.velocities()))
         items = list(self._hist)
         items = [items[0]] * (self.window_steps - len(items)) + items
-        hp = np.stack([a for a, _ in items])[None]  # (1, W, L, 3)
-        hv = np.stack([b for _, b in items])[None]
-        p, name = self._forecast_p(hp, hv, horizon_steps)
-        spread = None
-        if hasattr(self, "spread_batch"):
-            spread = self.spread_batch(hp, hv, horizon_steps)[0]
-        return Forecast(int(tracks.t_ns), name, float(dt_s), uavs, p, spread)
+        return int(tracks.t_ns), uavs, np.stack([a for a, _ in items]), np.stack([b for _, b in items])
+
+    def forecast_windows(self, windows, horizon_steps: int = 100, dt_s: float = 0.1) -> list[Forecast]:
+        """Forecasts for windows made by `window` that share one L: one batched model call."""
+        if not windows:
+            return []
+        hp = np.stack([w[2] for w in windows])  # (B, W, L, 3)
+        hv = np.stack([w[3] for w in windows])
+        p, name = self._forecast_p_batch(hp, hv, horizon_steps)
+        spread = self.spread_batch(hp, hv, horizon_steps) if hasattr(self, "spread_batch") else None
+        return [Forecast(t, name, float(dt_s), uavs, p[i], None if spread is None else spread[i])
+                for i, (t, uavs, _, _) in enumerate(windows)]
+
+    def forecast(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Forecast:
+        """tracks: a TrackSet. Returns a Forecast with p_enu_m (L, H, 3) in sysid order."""
+        w = self.window(tracks, horizon_steps, dt_s)
+        if isinstance(w, Forecast):
+            return w
+        return self.forecast_windows([w], horizon_steps, dt_s)[0]

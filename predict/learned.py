@@ -99,12 +99,12 @@ class LearnedPredictor(BatchPredictor):
             y = self.model_outputs(self.inputs(hist_p, hist_v), horizon_steps).numpy()
         return self.assemble(hist_p, hist_v, y, horizon_steps)
 
-    def _forecast_p(self, hp, hv, horizon_steps):
+    def _forecast_p_batch(self, hp, hv, horizon_steps):
         if hp.shape[2] != self.n_uavs:  # e.g. a track is still tentative: serve constant velocity
-            self.fallbacks += 1
-            k = np.arange(1, horizon_steps + 1)[None, :, None] * self.dt_s
-            return hp[0, -1][:, None] + k * hv[0, -1][:, None], f"{self.name}:cv_fallback"
-        return self.predict_batch(hp, hv, horizon_steps)[0], self.name
+            self.fallbacks += hp.shape[0]
+            k = np.arange(1, horizon_steps + 1)[None, None, :, None] * self.dt_s
+            return hp[:, -1, :, None] + k * hv[:, -1, :, None], f"{self.name}:cv_fallback"
+        return self.predict_batch(hp, hv, horizon_steps), self.name
 
     def spread_batch(self, hist_p, hist_v, horizon_steps: int = 100) -> np.ndarray:
         B, L = np.shape(hist_p)[0], np.shape(hist_p)[2]

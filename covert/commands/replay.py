@@ -16,6 +16,7 @@ from covert.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
 
 NAME = "replay"
+BATCH_TICKS = 50  # ticks per forecast-model call (5 s of a 10 Hz log): see covert.loop.run_loop
 HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
 
 
@@ -25,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predictor", default=None, help="forecast with another predictor than the recorded run")
     parser.add_argument("--lambda", dest="lambda_", type=float, default=None, help="another descaling factor")
     parser.add_argument("--publish", default=None, metavar="CONN", help="also publish the plans to udpout:HOST:PORT")
+    parser.add_argument("--batch", type=int, default=BATCH_TICKS, metavar="TICKS",
+                        help=f"ticks per forecast-model call, with the tracking in a second process (default "
+                             f"{BATCH_TICKS}; 1: one process, tick by tick, as live)")
     parser.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -42,7 +46,8 @@ def load_run(path):
     return CUConfig.from_dict(cu), nodes
 
 
-def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, quiet=True, printer=print) -> dict:
+def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, quiet=True, printer=print,
+           batch: int = BATCH_TICKS) -> dict:
     cfg, nodes = load_run(path)
     over = {"publish": publish, "key": None if publish is None else cfg.key}
     if predictor:
@@ -55,7 +60,8 @@ def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, qui
     load_s = time.perf_counter() - t0
     summary = run_session(cfg, source, out, nodes=nodes, plot=plot, quiet=quiet, title="covert replay",
                           run_meta={"command": "replay", "replay_of": str(path)}, out=printer,
-                          progress_total=len(source._ticks) or None)
+                          progress_total=len(source._ticks) or None, batch=batch,
+                          pipeline=batch > 1)
     summary["load_s"] = round(load_s, 3)
     return summary
 
@@ -67,7 +73,10 @@ def run(args) -> int:
     if out.resolve() == Path(args.log_in).resolve():
         raise ValueError("--log must differ from the log being replayed")
     check_log_path(out)
-    s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet)
+    if args.batch < 1:
+        raise ValueError(f"--batch must be >= 1 tick, got {args.batch}")
+    s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet,
+               batch=args.batch)
     if s.get("speed_x"):
         print(f"replayed {s['duration_s']:.1f} s of log in {s['wall_s']:.2f} s: {s['speed_x']:.0f}x real time")
     return 0

@@ -146,7 +146,8 @@ class SessionStopped(CliError, ValueError):  # ValueError too: `python -m covert
 
 def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict | None = None, plot: bool = True,
                 progress_total: int | None = None, quiet: bool = False, title: str = "covert central unit",
-                out=print, foxglove=None, warn=None) -> dict:
+                out=print, foxglove=None, warn=None, batch: int = 1,
+                pipeline: bool = False) -> dict:
     """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
 
     source: a Source, or a callable that makes one; it is called once the CU is built (models
@@ -154,6 +155,8 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     the CU starts. Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
+    batch, pipeline: replay only, see covert.loop.run_loop (batched forecasts; tracking in a child
+    process).
 
     Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log
     write that fails mid-run is handled per `cfg.on_sink_error` (covert.sinks.McapSink), a failed
@@ -215,7 +218,8 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
                         s.put(r)
 
         try:
-            run_loop(source, cu, [_NodesFirst(), *sinks], progress=progress)
+            run_loop(source, cu, [_NodesFirst(), *sinks], progress=progress, batch=batch,
+                     pipeline=pipeline)
         except KeyboardInterrupt:
             interrupted = True
         except SinkFailed as e:

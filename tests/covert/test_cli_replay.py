@@ -44,3 +44,58 @@ def test_replay_of_a_raw_mavlink_log_from_another_writer(tmp_path):
     assert [t["uav"] for t in tracks[-1]["tracks"]] == [1, 2, 3]
     assert s["predictor_ticks"]  # forecasts were made, and the summary says by which predictor
     assert s["forecast_ticks"] > 0 and s["pdet_ticks"] > 0
+
+
+def _raw_log(path, n_ticks=120, uavs=(1, 2, 3, 4)):
+    sw = Swarm(SwarmConfig(n_uavs=len(uavs), dims=3), seed=4)
+    with McapRecorder(path) as rec:
+        for k in range(n_ticks):
+            for f in encode_global_position_int_batch(list(uavs), k * 100, sw.p_m, sw.v_m_s, Origin(), [k] * len(uavs)):
+                rec.write_raw("/mavlink/in", f, T0 + k * 100_000_000 + 3_000_000, sender=("10.0.0.2", 14555))
+            sw.step()
+    return path
+
+
+def test_pipelined_batched_replay_gives_the_tick_by_tick_replay(tmp_path):
+    """--batch 50 (tracking and forecasts in a forked process, one model call per 50 ticks) and
+    --batch 1 (one process, tick by tick, as live) write the same tracks, forecasts and plans."""
+    import numpy as np
+    src = _raw_log(tmp_path / "raw.mcap")
+    a, b = tmp_path / "one.mcap", tmp_path / "many.mcap"
+    sa = replay(src, a, plot=False, printer=lambda *a: None, batch=1)
+    sb = replay(src, b, plot=False, printer=lambda *a: None, batch=50)
+    assert sa["ticks"] == sb["ticks"] > 100 and sa["frames_in"] == sb["frames_in"] == 480
+    assert sa["predictor_ticks"] == sb["predictor_ticks"] and "gkae" in sb["predictor_ticks"]
+    ra = {t: [m.data for m in read_log(a, topics=[t])] for t in ("/tracks", "/forecast", "/power", "/cu/stats")}
+    rb = {t: [m.data for m in read_log(b, topics=[t])] for t in ("/tracks", "/forecast", "/power", "/cu/stats")}
+    assert ra["/tracks"] == rb["/tracks"]  # the tracker is not batched: identical
+    for x, y in zip(ra["/forecast"], rb["/forecast"]):
+        assert x["t_ns"] == y["t_ns"] and x["predictor"] == y["predictor"]
+        assert np.allclose(x["p_enu_m"], y["p_enu_m"], rtol=0, atol=1e-3)  # float32 GKAE, batched
+    for x, y in zip(ra["/power"], rb["/power"]):
+        assert np.allclose(x["power_w"], y["power_w"], rtol=1e-5, atol=1e-12)
+    assert [s["counters"] for s in ra["/cu/stats"]] == [s["counters"] for s in rb["/cu/stats"]]
+    assert all(s.get("batched") for s in rb["/cu/stats"]) and not any(s.get("batched") for s in ra["/cu/stats"])
+    assert sb["pdet"] == pytest.approx(sa["pdet"]) and sb["forecast_eps_m2"] == pytest.approx(sa["forecast_eps_m2"], rel=1e-5)
+
+
+def test_a_failure_in_the_replays_tracking_process_is_raised_here(tmp_path, monkeypatch):
+    """The forked tracking process sends its exception back; the parent raises it (and the log it
+    was writing is finished, readable)."""
+    from covert.sources import McapReplaySource
+
+    src = _raw_log(tmp_path / "raw.mcap", n_ticks=80)
+    real = McapReplaySource.ticks
+
+    def failing(self):
+        for k, st in enumerate(real(self)):
+            if k == 60:
+                raise ValueError("tick 60 is bad")
+            yield st
+
+    monkeypatch.setattr(McapReplaySource, "ticks", failing)
+    out = tmp_path / "out.mcap"
+    with pytest.raises(ValueError, match="tick 60 is bad"):
+        replay(src, out, plot=False, printer=lambda *a: None, batch=25)
+    stats = [m.data for m in read_log(out, topics=["/cu/stats"])]
+    assert len(stats) == 50  # the two whole batches that came back before the failure

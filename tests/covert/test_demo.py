@@ -80,7 +80,9 @@ def test_replay_reproduces_tracks_forecasts_and_plans(demo, tmp_path):
     out = tmp_path / "replay.mcap"
     s = replay(log, out, plot=False, printer=lambda *a: None)
     assert s["ticks"] == live["ticks"]
-    for topic, key, tol in (("/tracks", None, 1e-9), ("/forecast", "p_enu_m", 1e-6), ("/power", "power_w", 1e-6)):
+    # the tracker is float64 and not batched; the float32 GKAE is batched in a replay (one call for
+    # many ticks), which rounds differently from one window at a time: ~1e-7 relative
+    for topic, key, tol in (("/tracks", None, 1e-9), ("/forecast", "p_enu_m", 1e-3), ("/power", "power_w", 1e-5)):
         a = [m.data for m in read_log(log, topics=[topic])]
         b = [m.data for m in read_log(out, topics=[topic])]
         assert len(a) == len(b) == live["ticks"]
@@ -91,6 +93,8 @@ def test_replay_reproduces_tracks_forecasts_and_plans(demo, tmp_path):
                 xa = np.array([t["p_enu_m"] + t["v_enu_m_s"] for t in x["tracks"]])
                 ya = np.array([t["p_enu_m"] + t["v_enu_m_s"] for t in y["tracks"]])
                 assert np.allclose(xa, ya, rtol=0, atol=tol)
+            elif key == "p_enu_m":  # metres
+                assert np.allclose(x[key], y[key], rtol=0, atol=tol)
             else:
                 assert np.allclose(x[key], y[key], rtol=tol, atol=1e-12)
     assert s["forecast_eps_m2"] == pytest.approx(live["forecast_eps_m2"], rel=1e-6)

@@ -289,3 +289,92 @@ def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(p
     assert summary["ticks"] == len(stats) and (len(stats) == 30 if policy == "continue" else len(stats) < 30)
     (row,) = [ln for ln in "\n".join(lines).splitlines() if ln.startswith("publish errors / sink errors")]
     assert row.split()[5] == str(summary["publish_errors"])
+
+
+def _compare_ticks(a_ticks, b_ticks, tol=1e-3):
+    """Ticks equal but for float rounding: forecasts within `tol` m, plans within a relative
+    `tol` / 100 (the float32 GKAE rounds a batch of windows differently from one: ~1e-7 relative)."""
+    worst = 0.0
+    assert len(a_ticks) == len(b_ticks)
+    for a, b in zip(a_ticks, b_ticks):
+        assert a.t_ns == b.t_ns and a.predictor == b.predictor and a.index == b.index
+        assert a.tracks.uavs == b.tracks.uavs
+        assert np.array_equal(a.tracks.positions(), b.tracks.positions())  # the tracker is not batched
+        assert a.forecast.uav == b.forecast.uav and a.forecast.predictor == b.forecast.predictor
+        assert np.allclose(a.forecast.p_enu_m, b.forecast.p_enu_m, rtol=0, atol=tol)
+        assert np.allclose(a.plan.power_w, b.plan.power_w, rtol=tol / 100, atol=1e-12)
+        assert a.stats["counters"] == b.stats["counters"]
+        worst = max(worst, float(np.abs(a.forecast.p_enu_m - b.forecast.p_enu_m).max()))
+    return worst
+
+
+def test_batched_ticks_match_tick_by_tick_through_a_changing_swarm():
+    """tick_many (replay's batched form) gives the ticks `tick` gives, in batches that straddle
+    the swarm's changes (gkae for L = 4, the fallback for 3 and 7, each with its own history)."""
+    def on_air(k):
+        return [1, 2, 3, 4] if k < 30 else ([1, 2, 3] if k < 55 else ([1, 2, 3, 4, 5, 6, 7] if k < 75 else [1, 2, 3, 4]))
+
+    scene = _scene(100, on_air)
+    live, _ = _cu(horizon_steps=40)
+    one = [live.tick(st.t_ns, st.datagrams, st.truth) for st in scene]
+    rep, _ = _cu(horizon_steps=40)
+    many = []
+    for i in range(0, len(scene), 16):
+        many += rep.tick_many([(st.t_ns, st.datagrams, st.truth) for st in scene[i:i + 16]])
+    print("largest forecast difference, batched vs one by one (m):", _compare_ticks(one, many))
+    assert {t.predictor for t in many} >= {"ct"}
+    assert all(t.stats["batched"] == 16 for t in many[:96]) and many[-1].stats["batched"] == 4
+    assert rep.predictor_ticks == live.predictor_ticks
+
+
+def test_batched_ticks_fall_back_per_tick_when_the_model_refuses_the_batch():
+    from predict.physical import ConstantVelocityPredictor
+
+    class _RefusesBatches(ConstantVelocityPredictor):
+        name = "gkae"
+
+        def predict_batch(self, hist_p, hist_v, horizon_steps=100):
+            raise ValueError("outside the training range")
+
+    class _Reg(_StubRegistry):
+        def get_predictor(self, name, n_uavs=4, dims=3):
+            return _RefusesBatches() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
+
+    scene = _scene(12, lambda k: [1, 2, 3, 4])
+    out = {}
+    for mode in ("one", "many"):
+        cu, _ = _cu(horizon_steps=10)
+        cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
+        if mode == "one":
+            out[mode] = [cu.tick(st.t_ns, st.datagrams) for st in scene]
+        else:
+            out[mode] = cu.tick_many([(st.t_ns, st.datagrams, ()) for st in scene])
+        assert all(t.predictor == "ct" for t in out[mode]) and cu.counters["predict_errors"] == 12
+    _compare_ticks(out["one"], out["many"], tol=0)
+
+
+def test_batched_ticks_serve_a_one_tick_predictor_and_its_refusals_like_tick():
+    """A predictor with only `forecast` (no batched form) that refuses: tick_many serves each tick
+    with the fallback and counts it, as `tick` does."""
+    class _Refuses:
+        name = "gkae"
+
+        def forecast(self, tracks, horizon_steps=100, dt_s=0.1):
+            raise ValueError("outside the training range")
+
+        def reset(self):
+            pass
+
+    class _Reg(_StubRegistry):
+        def get_predictor(self, name, n_uavs=4, dims=3):
+            return _Refuses() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
+
+    scene = _scene(8, lambda k: [1, 2, 3, 4])
+    out = {}
+    for mode in ("one", "many"):
+        cu, _ = _cu(horizon_steps=10)
+        cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
+        out[mode] = ([cu.tick(st.t_ns, st.datagrams) for st in scene] if mode == "one" else
+                     cu.tick_many([(st.t_ns, st.datagrams, ()) for st in scene]))
+        assert cu.counters["predict_errors"] == 8
+    _compare_ticks(out["one"], out["many"], tol=0)
