@@ -9,7 +9,9 @@ to MCAP and the live summary ("tick+log"). Inputs are real MAVLink2 frames encod
 simulated swarm (no sockets: the UDP path is measured by bench/link.py). The GKAE is the shipped
 checkpoint where predict/checkpoints has one for that L; otherwise the same architecture at the
 default width, untrained (latency does not depend on the weights), and the table says so.
-Replay speed is `covert replay` of a recorded 10 Hz L=4 run: seconds of log per wall second.
+Replay speed is `covert replay` of a recorded 10 Hz L=4 run: seconds of log per wall second, with
+the default --batch 50 (forecasts batched, tracking and forecasting in a forked second process)
+and with --batch 1 (one process, tick by tick, as live).
 """
 from __future__ import annotations
 
@@ -123,8 +125,10 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
     return (str(path),), "gkae (default width, briefly trained here)"
 
 
-def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae"):
-    """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it."""
+def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(50, 1)):
+    """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it for
+    each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
+    speed of its tick loop alone)} (seconds of log per wall second) and the label."""
     from covert.commands.replay import replay
     from covert.commands.run import run_session
 
@@ -142,44 +146,57 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae"):
         def close(self):
             pass
 
-    speeds = []
+    out = {}
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "live.mcap"
         ckpts, label = gkae_checkpoint_l4(d) if predictor == "gkae" else ((), predictor)
         cfg = CUConfig(predictor=predictor, checkpoints=ckpts)
         run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
+        runs = {b: [] for b in batches}
         for r in range(repeats):
-            s = replay(log, Path(d) / f"replay{r}.mcap", plot=False, quiet=True, printer=lambda *a: None)
-            speeds.append(s["duration_s"] / s["wall_s"])
-            served = f"{label}, ticks served {s['predictor_ticks']}"
-    return float(np.median(speeds)), served
+            for b in batches:  # interleaved, so that a noisy spell hits every variant alike
+                t0 = time.perf_counter()
+                s = replay(log, Path(d) / f"replay{r}_{b}.mcap", plot=False, quiet=True, printer=lambda *a: None,
+                           batch=b)
+                whole = time.perf_counter() - t0
+                runs[b].append((s["duration_s"] / whole, s["duration_s"] / s["wall_s"]))
+                label = f"{label.split(',')[0]}, ticks served {s['predictor_ticks']}"
+        for b, v in runs.items():
+            a_ = np.array(v)
+            out[b] = (float(np.median(a_[:, 0])), float(np.median(a_[:, 1])))
+    return out, label
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=300, help="measured ticks per case (default 300)")
     ap.add_argument("--replay-s", type=float, default=60.0, help="seconds of L=4 log to replay (default 60)")
-    ap.add_argument("--repeats", type=int, default=3, help="replay repeats, median reported (default 3)")
+    ap.add_argument("--repeats", type=int, default=5, help="replay repeats, median reported (default 5)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--replay-only", action="store_true", help="only the replay speed")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    rows = []
-    for L, N, goal in ((4, 25, 20.0), (64, 1000, 100.0)):
-        lat, lat_all, label = bench_ticks(L, N, args.ticks)
-        _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True)
-        rows.append((f"L={L:<3} N={N:<5}", label, np.percentile(lat, 50), np.percentile(lat, 99),
-                     np.percentile(lat_rec, 50), np.percentile(lat_rec, 99), goal))
-    print(f"CU tick latency at 10 Hz, {args.ticks} ticks after 30 warm-up, torch threads {args.threads}")
-    print(f"{'case':<14} {'predictor':<34} {'p50 ms':>8} {'p99 ms':>8} {'+log p50':>9} {'+log p99':>9} {'goal p99':>9}")
-    for name, label, p50, p99, r50, r99, goal in rows:
-        print(f"{name:<14} {label:<34} {p50:8.2f} {p99:8.2f} {r50:9.2f} {r99:9.2f} {goal:9.0f}  "
-              f"{'ok' if p99 < goal else 'MISSED'}")
-    print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log at 10 Hz (`covert replay`: pipeline, MCAP log, summary)")
+    if not args.replay_only:
+        rows = []
+        for L, N, goal in ((4, 25, 20.0), (64, 1000, 100.0)):
+            lat, lat_all, label = bench_ticks(L, N, args.ticks)
+            _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True)
+            rows.append((f"L={L:<3} N={N:<5}", label, np.percentile(lat, 50), np.percentile(lat, 99),
+                         np.percentile(lat_rec, 50), np.percentile(lat_rec, 99), goal))
+        print(f"CU tick latency at 10 Hz, {args.ticks} ticks after 30 warm-up, torch threads {args.threads}")
+        print(f"{'case':<14} {'predictor':<34} {'p50 ms':>8} {'p99 ms':>8} {'+log p50':>9} {'+log p99':>9} {'goal p99':>9}")
+        for name, label, p50, p99, r50, r99, goal in rows:
+            print(f"{name:<14} {label:<34} {p50:8.2f} {p99:8.2f} {r50:9.2f} {r99:9.2f} {goal:9.0f}  "
+                  f"{'ok' if p99 < goal else 'MISSED'}")
+    print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log at 10 Hz (`covert replay`: the pipeline, MCAP log and "
+          f"summary), x real time, median of {args.repeats}; 'whole' includes reading the log and building the CU")
+    print(f"{'predictor':<52} {'--batch':>7} {'whole':>7} {'ticks':>7} {'goal':>6}")
     for pred in ("gkae", "ct"):
-        speed, served = bench_replay(args.replay_s, args.repeats, pred)
-        print(f"  {served}: {speed:.0f}x real time (median of {args.repeats}; goal >= 50x with the GKAE: "
-              f"{'ok' if speed >= 50 else 'MISSED'})" if pred == "gkae" else
-              f"  {served} (for comparison): {speed:.0f}x real time")
+        res, served = bench_replay(args.replay_s, args.repeats, pred)
+        for b, (whole, loop) in res.items():
+            mode = "50 (pipelined)" if b > 1 else "1 (as live)"
+            goal = ("ok" if whole >= 50 else "MISSED") if pred == "gkae" and b > 1 else ""
+            print(f"{served:<52} {mode:>7} {whole:7.1f} {loop:7.1f} {'>= 50' if goal else '':>6} {goal}")
     return 0
 
 

@@ -39,6 +39,7 @@ class _Ref:
         self._a = 0  # first live frame
         self._n = 0  # one past the last frame
         self.latest_ns: int | None = None
+        self.version = 0  # changes with every add and trim (for caches of interpolated values)
 
     def add(self, t_ns: int, uavs, p) -> None:
         p = np.asarray(p, float).reshape(-1, 3)
@@ -61,12 +62,14 @@ class _Ref:
             row[[self.col[int(u)] for u in uavs]] = p
         self._t[self._n] = int(t_ns)
         self._n += 1
+        self.version += 1
         self.latest_ns = t_ns if self.latest_ns is None else max(self.latest_ns, t_ns)
 
     def trim(self, before_ns: int) -> None:
         """Forget frames older than `before_ns`, keeping the last one before it (to interpolate from)."""
         k = int(np.searchsorted(self._t[self._a:self._n], before_ns, side="left"))
         self._a = min(self._a + max(k - 1, 0), self._n)
+        self.version += 1
 
     def uavs(self) -> list[int]:
         return sorted(self.col)
@@ -118,6 +121,8 @@ class _Scorer:
         self.det_n = 0
         self.frac_sum = 0.0
         self.frac_n = 0
+        self._at_cache = None
+        self._pos_cache = None
 
     def push(self, kind: str, t_ns: int, payload: dict, nodes) -> None:
         if kind == "power":
@@ -143,14 +148,32 @@ class _Scorer:
     def _times(self, t_ns, h, dt_s):
         return t_ns + np.round(np.arange(1, h + 1) * dt_s * 1e9).astype(np.int64)
 
+    def _ref_at(self, t_ns, h, dt_s, uavs=None) -> np.ndarray:
+        """(len(uavs), h, 3) reference positions at t_ns + k·dt_s, k = 1..h (every reference UAV,
+        sorted, when uavs is None). A tick's forecast and plan are scored back to back against
+        the same reference, so the interpolation of every UAV is made once and shared."""
+        key = (t_ns, h, dt_s, self.ref.version)
+        if self._at_cache is None or self._at_cache[0] != key:
+            all_uavs = self.ref.uavs()
+            self._at_cache = (key, {u: i for i, u in enumerate(all_uavs)},
+                              self.ref.at_many(all_uavs, self._times(t_ns, h, dt_s)))
+        _, index, at = self._at_cache
+        if uavs is None:
+            return at
+        out = np.full((len(uavs), h, 3), np.nan)
+        rows = [(k, index[int(u)]) for k, u in enumerate(uavs) if int(u) in index]
+        if rows:
+            dst, src = zip(*rows)
+            out[list(dst)] = at[list(src)]
+        return out
+
     def _forecast(self, t_ns, d) -> None:
         uav = list(d["uav"])
         if not uav:
             return
         p = np.asarray(d["p_enu_m"], float).reshape(len(uav), -1, 3)
         H = p.shape[1]
-        times = self._times(t_ns, H, float(d["dt_s"]))
-        true = self.ref.at_many(uav, times)  # (L, H, 3)
+        true = self._ref_at(t_ns, H, float(d["dt_s"]), uav)  # (L, H, 3)
         ok = ~np.isnan(true).any(axis=(1, 2))  # a UAV that left the reference within the horizon is not scored
         if not ok.any():
             return
@@ -166,13 +189,15 @@ class _Scorer:
         from covert.detection import detected, grid_steps, power_fraction
         from covert.power import safe_power_w
         tx = np.asarray(d["power_w"], float)
-        ids = [int(i) for i in d["node"]]
-        pos = np.array([nodes[i] for i in ids])
+        ids = tuple(int(i) for i in d["node"])
+        c = self._pos_cache  # (the nodes dict itself, ids, positions): a new /nodes is a new dict
+        if c is None or c[0] is not nodes or c[1] != ids:
+            c = self._pos_cache = (nodes, ids, np.array([nodes[i] for i in ids], float))
+        pos = c[2]
         H, dt_s = tx.shape[1], float(d.get("dt_s", 0.1))
-        times = self._times(t_ns, H, dt_s)
         if not self.ref.col:
             return
-        up = self.ref.at_many(self.ref.uavs(), times)  # (L, H, 3)
+        up = self._ref_at(t_ns, H, dt_s)  # (L, H, 3)
         up = np.where(np.isnan(up), 1e12, up)  # a UAV absent at a step cannot detect anyone then
         true_w = safe_power_w(pos, up, self.cfg.get("p_max_w", 20.0), self.cfg.get("p_det_w", 1e-6),
                               self.cfg.get("eta", 1.0))
