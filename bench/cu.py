@@ -10,7 +10,7 @@ simulated swarm (no sockets: the UDP path is measured by bench/link.py). The GKA
 checkpoint where predict/checkpoints has one for that L; otherwise the same architecture at the
 default width, untrained (latency does not depend on the weights), and the table says so.
 Replay speed is `covert replay` of a recorded 10 Hz L=4 run: seconds of log per wall second, with
-the default --batch 50 (forecasts batched, tracking and forecasting in a forked second process)
+the default --batch 10 (forecasts batched, tracking and forecasting in a forked second process)
 and with --batch 1 (one process, tick by tick, as live).
 """
 from __future__ import annotations
@@ -125,7 +125,7 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
     return (str(path),), "gkae (default width, briefly trained here)"
 
 
-def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(50, 1)):
+def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(10, 1)):
     """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it for
     each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
     speed of its tick loop alone)} (seconds of log per wall second) and the label."""
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     for pred in ("gkae", "ct"):
         res, served = bench_replay(args.replay_s, args.repeats, pred)
         for b, (whole, loop) in res.items():
-            mode = "50 (pipelined)" if b > 1 else "1 (as live)"
+            mode = f"{b} (pipelined)" if b > 1 else "1 (as live)"
             goal = ("ok" if whole >= 50 else "MISSED") if pred == "gkae" and b > 1 else ""
             print(f"{served:<52} {mode:>7} {whole:7.1f} {loop:7.1f} {'>= 50' if goal else '':>6} {goal}")
     return 0

@@ -24,6 +24,14 @@ from tracking.config import TrackerConfig
 from tracking.reference import FilterpyTrackFilter
 
 
+def _rows(slots):
+    """Index for the slot arrays: a slice where `slots` (n,) are consecutive and ascending (views,
+    the same layout as the copies fancy indexing makes), else `slots` itself."""
+    lst = slots.tolist()
+    k = lst[0]
+    return slice(k, k + len(lst)) if lst == list(range(k, k + len(lst))) else slots
+
+
 class _SwarmSlots:
     """Per-slot latest estimate (pv (cap, 6), C (cap, 6, 6)), its time t_s (cap,) and swarm
     membership (cap,), and the steering input of the swarm-aware mode from them."""
@@ -110,6 +118,9 @@ class NumpyBank(_SwarmSlots):
         slots, z, dt = np.asarray(slots, int), np.asarray(z, float), np.asarray(dt_s, float)
         n = self.n_updates[slots]
         imm = n >= cfg.init_reports
+        if slots.ndim == 1 and len(slots) and imm.all():
+            self._update_imm(slots, z, dt, n)
+            return
         steer = self._steer(slots[imm]) if imm.any() else None
         cv = ~imm
         if cv.any():
@@ -135,16 +146,40 @@ class NumpyBank(_SwarmSlots):
             xc, Pc = fl.imm_combine(self.x[s], self.P[s], self.mu[s])
             self.post_pv[s], self.post_C[s] = mo.ct_to_pv(xc, Pc, self.xv[s], self.Pv[s])
 
+    def _update_imm(self, slots, z, dt, n) -> None:
+        """`update` where every slot runs the IMM (the steady state): the same steps, no masks."""
+        cfg = self.cfg
+        steer = self._steer(slots)
+        switch = n == cfg.init_reports
+        if switch.any():
+            s = slots[switch]
+            self.x[s], self.P[s], self.mu[s], self.xv[s], self.Pv[s] = fl.imm_start(cfg, self.xcv[s], self.Pcv[s])
+        s = _rows(slots)
+        x, P, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt, steer)
+        self.x[s], self.P[s], self.mu[s] = fl.imm_update(cfg, x, P, cbar, z)
+        xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt)
+        self.xv[s], self.Pv[s] = fl.vert_update(cfg, xv, Pv, z)
+        self.n_updates[s] += 1
+        self.t_s[s] += dt
+        xc, Pc = fl.imm_combine(self.x[s], self.P[s], self.mu[s])
+        self.post_pv[s], self.post_C[s] = mo.ct_to_pv(xc, Pc, self.xv[s], self.Pv[s])
+
     def estimate(self, slots, dt_s):
         cfg = self.cfg
         slots, dt = np.asarray(slots, int), np.asarray(dt_s, float)
-        pv, C = self.post_pv[slots].copy(), self.post_C[slots].copy()   # dt = 0: the posterior itself
         moved = dt > 0
         cv = moved & (self.n_updates[slots] <= cfg.init_reports)
+        imm = moved & ~cv
+        if slots.ndim == 1 and len(slots) and imm.all():   # every row an IMM predicted ahead
+            s = _rows(slots)
+            xp, Pp, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt, self._steer(slots))
+            xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt)
+            xc, Pc = fl.imm_combine(xp, Pp, cbar)
+            return mo.ct_to_pv(xc, Pc, xv, Pv)
+        pv, C = self.post_pv[slots].copy(), self.post_C[slots].copy()   # dt = 0: the posterior itself
         if cv.any():
             s = slots[cv]
             pv[cv], C[cv] = fl.cv_predict(cfg, self.xcv[s], self.Pcv[s], dt[cv])
-        imm = moved & ~cv
         if imm.any():
             s = slots[imm]
             xp, Pp, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt[imm], self._steer(s))

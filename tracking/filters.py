@@ -27,6 +27,7 @@ from tracking.config import TrackerConfig
 N_MODES = 3                                   # the single-target modes: free, +turn, -turn
 STEERED = 3                                   # the swarm-aware mode's index
 _HIDX = np.array([mo.X, mo.Y])                # measured horizontal CT entries
+_HSL = slice(mo.X, mo.Y + 1)                  # ... as a slice
 _LOG2PI = np.log(2.0 * np.pi)
 
 
@@ -35,29 +36,108 @@ def n_modes(cfg: TrackerConfig) -> int:
     return N_MODES + 1 if cfg.swarm_aware else N_MODES
 
 
+class _Consts:
+    """Per-config constants (a TrackerConfig is frozen): built once, read-only."""
+
+    def __init__(self, cfg: TrackerConfig):
+        M = n_modes(cfg)
+        to_st = cfg.p_to_steer if M > N_MODES else 0.0
+        taus = [cfg.tau_free_s, cfg.tau_sat_s] + ([cfg.tau_steer_s] if M > N_MODES else [])
+        K = len(taus)
+        # T = ([stay, 1 - stay] @ C) * C2 / C3: each entry of T one of them times a constant,
+        # then times or over a second one, in the order of the formulas (the same roundings)
+        C = np.zeros((2 * K, M, M))
+        C2, C3 = np.ones((M, M)), np.ones((M, M))
+        C[0, 0, 0] = 1.0
+        C[K, 0, 1] = C[K, 0, 2] = 0.5
+        C2[0, 1] = C2[0, 2] = 1.0 - to_st
+        for i, o in ((1, 2), (2, 1)):
+            C[1, i, i] = 1.0
+            C[K + 1, i, 0] = 1.0 - cfg.p_flip
+            C[K + 1, i, o] = cfg.p_flip
+            C2[i, 0] = C2[i, o] = 1.0 - to_st
+        if M > N_MODES:
+            C[K, 0, STEERED] = to_st
+            C[K + 1, 1, STEERED] = C[K + 1, 2, STEERED] = to_st
+            C[2, STEERED, STEERED] = 1.0
+            C[K + 2, STEERED, :N_MODES] = 1.0
+            C3[STEERED, :N_MODES] = float(N_MODES)
+        self.M, self.taus, self.trans = M, np.array(taus), C.reshape(2 * K, M * M)
+        self.trans2, self.trans3 = C2, C3
+        self.q_rate = np.zeros((mo.NX, mo.NX))    # motion.ct_process_noise per s
+        self.q_rate[mo.X, mo.X] = self.q_rate[mo.Y, mo.Y] = cfg.q_pos_m2_s
+        self.q_rate[mo.S, mo.S] = cfg.q_speed_m2_s3
+        self.q_rate[mo.PHI, mo.PHI] = cfg.q_heading_rad2_s
+        self.R2 = cfg.sigma_m ** 2 * np.eye(2)
+        self.R1 = np.array([[cfg.sigma_m ** 2]])
+        for a in (self.taus, self.trans, self.trans2, self.trans3, self.q_rate, self.R2, self.R1):
+            a.flags.writeable = False
+
+
+_CONSTS: dict = {}
+
+
+def _consts(cfg: TrackerConfig) -> _Consts:
+    c = _CONSTS.get(id(cfg))
+    if c is None or c[0] is not cfg:
+        if len(_CONSTS) > 64:
+            _CONSTS.clear()
+        c = _CONSTS[id(cfg)] = (cfg, _Consts(cfg))
+    return c[1]
+
+
+class _DtTerms:
+    """The arrays of a prediction that depend on (cfg, dt) alone. kind "imm": T
+    (mode_transition), the free turn rate's a = exp(-dt/tau) and the variance it adds, the CT
+    noise Q (n, 1, 5, 5); kind "vert": the vertical Fv and Qv. Read-only (shared through the
+    cache)."""
+
+    def __init__(self, cfg: TrackerConfig, c: _Consts, dt, kind: str):
+        if kind == "imm":
+            self.T = mode_transition(cfg, dt)
+            self.a = np.exp(-dt / cfg.tau_omega_free_s)
+            self.relax_var = cfg.sigma_omega_free_rad_s ** 2 * (1.0 - self.a * self.a)
+            self.Q = dt[:, None, None, None] * c.q_rate
+        else:
+            self.Fv = mo.vert_transition(dt, dt.shape)
+            self.Qv = mo.vert_process_noise(cfg.q_vz_m2_s3, dt, dt.shape)
+        for v in vars(self).values():
+            v.flags.writeable = False
+
+
+_DT_TERMS: dict = {}
+_DT_CACHE_N = 64                   # cache the terms of time-step vectors up to this length ...
+_DT_CACHE_SIZE = 128               # ... and this many of them
+
+
+def _dt_terms(cfg: TrackerConfig, dt, kind: str) -> _DtTerms:
+    """_DtTerms of (cfg, dt (n,)), from a small cache for short dt vectors (a live tracker sees
+    the same few time steps again and again)."""
+    c = _consts(cfg)
+    if dt.size > _DT_CACHE_N:
+        return _DtTerms(cfg, c, dt, kind)
+    key = (id(cfg), kind, dt.dtype.str, dt.size, dt.tobytes())
+    e = _DT_TERMS.get(key)
+    if e is None or e[0] is not cfg:
+        if len(_DT_TERMS) >= _DT_CACHE_SIZE:
+            _DT_TERMS.clear()
+        e = _DT_TERMS[key] = (cfg, _DtTerms(cfg, c, dt, kind))
+    return e[1]
+
+
 def mode_transition(cfg: TrackerConfig, dt_s) -> np.ndarray:
     """T[..., i, j] = P(mode j after dt | mode i now), from mean sojourn times (tau_free_s,
     tau_sat_s, tau_steer_s). A saturated turn left goes to the opposite one with share p_flip,
     else to the free turn. Swarm-aware (4 modes): any other mode left goes to the steered turn
     with share p_to_steer (the rest as before, the free mode's to the saturated turns), and the
     steered turn left goes to the other three alike."""
+    c = _consts(cfg)
     dt = np.asarray(dt_s, float)
-    M = n_modes(cfg)
-    stay_free, stay_sat = np.exp(-dt / cfg.tau_free_s), np.exp(-dt / cfg.tau_sat_s)
-    to_st = cfg.p_to_steer if M > N_MODES else 0.0
-    T = np.zeros(dt.shape + (M, M))
-    T[..., 0, 0] = stay_free
-    T[..., 0, 1] = T[..., 0, 2] = 0.5 * (1.0 - stay_free) * (1.0 - to_st)
-    for i, o in ((1, 2), (2, 1)):
-        T[..., i, i] = stay_sat
-        T[..., i, 0] = (1.0 - stay_sat) * (1.0 - cfg.p_flip) * (1.0 - to_st)
-        T[..., i, o] = (1.0 - stay_sat) * cfg.p_flip * (1.0 - to_st)
-    if M > N_MODES:
-        stay_st = np.exp(-dt / cfg.tau_steer_s)
-        T[..., 0, STEERED] = (1.0 - stay_free) * to_st
-        T[..., 1, STEERED] = T[..., 2, STEERED] = (1.0 - stay_sat) * to_st
-        T[..., STEERED, STEERED] = stay_st
-        T[..., STEERED, :N_MODES] = ((1.0 - stay_st) / N_MODES)[..., None]
+    stay = np.exp(-dt[..., None] / c.taus)                        # (..., K)
+    v = np.concatenate((stay, 1.0 - stay), axis=-1)               # (..., 2K)
+    T = (v @ c.trans).reshape(dt.shape + (c.M, c.M))
+    T *= c.trans2
+    T /= c.trans3
     return T
 
 
@@ -73,7 +153,10 @@ def _inv_det(S):
     if m == 2:
         a, b, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
         det = a * d - b * b
-        inv = np.stack([d, -b, -b, a], axis=-1).reshape(S.shape) / det[..., None, None]
+        inv = np.empty(S.shape)
+        inv[..., 0, 0], inv[..., 1, 1] = d, a
+        inv[..., 0, 1] = inv[..., 1, 0] = -b
+        inv /= det[..., None, None]
         return inv, det
     if m != 3:
         return np.linalg.inv(S), np.linalg.det(S)
@@ -86,23 +169,43 @@ def _inv_det(S):
     return inv, det
 
 
+def _as_slice(hidx):
+    """hidx as a slice where it is a run of consecutive indices (basic indexing: no copies)."""
+    if isinstance(hidx, slice):
+        return hidx, len(range(*hidx.indices(1 << 30)))
+    h = np.asarray(hidx).tolist()
+    if isinstance(h, list) and h and all(isinstance(i, int) and i >= 0 for i in h) \
+            and h == list(range(h[0], h[0] + len(h))):
+        return slice(h[0], h[0] + len(h)), len(h)
+    return hidx, len(hidx)
+
+
 def kalman_update(x, P, z, R, hidx):
     """Kalman update with H selecting the entries `hidx`. x (..., n), P (..., n, n),
     z (..., m), R (m, m). Returns x, P and the log-likelihood (...) of the innovation.
 
     P = P - K S Kᵀ equals filterpy's Joseph form (I - KH) P (I - KH)ᵀ + K R Kᵀ for the optimal
     gain; P is symmetrised after it."""
-    y = z - x[..., hidx]                               # y = z - H x
-    PHt = P[..., :, hidx]                              # P Hᵀ
-    Sm = PHt[..., hidx, :] + R                         # S = H P Hᵀ + R
+    h, m = _as_slice(hidx)
+    return _kalman(x, P, z, R, h, m, True)
+
+
+def _kalman(x, P, z, R, h, m, want_ll):
+    y = z - x[..., h]                                  # y = z - H x
+    PHt = P[..., :, h]                                 # P Hᵀ
+    Sm = PHt[..., h, :] + R                            # S = H P Hᵀ + R
     Si, det = _inv_det(Sm)
     K = PHt @ Si                                       # K = P Hᵀ S⁻¹
     x = x + (K @ y[..., None])[..., 0]                 # x = x + K y
-    P = P - K @ np.swapaxes(PHt, -1, -2)               # P = P - K H P
+    P = P - K @ PHt.swapaxes(-1, -2)                   # P = P - K H P
+    P += P.swapaxes(-1, -2)                            # symmetrised
+    P *= 0.5
+    if not want_ll:
+        return x, P, None
     Siy = (Si @ y[..., None])[..., 0]
-    maha = np.sum(y * Siy, axis=-1)
-    loglik = -0.5 * (maha + np.log(det) + len(hidx) * _LOG2PI)
-    return x, _sym(P), loglik
+    maha = (y * Siy).sum(axis=-1)
+    loglik = -0.5 * (maha + np.log(det) + m * _LOG2PI)
+    return x, P, loglik
 
 
 def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
@@ -111,15 +214,20 @@ def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
     tracking.steering.desired_heading (rows with steered False, or steer None, run the
     STEERED mode as a second free mode).
     Returns the predicted x, P and cbar (n, M), the predicted mode probabilities."""
-    T = mode_transition(cfg, dt)                                   # (n, M, M)
+    dt = np.asarray(dt)
+    d = _dt_terms(cfg, dt, "imm")
+    T = d.T                                                        # (n, M, M)
     cbar = np.einsum("ni,nij->nj", mu, T)                          # cbar = mu T
     om = T * mu[:, :, None] / np.maximum(cbar[:, None, :], 1e-300)  # omega[i, j]
     x0, P0 = _mix(om, x, P)
-    x1, P1 = mode_turn_rates(cfg, x0, P0, dt, steer)
-    xn, F = mo.ct_transition(x1, dt[:, None])                       # (n, M, 5), (n, M, 5, 5)
-    Q = ct_mode_noise(cfg, dt)
-    Pn = F @ P1 @ np.swapaxes(F, -1, -2) + Q                       # P = F P Fᵀ + Q
-    return xn, _sym(Pn), cbar
+    x1, P1 = _turn_rates(cfg, x0, P0, dt, steer, d.a, d.relax_var)
+    dtc = dt[:, None]
+    xn, F = mo.ct_transition(x1, dtc)                              # (n, M, 5), (n, M, 5, 5)
+    Pn = F @ P1 @ F.swapaxes(-1, -2)                               # P = F P Fᵀ + Q
+    Pn += d.Q                                                      # the same Q in every mode
+    Pn += Pn.swapaxes(-1, -2)
+    Pn *= 0.5
+    return xn, Pn, cbar
 
 
 def ct_mode_noise(cfg: TrackerConfig, dt):
@@ -134,19 +242,33 @@ def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt, steer=None):
     (motion.hold_turn_rate); the steered mode (swarm-aware) takes the Couzin turn rate
     (steering.steer_turn_rate) on the rows steered by `steer` (see imm_predict) and relaxes like
     mode 0 on the others."""
-    W = mo.W
     a = np.exp(-dt / cfg.tau_omega_free_s)                         # (n,)
-    free = [0] + ([STEERED] if x0.shape[1] > N_MODES else [])
-    if len(free) > 1 and steer is not None:
-        sx, sP = steering.steer_turn_rate(x0[:, STEERED].copy(), P0[:, STEERED].copy(), steer[0], steer[1],
-                                          dt, cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
-    for j in free:
-        x0[:, j, W] *= a
-        P0[:, j, W, :] *= a[:, None]
-        P0[:, j, :, W] *= a[:, None]
-        P0[:, j, W, W] += cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a)
-    if len(free) > 1 and steer is not None:
+    return _turn_rates(cfg, x0, P0, dt, steer, a, cfg.sigma_omega_free_rad_s ** 2 * (1.0 - a * a))
+
+
+def _turn_rates(cfg, x0, P0, dt, steer, a, relax_var):
+    """mode_turn_rates with a = exp(-dt / tau_omega_free_s) and the variance it adds given."""
+    W = mo.W
+    has_st = x0.shape[1] > N_MODES
+    mixed = False                                                  # some rows steered, some not
+    if has_st and steer is not None:
         st = np.asarray(steer[2], bool)
+        if st.all():                                               # the stage on the mode itself
+            steering.steer_turn_rate(x0[:, STEERED], P0[:, STEERED], steer[0], steer[1],
+                                     dt, cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
+            has_st = False                                         # nothing left to relax
+        else:
+            mixed = True
+            sx, sP = steering.steer_turn_rate(x0[:, STEERED].copy(), P0[:, STEERED].copy(), steer[0],
+                                              steer[1], dt, cfg.omega_max_rad_s, cfg.sigma_steer_rad_s)
+    free = slice(0, None, STEERED) if has_st else slice(0, 1)      # modes 0 (and STEERED)
+    ac = a[:, None]
+    x0[:, free, W] *= ac
+    ac = ac[..., None]
+    P0[:, free, W, :] *= ac
+    P0[:, free, :, W] *= ac
+    P0[:, free, W, W] += relax_var[:, None]
+    if mixed:
         x0[:, STEERED] = np.where(st[:, None], sx, x0[:, STEERED])
         P0[:, STEERED] = np.where(st[:, None, None], sP, P0[:, STEERED])
     x0[:, 1, W], x0[:, 2, W] = cfg.omega_max_rad_s, -cfg.omega_max_rad_s
@@ -159,19 +281,19 @@ def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt, steer=None):
 def imm_update(cfg: TrackerConfig, x, P, cbar, z):
     """Per-mode update with the horizontal part of z (n, 3) and mode probabilities.
     Returns x, P, mu."""
-    R = cfg.sigma_m ** 2 * np.eye(2)
-    x, P, ll = kalman_update(x, P, z[:, None, :2], R, _HIDX)       # ll (n, M)
+    x, P, ll = _kalman(x, P, z[:, None, :2], _consts(cfg).R2, _HSL, 2, True)   # ll (n, M)
     lw = np.log(np.maximum(cbar, 1e-300)) + ll                     # mu ∝ cbar * likelihood
     lw -= lw.max(axis=1, keepdims=True)
     mu = np.exp(lw)
-    return x, P, mu / mu.sum(axis=1, keepdims=True)
+    mu /= mu.sum(axis=1, keepdims=True)
+    return x, P, mu
 
 
 def _mix(w, x, P):
     """Moment matching: x0_j = sum_i w_ij x_i, P0_j = sum_i w_ij (P_i + (x_i - x0_j)(x_i - x0_j)ᵀ).
     w (n, M, J), x (n, M, d), P (n, M, d, d) -> (n, J, d), (n, J, d, d)."""
     n, M, d = x.shape
-    wT = np.swapaxes(w, 1, 2)                                      # (n, J, M)
+    wT = w.swapaxes(1, 2)                                          # (n, J, M)
     r = x[:, :1, :]                                                # reference, for precision
     xr = x - r
     x0r = wT @ xr                                                  # (n, J, d)
@@ -201,12 +323,12 @@ def cv_start(cfg: TrackerConfig, z):
 def cv_predict(cfg: TrackerConfig, x, P, dt):
     F = mo.cv_transition(dt, dt.shape)
     Q = mo.cv_process_noise(cfg.q_cv_m2_s3, dt, dt.shape)
-    return np.einsum("nij,nj->ni", F, x), _sym(F @ P @ np.swapaxes(F, -1, -2) + Q)
+    return np.einsum("nij,nj->ni", F, x), _sym(F @ P @ F.swapaxes(-1, -2) + Q)
 
 
 def cv_update(cfg: TrackerConfig, x, P, z):
     R = cfg.sigma_m ** 2 * np.eye(3)
-    x, P, _ = kalman_update(x, P, z, R, np.arange(3))
+    x, P, _ = _kalman(x, P, z, R, slice(0, 3), 3, False)
     return x, P
 
 
@@ -229,13 +351,20 @@ def imm_start(cfg: TrackerConfig, xcv, Pcv):
 
 def vert_predict(cfg: TrackerConfig, xv, Pv, dt):
     """Vertical CV prediction: xv (n, 2), Pv (n, 2, 2), dt (n,)."""
-    F = mo.vert_transition(dt, dt.shape)
-    Q = mo.vert_process_noise(cfg.q_vz_m2_s3, dt, dt.shape)
-    return (F @ xv[..., None])[..., 0], _sym(F @ Pv @ np.swapaxes(F, -1, -2) + Q)
+    dt = np.asarray(dt)
+    if dt.ndim == 1:
+        d = _dt_terms(cfg, dt, "vert")
+        F, Q = d.Fv, d.Qv
+    else:
+        F = mo.vert_transition(dt, dt.shape)
+        Q = mo.vert_process_noise(cfg.q_vz_m2_s3, dt, dt.shape)
+    Pn = F @ Pv @ F.swapaxes(-1, -2) + Q
+    Pn += Pn.swapaxes(-1, -2)
+    Pn *= 0.5
+    return (F @ xv[..., None])[..., 0], Pn
 
 
 def vert_update(cfg: TrackerConfig, xv, Pv, z):
     """Vertical update with the altitude z[:, 2] of z (n, 3)."""
-    R = np.array([[cfg.sigma_m ** 2]])
-    xv, Pv, _ = kalman_update(xv, Pv, z[:, 2:3], R, np.array([0]))
+    xv, Pv, _ = _kalman(xv, Pv, z[:, 2:3], _consts(cfg).R1, slice(0, 1), 1, False)
     return xv, Pv

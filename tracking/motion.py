@@ -28,36 +28,55 @@ def _turn_factors(a):
     """c1 = sin(a)/a, c2 = (1 - cos a)/a and their derivatives in a, safe at a = 0."""
     a = np.asarray(a, float)
     small = np.abs(a) < SMALL_A
+    if not small.any():                       # the exact forms everywhere (the same values)
+        sa, ca = np.sin(a), np.cos(a)
+        omc = 1.0 - ca
+        a2 = a * a
+        return sa / a, omc / a, (a * ca - sa) / a2, (a * sa - omc) / a2
     a_safe = np.where(small, 1.0, a)
     sa, ca = np.sin(a_safe), np.cos(a_safe)
-    c1 = np.where(small, 1.0 - a * a / 6.0, sa / a_safe)
-    c2 = np.where(small, a / 2.0 - a ** 3 / 24.0, (1.0 - ca) / a_safe)
-    d1 = np.where(small, -a / 3.0, (a_safe * ca - sa) / a_safe ** 2)
-    d2 = np.where(small, 0.5 - a * a / 8.0, (a_safe * sa - (1.0 - ca)) / a_safe ** 2)
+    omc = 1.0 - ca
+    aa = a * a
+    as2 = a_safe ** 2
+    c1 = np.where(small, 1.0 - aa / 6.0, sa / a_safe)
+    c2 = np.where(small, a / 2.0 - a ** 3 / 24.0, omc / a_safe)
+    d1 = np.where(small, -a / 3.0, (a_safe * ca - sa) / as2)
+    d2 = np.where(small, 0.5 - aa / 8.0, (a_safe * sa - omc) / as2)
     return c1, c2, d1, d2
+
+
+_EYE5 = np.eye(NX)
+_EYE5.flags.writeable = False
 
 
 def ct_transition(x, dt_s):
     """Exact coordinated-turn propagation over dt_s. x: (..., 5). Returns (x_new, F) with
     F = d x_new / d x, shape (..., 5, 5)."""
     x = np.asarray(x, float)
-    dt = np.broadcast_to(np.asarray(dt_s, float), x.shape[:-1])
+    dt = np.asarray(dt_s, float)              # broadcasts against x[..., 0] in every use below
     s, phi, w = x[..., S], x[..., PHI], x[..., W]
-    c1, c2, d1, d2 = _turn_factors(w * dt)
+    wdt = w * dt
+    if wdt.shape != x.shape[:-1]:
+        wdt = np.broadcast_to(wdt, x.shape[:-1])
+    c1, c2, d1, d2 = _turn_factors(wdt)
     cp, sp = np.cos(phi), np.sin(phi)
     gx = cp * c1 - sp * c2  # displacement per unit arc length, east
     gy = sp * c1 + cp * c2  # ... north
+    sdt = s * dt
+    ex, ey = sdt * gx, sdt * gy
     xn = x.copy()
-    xn[..., X] += s * dt * gx
-    xn[..., Y] += s * dt * gy
-    xn[..., PHI] += w * dt
-    F = np.broadcast_to(np.eye(NX), x.shape[:-1] + (NX, NX)).copy()
+    xn[..., X] += ex
+    xn[..., Y] += ey
+    xn[..., PHI] += wdt
+    F = np.empty(x.shape[:-1] + (NX, NX))
+    F[...] = _EYE5
     F[..., X, S] = dt * gx
     F[..., Y, S] = dt * gy
-    F[..., X, PHI] = -s * dt * gy
-    F[..., Y, PHI] = s * dt * gx
-    F[..., X, W] = s * dt * dt * (cp * d1 - sp * d2)
-    F[..., Y, W] = s * dt * dt * (sp * d1 + cp * d2)
+    F[..., X, PHI] = -ey
+    F[..., Y, PHI] = ex
+    sdt2 = sdt * dt
+    F[..., X, W] = sdt2 * (cp * d1 - sp * d2)
+    F[..., Y, W] = sdt2 * (sp * d1 + cp * d2)
     F[..., PHI, W] = dt
     return xn, F
 
@@ -72,17 +91,27 @@ def ct_process_noise(cfg, dt_s):
     return Q
 
 
+_EYE2 = np.eye(NV)
+_EYE2.flags.writeable = False
+
+
+def _dt_of(dt_s, shape):
+    dt = np.asarray(dt_s, float)
+    return dt if dt.shape == shape else np.broadcast_to(dt, shape)
+
+
 def vert_transition(dt_s, shape=()):
     """F (..., 2, 2) of the vertical constant-velocity model [z, vz] over dt_s."""
-    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
-    F = np.broadcast_to(np.eye(NV), dt.shape + (NV, NV)).copy()
+    dt = _dt_of(dt_s, shape)
+    F = np.empty(dt.shape + (NV, NV))
+    F[...] = _EYE2
     F[..., 0, 1] = dt
     return F
 
 
 def vert_process_noise(q, dt_s, shape=()):
     """Q (..., 2, 2): vertical white-noise acceleration of intensity q ((m/s)^2/s)."""
-    dt = np.broadcast_to(np.asarray(dt_s, float), shape)
+    dt = _dt_of(dt_s, shape)
     Q = np.empty(dt.shape + (NV, NV))
     Q[..., 0, 0] = q * dt ** 3 / 3.0
     Q[..., 0, 1] = Q[..., 1, 0] = q * dt ** 2 / 2.0
@@ -135,22 +164,31 @@ def cv_process_noise(q, dt_s, shape=()):
     return Q
 
 
+_J6 = np.zeros((6, NX))                      # d [p, v] / d CT state: the constant entries
+_J6[0, X] = _J6[1, Y] = 1.0
+_J6.flags.writeable = False
+
+
 def ct_to_pv(x, P, xv, Pv):
     """Horizontal CT (x (..., 5), P) and vertical (xv (..., 2), Pv) states -> [p, v] (..., 6)
     and its covariance (..., 6, 6): J P Jᵀ for the horizontal part, Pv for the vertical."""
     x, xv = np.asarray(x, float), np.asarray(xv, float)
     s, phi = x[..., S], x[..., PHI]
     cp, sp = np.cos(phi), np.sin(phi)
-    pv = np.stack([x[..., X], x[..., Y], xv[..., 0], s * cp, s * sp, xv[..., 1]], axis=-1)
-    J = np.zeros(x.shape[:-1] + (4, NX))      # rows: x, y, vx, vy
-    J[..., 0, X] = J[..., 1, Y] = 1.0
-    J[..., 2, S], J[..., 2, PHI] = cp, -s * sp
-    J[..., 3, S], J[..., 3, PHI] = sp, s * cp
-    Ch = J @ P @ np.swapaxes(J, -1, -2)
-    hi, vi = np.array([0, 1, 3, 4]), np.array([2, 5])
-    C = np.zeros(x.shape[:-1] + (6, 6))
-    C[..., hi[:, None], hi] = 0.5 * (Ch + np.swapaxes(Ch, -1, -2))
-    C[..., vi[:, None], vi] = Pv
+    scp, ssp = s * cp, s * sp
+    pv = np.empty(x.shape[:-1] + (6,))
+    pv[..., 0:2] = x[..., X:Y + 1]
+    pv[..., 2::3] = xv
+    pv[..., 3] = scp
+    pv[..., 4] = ssp
+    J = np.empty(x.shape[:-1] + (6, NX))      # rows: x, y, z (0), vx, vy, vz (0)
+    J[...] = _J6
+    J[..., 3, S], J[..., 3, PHI] = cp, -ssp
+    J[..., 4, S], J[..., 4, PHI] = sp, scp
+    C = J @ P @ J.swapaxes(-1, -2)
+    C += C.swapaxes(-1, -2)
+    C *= 0.5
+    C[..., 2::3, 2::3] = Pv
     return pv, C
 
 

@@ -37,6 +37,32 @@ def _pdf(z):
     return _INV_SQRT_2PI * np.exp(-0.5 * z * z)
 
 
+_BELOW_ALL_N = 512
+
+
+def _below(r, dist, sd):
+    """P(dist < r) for each radius of r (K,): K arrays like dist, exact 0/1 far from r."""
+    if dist.size * len(r) <= _BELOW_ALL_N:   # few: all radii at once, ndtr everywhere
+        z = (np.array(r, float).reshape((-1,) + (1,) * dist.ndim) - dist) / sd
+        out = ndtr(z)                        # ndtr(z) == 1.0 exactly for z >= 9
+        out[~(z > -9.0)] = 0.0
+        for i, ri in enumerate(r):
+            if not ri > 0:
+                out[i] = 0.0
+        return out
+    res = []
+    for ri in r:                             # many, mostly far: ndtr only where |z| < 9
+        if ri <= 0:
+            res.append(np.zeros_like(dist))
+            continue
+        z = (ri - dist) / sd
+        out = (z > 0).astype(float)
+        soft = np.abs(z) < 9.0
+        out[soft] = ndtr(z[soft])
+        res.append(out)
+    return res
+
+
 def desired_heading(cfg, p, v, var_p, var_v, pn, vn, var_pn, var_vn, pair):
     """Mean and variance of the Couzin desired heading of tracks i among neighbours j.
 
@@ -48,44 +74,49 @@ def desired_heading(cfg, p, v, var_p, var_v, pn, vn, var_pn, var_vn, pair):
     """
     k = 3 if cfg.swarm_dims == 3 else 2
     d = p[..., :, None, :] - pn                                    # (..., Q, M, 3): u_i - u_j
-    dist = np.sqrt(np.einsum("...c,...c->...", d[..., :k], d[..., :k]))   # (..., Q, M)
+    dk = d[..., :k]
+    dist = np.sqrt(np.einsum("...c,...c->...", dk, dk))            # (..., Q, M)
     sd = np.sqrt(var_p[..., :, None] + var_pn) + 1e-9              # distance error std, m
-
-    def below(r):                                                  # P(dist < r), exact 0/1 far from r
-        if r <= 0:
-            return np.zeros_like(dist)
-        z = (r - dist) / sd
-        out = (z > 0).astype(float)
-        soft = np.abs(z) < 9.0
-        out[soft] = ndtr(z[soft])
-        return out
-
-    p_rep = below(cfg.r_rep_m) * pair
     has_ori = cfg.r_ori_m > cfg.r_rep_m
-    if has_ori:
-        p_ori = np.maximum(below(cfg.r_ori_m) * pair - p_rep, 0.0)
-        p_att = np.maximum(below(cfg.r_att_m) * pair - p_rep - p_ori, 0.0)
+    if has_ori:                                                    # P(dist < r) * pair, each zone
+        b_rep, b_ori, b_att = _below((cfg.r_rep_m, cfg.r_ori_m, cfg.r_att_m), dist, sd)
+        b_rep *= pair                                              # (fresh arrays: in place)
+        b_ori *= pair
+        b_att *= pair
+        p_rep = b_rep
+        p_ori = np.maximum(b_ori - p_rep, 0.0)
+        p_att = np.maximum(b_att - p_rep - p_ori, 0.0)
     else:
-        p_att = np.maximum(below(cfg.r_att_m) * pair - p_rep, 0.0)
+        b_rep, b_att = _below((cfg.r_rep_m, cfg.r_att_m), dist, sd)
+        b_rep *= pair                                              # (fresh arrays: in place)
+        b_att *= pair
+        p_rep = b_rep
+        p_att = np.maximum(b_att - p_rep, 0.0)
     w = p_rep - p_att                                              # E[w_ij]: +1 rep, -1 att
     var_w = p_rep + p_att - w * w                                  # Var[w_ij]
     dh = d[..., :2]
     f = v[..., :2] + np.einsum("...ij,...ijc->...ic", w, dh)
     if has_ori:
-        f = f + np.sum(p_ori[..., None] * np.broadcast_to(vn[..., :2], dh.shape), axis=-2)
-    norm2 = np.einsum("...c,...c->...", f, f)
-    phi_des = np.arctan2(f[..., 1], f[..., 0])
+        f = f + (p_ori[..., None] * vn[..., :2]).sum(axis=-2)
+    f0, f1 = f[..., 0], f[..., 1]
+    norm2 = f0 * f0 + f1 * f1
+    phi_des = np.arctan2(f1, f0)
     inv = 1.0 / np.sqrt(np.maximum(norm2, 1e-12))
     # spread of v_des across the track's heading: the zones' uncertainty, then the estimates'
-    lat = (dh[..., 1] * f[..., None, 0] - dh[..., 0] * f[..., None, 1]) * inv[..., None]   # across v_des
+    lat = (dh[..., 1] * f0[..., None] - dh[..., 0] * f1[..., None]) * inv[..., None]   # across v_des
     var_perp = np.einsum("...ij,...ij->...i", var_w, lat * lat)
-    var_perp += np.sum(w, axis=-1) ** 2 * var_p + np.einsum("...ij,...ij->...i", w * w,
-                                                            np.broadcast_to(var_pn, w.shape))
+    sw = w.sum(axis=-1)
+    var_perp += sw * sw * var_p + np.einsum("...ij,...ij->...i", w * w, var_pn)   # (einsum broadcasts)
     var_perp += var_v
     if has_ori:
-        var_perp += np.sum(p_ori ** 2 * var_vn, axis=-1)
+        var_perp += (p_ori * p_ori * var_vn).sum(axis=-1)
     var_des = np.minimum(var_perp * inv * inv, _MAX_HEADING_VAR)
     return phi_des, var_des
+
+
+_ZK = np.array([1.0, -1.0, 0.0, 0.0])[:, None]     # the stage's four bounds a, -a, pi, -pi ...
+_ZC = np.array([0.0, 0.0, np.pi, -np.pi])[:, None]  # ... as _ZK * a + _ZC (exact)
+_ZK.flags.writeable = _ZC.flags.writeable = False
 
 
 def steer_turn_rate(x0, P0, phi_des, var_des, dt, omega_max, sigma_rad_s):
@@ -101,14 +132,19 @@ def steer_turn_rate(x0, P0, phi_des, var_des, dt, omega_max, sigma_rad_s):
     m = phi_des - x0[:, PHI]
     m = np.pi - np.mod(np.pi - m, 2.0 * np.pi)                     # wrapped to (-pi, pi]
     s = np.sqrt(var_des + var_phi) + 1e-12
-    za, zma, zpi, zmpi = (a - m) / s, (-a - m) / s, (np.pi - m) / s, (-np.pi - m) / s
-    Fa, Fma, Fpi, Fmpi = ndtr(za), ndtr(zma), ndtr(zpi), ndtr(zmpi)
-    fa, fma, fpi, fmpi = _pdf(za), _pdf(zma), _pdf(zpi), _pdf(zmpi)
+    Z = (_ZK * a + _ZC - m) / s                                    # rows: (+-a - m)/s, (+-pi - m)/s
+    za, zma = Z[0], Z[1]
+    Fa, Fma, Fpi, Fmpi = ndtr(Z)
+    fz = np.exp(-0.5 * Z * Z)
+    fz *= _INV_SQRT_2PI                                            # _pdf(Z)
+    fa, fma, fpi, fmpi = fz
     p_c = np.maximum(Fa - Fma, 0.0)                               # |wrap(e)| < a: tracks phi_des
     p_hi = (Fpi - Fa) + Fmpi                                       # turns at +a
     p_lo = (Fma - Fmpi) + (1.0 - Fpi)                              # turns at -a
-    e1 = m * p_c + s * (fma - fa)                                  # E[e; centre]
-    e2 = (m * m + s * s) * p_c + 2.0 * m * s * (fma - fa) + s * s * (zma * fma - za * fa)
+    dfm = fma - fa
+    ss = s * s
+    e1 = m * p_c + s * dfm                                         # E[e; centre]
+    e2 = (m * m + ss) * p_c + 2.0 * m * s * dfm + ss * (zma * fma - za * fa)
     y = a * (p_hi - p_lo) + e1
     var_y = np.maximum(a * a * (p_hi + p_lo) + e2 - y * y, 0.0)
     dy = p_c - 2.0 * a * (fpi + fmpi) / s                          # E[dy/de] (Stein)
@@ -141,15 +177,18 @@ def steer_among(cfg, pv, C, t_s, member, rows):
     pv (n, 6), C (n, 6, 6), t_s (n,) s: every track's latest estimate and its time; member (n,)
     bool. Returns phi_des, var_des (Q,)."""
     rows = np.asarray(rows, int)
-    var_p = 0.5 * (C[:, 0, 0] + C[:, 1, 1])
-    var_v = 0.5 * (C[:, 3, 3] + C[:, 4, 4])
-    nb = np.flatnonzero(member)
+    dg = C.diagonal(axis1=-2, axis2=-1)                            # (n, 6) view
+    var_p = 0.5 * (dg[:, 0] + dg[:, 1])
+    var_v = 0.5 * (dg[:, 3] + dg[:, 4])
+    nb = np.asarray(member).nonzero()[0]
+    var_vn = var_v[nb][None]
+    p_n, v_n = pv[nb, :3][None], pv[nb, 3:][None]
     lag = t_s[rows][:, None] - t_s[nb][None, :]                    # (Q, M) s
-    if np.any(lag != 0):
-        pn = pv[nb, :3][None] + lag[..., None] * pv[nb, 3:][None]
-        var_pn = var_p[nb][None] + lag * lag * var_v[nb][None]
+    if lag.any():
+        pn = p_n + lag[..., None] * v_n
+        var_pn = var_p[nb][None] + lag * lag * var_vn
     else:                                                          # all at one time: (1, M)
-        pn, var_pn = pv[nb, :3][None], var_p[nb][None]
+        pn, var_pn = p_n, var_p[nb][None]
     pair = nb[None, :] != rows[:, None]
     return desired_heading(cfg, pv[rows, :3], pv[rows, 3:], var_p[rows], var_v[rows], pn,
-                           pv[nb, 3:][None], var_pn, var_v[nb][None], pair)
+                           v_n, var_pn, var_vn, pair)

@@ -16,7 +16,7 @@ from covert.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
 
 NAME = "replay"
-BATCH_TICKS = 50  # ticks per forecast-model call (5 s of a 10 Hz log): see covert.loop.run_loop
+BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.loop.run_loop
 HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
 
 
