@@ -201,8 +201,11 @@ def test_udp_datagrams_carry_the_kernels_arrival_time_not_the_read_time():
         assert rx.kernel_timestamps  # Linux has it; elsewhere the receiver falls back to the read time
         t_send = time.time_ns()
         tx.sendto(encode_heartbeat(3), rx.address)
+        t_sent = time.time_ns()
         time.sleep(0.2)
         (d,) = rx.recv(1.0)
         t_read = time.time_ns()
-    assert 0 <= d.t_ns - t_send < 50_000_000  # arrival: right after the send ...
+    # arrival: during the send (loopback delivers within sendto; 20 ms of slack for a loaded
+    # machine's soft interrupts), however long the test was descheduled around it ...
+    assert t_send <= d.t_ns <= t_sent + 20_000_000
     assert t_read - d.t_ns >= 190_000_000  # ... not when the CU got round to reading it
