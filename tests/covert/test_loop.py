@@ -210,22 +210,32 @@ def test_a_checkpoint_that_cannot_load_falls_back_and_says_why():
     assert sel.get(4)[1] == "ct"
 
 
+class _Refuses:
+    """A 'gkae' with only the one-tick verb, which refuses every tick."""
+
+    name = "gkae"
+
+    def forecast(self, tracks, horizon_steps=100, dt_s=0.1):
+        raise ValueError("outside the training range")
+
+    def reset(self):
+        pass
+
+
+class _RefusingRegistry(_StubRegistry):
+    """The stub registry whose 'gkae' is `make_gkae()` (default _Refuses)."""
+
+    def __init__(self, make_gkae=_Refuses):
+        super().__init__()
+        self.make_gkae = make_gkae
+
+    def get_predictor(self, name, n_uavs=4, dims=3):
+        return self.make_gkae() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
+
+
 def test_a_model_that_refuses_the_tracks_is_replaced_by_the_fallback_for_that_tick():
-    class _Refuses:
-        name = "gkae"
-
-        def forecast(self, tracks, horizon_steps=100, dt_s=0.1):
-            raise ValueError("outside the training range")
-
-        def reset(self):
-            pass
-
-    class _Reg(_StubRegistry):
-        def get_predictor(self, name, n_uavs=4, dims=3):
-            return _Refuses() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
-
     cu, cfg = _cu(horizon_steps=10)
-    cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
+    cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_RefusingRegistry())
     ticks = [cu.tick(st.t_ns, st.datagrams) for st in _scene(5, lambda k: [1, 2, 3, 4])]
     assert all(t.predictor == "ct" and t.plan is not None for t in ticks)
     assert cu.counters["predict_errors"] == 5 and ticks[-1].stats["counters"]["predict_errors"] == 5
@@ -327,6 +337,20 @@ def test_batched_ticks_match_tick_by_tick_through_a_changing_swarm():
     assert rep.predictor_ticks == live.predictor_ticks
 
 
+def _one_by_one_and_batched(make_gkae, n_ticks):
+    """The ticks of one scene through `tick` and through `tick_many`, with `make_gkae` as the
+    model; each CU's predict_errors at the end."""
+    scene = _scene(n_ticks, lambda k: [1, 2, 3, 4])
+    out, errors = {}, {}
+    for mode in ("one", "many"):
+        cu, _ = _cu(horizon_steps=10)
+        cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_RefusingRegistry(make_gkae))
+        out[mode] = ([cu.tick(st.t_ns, st.datagrams) for st in scene] if mode == "one" else
+                     cu.tick_many([(st.t_ns, st.datagrams, ()) for st in scene]))
+        errors[mode] = cu.counters["predict_errors"]
+    return out["one"], out["many"], errors
+
+
 def test_batched_ticks_fall_back_per_tick_when_the_model_refuses_the_batch():
     from predict.physical import ConstantVelocityPredictor
 
@@ -336,45 +360,14 @@ def test_batched_ticks_fall_back_per_tick_when_the_model_refuses_the_batch():
         def predict_batch(self, hist_p, hist_v, horizon_steps=100):
             raise ValueError("outside the training range")
 
-    class _Reg(_StubRegistry):
-        def get_predictor(self, name, n_uavs=4, dims=3):
-            return _RefusesBatches() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
-
-    scene = _scene(12, lambda k: [1, 2, 3, 4])
-    out = {}
-    for mode in ("one", "many"):
-        cu, _ = _cu(horizon_steps=10)
-        cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
-        if mode == "one":
-            out[mode] = [cu.tick(st.t_ns, st.datagrams) for st in scene]
-        else:
-            out[mode] = cu.tick_many([(st.t_ns, st.datagrams, ()) for st in scene])
-        assert all(t.predictor == "ct" for t in out[mode]) and cu.counters["predict_errors"] == 12
-    _compare_ticks(out["one"], out["many"], tol=0)
+    one, many, errors = _one_by_one_and_batched(_RefusesBatches, 12)
+    assert all(t.predictor == "ct" for t in one + many) and errors == {"one": 12, "many": 12}
+    _compare_ticks(one, many, tol=0)
 
 
 def test_batched_ticks_serve_a_one_tick_predictor_and_its_refusals_like_tick():
     """A predictor with only `forecast` (no batched form) that refuses: tick_many serves each tick
     with the fallback and counts it, as `tick` does."""
-    class _Refuses:
-        name = "gkae"
-
-        def forecast(self, tracks, horizon_steps=100, dt_s=0.1):
-            raise ValueError("outside the training range")
-
-        def reset(self):
-            pass
-
-    class _Reg(_StubRegistry):
-        def get_predictor(self, name, n_uavs=4, dims=3):
-            return _Refuses() if name == "gkae" else super().get_predictor(name, n_uavs, dims)
-
-    scene = _scene(8, lambda k: [1, 2, 3, 4])
-    out = {}
-    for mode in ("one", "many"):
-        cu, _ = _cu(horizon_steps=10)
-        cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_Reg())
-        out[mode] = ([cu.tick(st.t_ns, st.datagrams) for st in scene] if mode == "one" else
-                     cu.tick_many([(st.t_ns, st.datagrams, ()) for st in scene]))
-        assert cu.counters["predict_errors"] == 8
-    _compare_ticks(out["one"], out["many"], tol=0)
+    one, many, errors = _one_by_one_and_batched(_Refuses, 8)
+    assert all(t.predictor == "ct" for t in one + many) and errors == {"one": 8, "many": 8}
+    _compare_ticks(one, many, tol=0)
