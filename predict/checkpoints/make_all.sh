@@ -8,6 +8,7 @@ $T --method gkae           --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-r
 $T --method gkae           --dims 2 --uavs 4 --minutes 10 --epochs 400 --out $D/gkae_L4_2d.pt
 $T --method gkae_paper     --dims 3 --uavs 4 --minutes 8  --epochs 400 --out $D/gkae_paper_L4_3d.pt
 $T --method gkae_positions --dims 3 --uavs 4 --minutes 5  --epochs 400 --out $D/gkae_positions_L4_3d.pt
-for m in rnn gru lstm bilstm lstm_ae; do
+$T --method lstm_ae        --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/lstm_ae_L4_3d.pt
+for m in rnn gru lstm bilstm; do
   $T --method $m           --dims 3 --uavs 4 --minutes 3  --epochs 400 --out $D/${m}_L4_3d.pt
 done
