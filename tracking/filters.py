@@ -230,12 +230,6 @@ def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
     return xn, Pn, cbar
 
 
-def ct_mode_noise(cfg: TrackerConfig, dt):
-    """Q (n, M, 5, 5): the same process noise in every mode (turn rates differ in their stages)."""
-    Q = mo.ct_process_noise(cfg, dt)
-    return np.repeat(Q[:, None], n_modes(cfg), axis=1)
-
-
 def mode_turn_rates(cfg: TrackerConfig, x0, P0, dt, steer=None):
     """Each mode's turn-rate stage on the mixed states (n, M, ...), in place: mode 0 relaxes
     towards 0 (motion.relax_turn_rate), modes 1 and 2 hold +/- omega_max
