@@ -160,7 +160,7 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
                            batch=b)
                 whole = time.perf_counter() - t0
                 runs[b].append((s["duration_s"] / whole, s["duration_s"] / s["wall_s"]))
-                label = f"{label.split(',')[0]}, ticks served {s['predictor_ticks']}"
+        label = f"{label}, ticks served {s['predictor_ticks']}"
         for b, v in runs.items():
             a_ = np.array(v)
             out[b] = (float(np.median(a_[:, 0])), float(np.median(a_[:, 1])))

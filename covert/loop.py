@@ -230,13 +230,7 @@ class CentralUnit:
 
     def tick(self, t_ns: int, datagrams, truth=()) -> Tick:
         """Run one tick at source time t_ns (int ns) over the datagrams received since the last."""
-        front = self._front(t_ns, datagrams, truth)
-        c = time.perf_counter()
-        forecast, label = None, None
-        if front.tracks is not None and self.predictors is not None:
-            forecast, label = self._forecast(front.tracks)
-        front.lat["predict_ms"] = round((time.perf_counter() - c) * 1e3, 4)
-        return self._back(front, forecast, label)
+        return self.tick_fronts([self._front(t_ns, datagrams, truth)])[0]  # a batch of one: the same code path
 
     def tick_many(self, items) -> list[Tick]:
         """Replay's batched form of `tick`: items [(t_ns, datagrams, truth)] in time order.
@@ -348,21 +342,8 @@ class CentralUnit:
         return Tick(f.t_ns, k, f.datagrams, f.reports, f.observed, f.truth, tracks, forecast,
                     plan, out, stats, label, stop)
 
-    def _forecast(self, tracks):
-        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
-        pred, label = self.predictors.get(len(tracks.tracks))
-        try:
-            fc = pred.forecast(tracks, horizon_steps=H, dt_s=dt)
-        except ValueError:
-            if label == self.predictors.fallback:
-                raise
-            # A learned model refused these tracks (e.g. out of its range): the fallback serves,
-            # and the tick's label and counters say so.
-            return self._fallback(tracks)
-        return self._labelled(fc, label)
-
-    def _fallback(self, tracks, count: bool = True):
-        self.counters["predict_errors"] += count
+    def _fallback(self, tracks):
+        """The fallback's forecast for a tick the model refused (counted by back_fronts)."""
         pred, label = self.predictors.fallback_for(len(tracks.tracks))
         fc = pred.forecast(tracks, horizon_steps=self.cfg.horizon_steps, dt_s=self.cfg.dt_s)
         return self._labelled(fc, label)
@@ -393,7 +374,7 @@ class CentralUnit:
             except ValueError:
                 if label == self.predictors.fallback:
                     raise
-                results[i] = self._fallback(tracks, count=False)
+                results[i] = self._fallback(tracks)
                 refused.add(i)
                 continue
             if not isinstance(w, tuple):  # no UAV tracked: an empty forecast, no model call
@@ -407,7 +388,7 @@ class CentralUnit:
                 if label == self.predictors.fallback:
                     raise
                 for i, _ in members:  # as `tick` would have: the fallback serves each of them, in order
-                    results[i] = self._fallback(tracks_list[i], count=False)
+                    results[i] = self._fallback(tracks_list[i])
                     refused.add(i)
                 continue
             for (i, _), fc in zip(members, fcs):
