@@ -26,10 +26,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from covert.config import CUConfig  # noqa: E402
-from covert.loop import CentralUnit  # noqa: E402
-from covert.sinks import McapSink, SummarySink, nodes_record  # noqa: E402
-from covert.summary import SummaryAccumulator  # noqa: E402
+from covert.cu.config import CUConfig  # noqa: E402
+from covert.cu.loop import CentralUnit  # noqa: E402
+from covert.cu.sinks import McapSink, SummarySink, nodes_record  # noqa: E402
+from covert.cu.summary import SummaryAccumulator  # noqa: E402
 from covert.types import Nodes  # noqa: E402
 from link.codec import encode_global_position_int_batch, encode_heartbeat  # noqa: E402
 from link.connection import Datagram  # noqa: E402
@@ -118,7 +118,7 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
     train` of the default GKAE (same architecture and size, few epochs) so replay runs the GKAE."""
     if "gkae" in registry.available(4, 3):
         return (), "gkae (shipped checkpoint)"
-    from covert.cli import main as cli
+    from covert.cu.cli import main as cli
     path = Path(folder) / "gkae_L4_3d.pt"
     cli(["train", "--method", "gkae", "--uavs", "4", "--dims", "3", "--minutes", "1", "--epochs", "2",
          "--train-runs", "16", "--val-runs", "4", "--windows-per-run", "2", "--out", str(path)])
@@ -129,8 +129,8 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
     """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it for
     each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
     speed of its tick loop alone)} (seconds of log per wall second) and the label."""
-    from covert.commands.replay import replay
-    from covert.commands.run import run_session
+    from covert.cu.commands.replay import replay
+    from covert.cu.commands.run import run_session
 
     class _Src:
         sim_sent = None
@@ -139,7 +139,7 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
             self._t = ticks
 
         def ticks(self):
-            from covert.sources import SourceTick
+            from covert.cu.sources import SourceTick
             for t, dgs in self._t:
                 yield SourceTick(t, tuple(dgs))
 

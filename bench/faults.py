@@ -5,10 +5,10 @@
 Sections (each prints a table):
 1. Decoder fuzz: mutated and random datagrams (link.faults) with a valid marker frame after every
    `--every`-th; exceptions escaped, markers lost.
-2. CU receive path fuzz: the same datagrams through `covert.loop.CentralUnit.tick` and an MCAP
+2. CU receive path fuzz: the same datagrams through `covert.cu.loop.CentralUnit.tick` and an MCAP
    recorder, read back: datagrams recorded on /mavlink/in, markers decoded and recorded as fixes.
 3. Ground node: forged (wrong key, future timestamps, mutated genuine frames), replayed and
-   out-of-order limits fed to `covert.node.GroundNode`; how many it accepted (must be 0).
+   out-of-order limits fed to `covert.cu.node.GroundNode`; how many it accepted (must be 0).
 4. Fall-back latency of a real `covert node` subprocess after the CU goes quiet (median, max).
 """
 from __future__ import annotations
@@ -31,8 +31,8 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from covert.node import GroundNode, NodeConfig
-from covert.publish import PowerPublisher
+from covert.cu.node import GroundNode, NodeConfig
+from covert.cu.publish import PowerPublisher
 from covert.types import PowerPlan
 from link.codec import Decoder
 from link.connection import Datagram
@@ -84,9 +84,9 @@ def fuzz_decoder(n: int, seed: int, every: int) -> dict:
 
 
 def fuzz_cu(n: int, seed: int, every: int, per_tick: int = 200) -> dict:
-    from covert.config import CUConfig
-    from covert.loop import CentralUnit
-    from covert.sinks import McapSink
+    from covert.cu.config import CUConfig
+    from covert.cu.loop import CentralUnit
+    from covert.cu.sinks import McapSink
     from link.mcap_io import McapRecorder, read_log
 
     cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0))
@@ -171,7 +171,7 @@ def fallback_latency(trials: int, quiet_s: float = 1.0) -> dict:
     d = tempfile.mkdtemp(prefix="faults-node-")
     log = os.path.join(d, "node.jsonl")
     cycle_s = 0.5 + quiet_s + 0.5
-    cmd = [sys.executable, "-m", "covert.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
+    cmd = [sys.executable, "-m", "covert.cu.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
            "--passphrase", "bench-cu", "--log", log, "--quiet-s", str(quiet_s),
            "--duration", str(trials * cycle_s + 1.0)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -214,8 +214,8 @@ SCENARIOS = [
 
 
 def cu_scenarios(duration_s: float, publish: str | None = None, scenarios=None) -> list[dict]:
-    from covert.config import CUConfig
-    from covert.loop import CentralUnit
+    from covert.cu.config import CUConfig
+    from covert.cu.loop import CentralUnit
     from covert.types import Nodes
     from link.faults import Scenario, run_scenario
 

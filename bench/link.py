@@ -80,7 +80,7 @@ def bench_loopback(speedup: str, uavs: int = 64, duration_s: float = 60.0) -> tu
     origin = Origin()
     with MavlinkReceiver("udpin:127.0.0.1:0") as rx:
         port = rx.address[1]
-        sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+        sim = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                                 "--uavs", str(uavs), "--duration", str(duration_s), "--speedup", speedup],
                                stdout=subprocess.DEVNULL)
         dec = Decoder(origin)

@@ -63,7 +63,7 @@ def loads_json(data: bytes):
 
 RAW_ENCODING = "mavlink"
 """Message encoding of the raw-byte topics (custom: Foxglove lists them but cannot decode)."""
-CONFIG_METADATA = "covert.config"
+CONFIG_METADATA = "covert.cu.config"
 """Name of the metadata record that holds the effective configuration."""
 PROFILE = "covert"
 _MSG_OVERHEAD_B = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log/publish time
@@ -134,7 +134,7 @@ class McapRecorder:
     """Writes records to an MCAP file. Use as a context manager; `close()` always finishes the file.
 
     path: the .mcap file (its folder is created). metadata: the effective configuration, a dict of
-    JSON-serialisable values, stored as the `covert.config` metadata record (each value JSON-encoded).
+    JSON-serialisable values, stored as the `covert.cu.config` metadata record (each value JSON-encoded).
     chunk_size: bytes of uncompressed messages per chunk at most (default 256 KiB).
     flush_interval_s: wall-clock seconds between flushes (default 1 s).
     compression: "lz4" (default: half the CPU time of zstd per tick, files ~1.6x larger), "zstd"
@@ -345,7 +345,7 @@ def read_log(path, topics=None, order: str = "log_time") -> Iterator[LogMessage]
 
 
 def read_metadata(path) -> dict:
-    """The effective configuration stored in a log (`covert.config`), values JSON-decoded."""
+    """The effective configuration stored in a log (`covert.cu.config`), values JSON-decoded."""
     with _open_for_reading(path) as f:
         try:
             for md in make_reader(f).iter_metadata():

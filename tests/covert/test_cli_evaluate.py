@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from covert.cli import main
-from covert.commands.evaluate import evaluate_log
-from covert.sinks import STATS_SCHEMA, TRUTH_SCHEMA
+from covert.cu.cli import main
+from covert.cu.commands.evaluate import evaluate_log
+from covert.cu.sinks import STATS_SCHEMA, TRUTH_SCHEMA
 from covert.types import NODES_SCHEMA, POWER_SCHEMA
 from link.mcap_io import McapRecorder
 from predict.types import FORECAST_SCHEMA

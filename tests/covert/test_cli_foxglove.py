@@ -14,7 +14,7 @@ import pytest
 
 pytest.importorskip("foxglove", reason="foxglove-sdk is the optional 'live' extra: pip install -e '.[live]'")
 
-from covert.sinks import FoxgloveSink, LogRec  # noqa: E402
+from covert.cu.sinks import FoxgloveSink, LogRec  # noqa: E402
 from link.foxglove import LOCATION_FIX_SCHEMA  # noqa: E402
 
 

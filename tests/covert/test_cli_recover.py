@@ -16,10 +16,10 @@ from tests.conftest import free_udp_port
 def _start(tmp_path):
     port = free_udp_port()
     log = tmp_path / "live.mcap"
-    cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--duration", "60", "--log", str(log), "--predictor", "ct", "--quiet", "--no-plot"],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+    sim = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                             "--duration", "60", "--seed", "5"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t_end = time.monotonic() + 40
     while time.monotonic() < t_end and (not log.exists() or log.stat().st_size < 20_000):
@@ -46,7 +46,7 @@ def test_kill_9_during_a_live_run_then_recover(tmp_path):
             p.wait(timeout=10)
     with pytest.raises(ValueError, match="covert recover"):
         list(read_log(log))
-    p = subprocess.run([sys.executable, "-m", "covert.cli", "recover", str(log), "--out", str(out)],
+    p = subprocess.run([sys.executable, "-m", "covert.cu.cli", "recover", str(log), "--out", str(out)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     assert "torn tail dropped" in p.stdout

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from covert.cli import main
-from covert.commands.replay import replay
+from covert.cu.cli import main
+from covert.cu.commands.replay import replay
 from link.codec import encode_global_position_int_batch
 from link.geodesy import Origin
 from link.mcap_io import McapRecorder, read_log
@@ -82,7 +82,7 @@ def test_pipelined_batched_replay_gives_the_tick_by_tick_replay(tmp_path):
 def test_a_failure_in_the_replays_tracking_process_is_raised_here(tmp_path, monkeypatch):
     """The forked tracking process sends its exception back; the parent raises it (and the log it
     was writing is finished, readable)."""
-    from covert.sources import McapReplaySource
+    from covert.cu.sources import McapReplaySource
 
     src = _raw_log(tmp_path / "raw.mcap", n_ticks=80)
     real = McapReplaySource.ticks

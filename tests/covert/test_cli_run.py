@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from covert.cli import build_parser, main
-from covert.commands.run import config_from_args
-from covert.config import CUConfig
+from covert.cu.cli import build_parser, main
+from covert.cu.commands.run import config_from_args
+from covert.cu.config import CUConfig
 from link.mcap_io import read_log, read_metadata
 from tests.conftest import free_udp_port
 
@@ -56,12 +56,12 @@ def test_live_run_with_truth_and_publishing(tmp_path):
     nodes_rx.bind(("127.0.0.1", 0))
     nodes_rx.settimeout(0.5)
     log = tmp_path / "run.mcap"
-    cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--truth-in", f"127.0.0.1:{tport}", "--duration", "8", "--speedup", "4", "--nodes", "5",
                            "--predictor", "ct", "--lambda", "0.4", "--publish",
                            f"udpout:127.0.0.1:{nodes_rx.getsockname()[1]}", "--key", "demo-passphrase",
                            "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    sim = subprocess.Popen([sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+    sim = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                             "--truth-out", f"127.0.0.1:{tport}", "--duration", "20", "--speedup", "4", "--seed", "2"],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     got = []
@@ -170,7 +170,7 @@ def _limited_file_size(limit_b):
 def test_a_log_that_fails_mid_run_stops_cleanly_or_is_dropped_loudly(policy, tmp_path):
     tlog = _write_tlog(tmp_path / "f.tlog")  # 12 s, 3 UAVs
     log = tmp_path / "x.mcap"
-    p = subprocess.run([sys.executable, "-m", "covert.cli", "run", "--source", str(tlog), "--log", str(log), "--quiet",
+    p = subprocess.run([sys.executable, "-m", "covert.cu.cli", "run", "--source", str(tlog), "--log", str(log), "--quiet",
                         "--no-plot", "--predictor", "cv", "--on-log-error", policy], capture_output=True, text=True,
                        timeout=120, preexec_fn=_limited_file_size(60_000))
     assert "Traceback" not in p.stdout + p.stderr, p.stdout + p.stderr
@@ -195,8 +195,8 @@ def test_a_spoofed_uav_shows_in_the_printed_summary_as_a_sysid_collision(tmp_pat
 
     import numpy as np
 
-    from covert.commands.run import run_session
-    from covert.sources import UdpMavlinkSource
+    from covert.cu.commands.run import run_session
+    from covert.cu.sources import UdpMavlinkSource
     from link.codec import encode_global_position_int
     from link.geodesy import Origin
 

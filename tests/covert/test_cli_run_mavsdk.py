@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from covert.commands.evaluate import differences, evaluate_log
+from covert.cu.commands.evaluate import differences, evaluate_log
 from link.geodesy import Origin, enu_to_geodetic
 from link.mcap_io import read_log
 from tests.conftest import free_udp_port
@@ -38,7 +38,7 @@ def test_mavsdk_vehicles_are_tracked_and_predicted(tmp_path):
     port = free_udp_port()
     log = tmp_path / "mavsdk.mcap"
     speedup = 4.0
-    cu = subprocess.Popen([sys.executable, "-m", "covert.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--duration", "20", "--speedup", str(speedup), "--log", str(log), "--quiet",
                            "--no-plot", "--horizon-steps", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)

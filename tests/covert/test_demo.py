@@ -12,8 +12,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from covert.commands.evaluate import differences, evaluate_log
-from covert.commands.replay import replay
+from covert.cu.commands.evaluate import differences, evaluate_log
+from covert.cu.commands.replay import replay
 from link.mcap_io import read_log, read_metadata
 
 SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "data" / "foxglove_LocationFix.json").read_text())
@@ -23,7 +23,7 @@ SCHEMA = json.loads((Path(__file__).resolve().parents[1] / "data" / "foxglove_Lo
 def demo(tmp_path_factory):
     d = tmp_path_factory.mktemp("demo")
     log = d / "demo.mcap"
-    p = subprocess.run([sys.executable, "-m", "covert.cli", "demo", "--duration", "15", "--speedup", "5",
+    p = subprocess.run([sys.executable, "-m", "covert.cu.cli", "demo", "--duration", "15", "--speedup", "5",
                         "--seed", "7", "--log", str(log), "--quiet"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stdout + p.stderr
     live = [m.data for m in read_log(log, topics=["/cu/summary"])]
@@ -107,7 +107,7 @@ def test_evaluate_agrees_with_the_live_summary(demo, tmp_path):
     assert recorded == live
     assert differences(res, live) == []
     assert res["reference"] == "truth"
-    p = subprocess.run([sys.executable, "-m", "covert.cli", "evaluate", str(log), "--json", str(tmp_path / "e.json"),
+    p = subprocess.run([sys.executable, "-m", "covert.cu.cli", "evaluate", str(log), "--json", str(tmp_path / "e.json"),
                         "--plots", str(tmp_path / "plots")], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     assert "agrees with the live summary" in p.stdout

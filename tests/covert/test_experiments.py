@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from covert.cli import main
+from covert.cu.cli import main
 
 
 def test_headline_outputs(tmp_path):

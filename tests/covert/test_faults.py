@@ -7,10 +7,10 @@ import socket
 import numpy as np
 import pytest
 
-from covert.config import CUConfig
-from covert.loop import CentralUnit
-from covert.sinks import McapSink, SummarySink, nodes_record
-from covert.summary import SummaryAccumulator
+from covert.cu.config import CUConfig
+from covert.cu.loop import CentralUnit
+from covert.cu.sinks import McapSink, SummarySink, nodes_record
+from covert.cu.summary import SummaryAccumulator
 from covert.types import Nodes
 from link.connection import Datagram
 from link.faults import FaultyRelay, Scenario, frame_pool, marker_frame, mutate, run_scenario

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from covert.config import CUConfig
-from covert.loop import CentralUnit, PredictorSelector, run_loop
-from covert.sinks import McapSink, SummarySink, nodes_record
-from covert.sources import McapReplaySource, SourceTick
-from covert.summary import SummaryAccumulator
+from covert.cu.config import CUConfig
+from covert.cu.loop import CentralUnit, PredictorSelector, run_loop
+from covert.cu.sinks import McapSink, SummarySink, nodes_record
+from covert.cu.sources import McapReplaySource, SourceTick
+from covert.cu.summary import SummaryAccumulator
 from covert.types import Nodes
 from link.codec import encode_global_position_int, encode_heartbeat
 from link.connection import Datagram
@@ -171,7 +171,7 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
 
 
 def test_recorded_power_payload_is_the_plans_own_json():
-    from covert.sinks import plan_payload
+    from covert.cu.sinks import plan_payload
     from covert.types import PowerPlan
     rng = np.random.default_rng(5)
     pw = 10.0 ** rng.uniform(-7, 1.3, size=(40, 100))
@@ -184,7 +184,7 @@ def test_recorded_power_payload_is_the_plans_own_json():
 
 
 def test_recorded_forecast_payload_is_the_forecasts_own_json():
-    from covert.sinks import forecast_payload
+    from covert.cu.sinks import forecast_payload
     from predict.types import Forecast
     rng = np.random.default_rng(6)
     for spread in (None, rng.uniform(0, 50, (3, 20))):
@@ -244,7 +244,7 @@ def test_a_model_that_refuses_the_tracks_is_replaced_by_the_fallback_for_that_ti
 def test_a_real_gkae_checkpoint_serves_its_l_and_the_rest_falls_back(tmp_path):
     """A (tiny, quickly trained) GKAE for L = 3 given with --checkpoint: the ticks with 3 tracks are
     forecast by it, the others by the shipped model for their L or the fallback."""
-    from covert.cli import main
+    from covert.cu.cli import main
     ckpt = tmp_path / "gkae_L3_3d.pt"
     assert main(["train", "--method", "gkae", "--uavs", "3", "--dims", "3", "--minutes", "1", "--epochs", "2",
                  "--train-runs", "16", "--val-runs", "4", "--windows-per-run", "2", "--out", str(ckpt)]) == 0
@@ -281,7 +281,7 @@ def _closed_udp_port():
 
 @pytest.mark.parametrize("policy", ["continue", "stop"])
 def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(policy, tmp_path, capsys):
-    from covert.commands.run import SessionStopped, run_session
+    from covert.cu.commands.run import SessionStopped, run_session
     cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
                    key="test-passphrase", publish_on_error=policy)
     log, lines = tmp_path / "pub.mcap", []

@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from covert.cli import main as cli_main
-from covert.commands.node import NodeLog
-from covert.node import ACTIVE, FALLBACK, GroundNode, NodeConfig
-from covert.publish import PowerPublisher
+from covert.cu.cli import main as cli_main
+from covert.cu.commands.node import NodeLog
+from covert.cu.node import ACTIVE, FALLBACK, GroundNode, NodeConfig
+from covert.cu.publish import PowerPublisher
 from covert.types import PowerPlan
 from link.mav import mavlink
 from link.power_msg import PowerLimits, encode_power_w, split_levels
@@ -181,7 +181,7 @@ def test_covert_node_subprocess(tmp_path):
     key = tmp_path / "cu.key"
     key.write_bytes(KEY)
     log = tmp_path / "node.jsonl"
-    cmd = [sys.executable, "-m", "covert.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
+    cmd = [sys.executable, "-m", "covert.cu.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
            "--key", str(key), "--log", str(log), "--duration", "2.5", "--quiet-s", "0.5", "--safe-min-w", "1e-7"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -218,7 +218,7 @@ def test_covert_node_subprocess(tmp_path):
 
 def test_sigterm_stops_the_node_cleanly(tmp_path):
     log = tmp_path / "n.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "covert.cli", "node", "--listen", f"udpin:127.0.0.1:{free_udp_port()}",
+    proc = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "node", "--listen", f"udpin:127.0.0.1:{free_udp_port()}",
                              "--id", "2", "--passphrase", "p", "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from covert.publish import PowerPublisher, PublishError, interval_levels
+from covert.cu.publish import PowerPublisher, PublishError, interval_levels
 from covert.types import PowerPlan
 from link.mav import mavlink
 from link.power_msg import PowerLimits

@@ -10,8 +10,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from covert.node import GroundNode, NodeConfig
-from covert.publish import PowerPublisher
+from covert.cu.node import GroundNode, NodeConfig
+from covert.cu.publish import PowerPublisher
 from covert.types import PowerPlan
 from link.codec import Decoder
 from link.faults import MUTATIONS, frame_pool, marker_frame, mutate

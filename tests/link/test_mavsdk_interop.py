@@ -44,7 +44,7 @@ def test_mavsdk_ground_station_sees_each_vehicle_at_the_true_position():
 
     handle = gcs.subscribe_on_new_system(on_new_system)
     sim = subprocess.Popen(
-        [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}", "--uavs", str(N_UAVS),
+        [sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}", "--uavs", str(N_UAVS),
          "--duration", "6", "--speedup", "2", "--seed", "11", "--truth-out", f"127.0.0.1:{truth_sock.getsockname()[1]}"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     truth = []

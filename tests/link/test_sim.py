@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from covert.cli import main
+from covert.cu.cli import main
 from link.codec import Decoder
 from link.connection import MavlinkReceiver
 from link.geodesy import Origin
@@ -58,7 +58,7 @@ def test_64_uavs_10hz_30s_over_udp_loopback_lose_nothing(truth_sock):
     with MavlinkReceiver("udpin:127.0.0.1:0") as rx:
         port = rx.address[1]
         sim = subprocess.Popen(
-            [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}", "--uavs", "64",
+            [sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}", "--uavs", "64",
              "--duration", "30", "--rate", "10", "--speedup", "6", "--seed", "3",
              "--truth-out", f"127.0.0.1:{truth_sock.getsockname()[1]}"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from covert.cli import main
+from covert.cu.cli import main
 
 
 def test_reproduce_predictors_writes_table_json_and_plots(tmp_path, capsys):

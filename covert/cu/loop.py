@@ -3,7 +3,7 @@
 Each tick, for the datagrams a source received since the last one (times on the source's clock):
 decode (link.codec.Decoder) -> radar model (tracking.radar) -> tracker step (tracking.tracker)
 -> forecast (predict.registry) -> allocate (covert.power / covert.adaptive) -> publish
-(covert.publish.PowerPublisher) -> a `Tick` record that the loop hands to every sink.
+(covert.cu.publish.PowerPublisher) -> a `Tick` record that the loop hands to every sink.
 
 A changing swarm: the predictor is chosen per tick for the number L of tracked UAVs. A learned
 predictor (gkae, ...) serves L only where `predict.registry` has a checkpoint for that L and the
@@ -25,11 +25,11 @@ from typing import Iterable, Protocol
 
 import numpy as np
 
-from covert.config import CUConfig
+from covert.cu.config import CUConfig
 from link.codec import Decoder
 
 try:
-    from covert.publish import PublishError
+    from covert.cu.publish import PublishError
 except ImportError:  # publishing not built in this checkout: nothing can raise it
     class PublishError(ValueError):
         pass
@@ -63,8 +63,8 @@ class Tick:
 
     @cached_property
     def records(self) -> list:
-        """The tick as log records, built once and shared by every sink (see covert.sinks)."""
-        from covert.sinks import tick_records
+        """The tick as log records, built once and shared by every sink (see covert.cu.sinks)."""
+        from covert.cu.sinks import tick_records
         return tick_records(self)
 
 
@@ -218,7 +218,7 @@ class CentralUnit:
                     allocator = amod.AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w,
                                                        eta=cfg.eta)
         if publisher is None and cfg.publish:
-            pub = _optional("covert.publish", missing)
+            pub = _optional("covert.cu.publish", missing)
             if pub is not None:
                 key = None
                 if cfg.key:

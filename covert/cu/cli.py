@@ -1,4 +1,4 @@
-"""The `covert` command line: one entry point, sub-commands discovered in `covert.commands`."""
+"""The `covert` command line: one entry point, sub-commands discovered in `covert.cu.commands`."""
 from __future__ import annotations
 
 import argparse
@@ -6,7 +6,7 @@ import importlib
 import pkgutil
 import sys
 
-import covert.commands as _commands
+import covert.cu.commands as _commands
 
 
 class CliError(Exception):
@@ -40,7 +40,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name in _command_names():
         if only is not None and name != only:
             continue
-        mod = importlib.import_module(f"covert.commands.{name}")
+        mod = importlib.import_module(f"covert.cu.commands.{name}")
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)

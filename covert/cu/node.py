@@ -2,7 +2,7 @@
 to itself, and falls back to a safe minimum power when they run out or the CU goes quiet.
 
 `GroundNode` is pure logic (feed it datagrams with their receive time, ask it for the power to
-use at a time); `covert node` (covert/commands/node.py) wraps it around a socket and a log.
+use at a time); `covert node` (covert/cu/commands/node.py) wraps it around a socket and a log.
 
 Checks on each frame, in this order (the first that fails names the rejection counter):
 1. a MAVLink frame with a good CRC (`bad_data` otherwise);

@@ -12,11 +12,11 @@ import sys
 import time
 from pathlib import Path
 
-from covert.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
-from covert.loop import CentralUnit, RunStopped, run_loop
-from covert.cli import CliError
-from covert.sinks import McapSink, SinkFailed, SummarySink, nodes_record, summary_record
-from covert.summary import SummaryAccumulator, format_table
+from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
+from covert.cu.loop import CentralUnit, RunStopped, run_loop
+from covert.cu.cli import CliError
+from covert.cu.sinks import McapSink, SinkFailed, SummarySink, nodes_record, summary_record
+from covert.cu.summary import SummaryAccumulator, format_table
 from link.mcap_io import McapRecorder, check_log_path
 
 NAME = "run"
@@ -135,7 +135,7 @@ def foxglove_address(text: str | None):
     return host or "127.0.0.1", int(port)
 
 
-class SessionStopped(CliError, ValueError):  # ValueError too: `python -m covert.cli` has its own CliError
+class SessionStopped(CliError, ValueError):  # ValueError too: `python -m covert.cu.cli` has its own CliError
     """The run stopped early as configured (a failed log write with on_sink_error "stop", a failed
     publish with publish_on_error "stop"): the message is one line; `summary` is what was printed."""
 
@@ -155,11 +155,11 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     the CU starts. Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
-    batch, pipeline: replay only, see covert.loop.run_loop (batched forecasts; tracking in a child
+    batch, pipeline: replay only, see covert.cu.loop.run_loop (batched forecasts; tracking in a child
     process).
 
     Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log
-    write that fails mid-run is handled per `cfg.on_sink_error` (covert.sinks.McapSink), a failed
+    write that fails mid-run is handled per `cfg.on_sink_error` (covert.cu.sinks.McapSink), a failed
     publish per `cfg.publish_on_error`; "stop" closes everything that can be closed, prints the
     summary and raises SessionStopped (one line; `covert` exits 2). `warn`: where the loud
     warnings go (default stderr).
@@ -178,7 +178,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     fox = None
     try:
         if foxglove is not None:
-            from covert.sinks import FoxgloveSink
+            from covert.cu.sinks import FoxgloveSink
             fox = FoxgloveSink(*foxglove)
             out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (Foxglove's Map panel: /uav/*/fix)")
         if callable(source):
@@ -263,7 +263,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict |
     summary["missing_stages"] = cu.missing
     png = None
     if plot and acc.t_first is not None and stopped is None:
-        from covert.plots import plot_run  # matplotlib only when a plot is made
+        from covert.cu.plots import plot_run  # matplotlib only when a plot is made
         try:
             png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
         except OSError as e:  # the disk that failed the log may fail the picture too: say so, carry on
@@ -304,7 +304,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from covert.sources import TruthListener, UdpMavlinkSource
+    from covert.cu.sources import TruthListener, UdpMavlinkSource
     from link.connection import check_connection_string
 
     check_connection_string(args.source)
@@ -317,7 +317,7 @@ def run(args) -> int:
 
     def make_source():
         if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
-            from covert.sources import TlogSource
+            from covert.cu.sources import TlogSource
             return TlogSource(args.source, cfg.rate_hz)
         truth = TruthListener(args.truth_in) if args.truth_in else None
         try:  # the clock starts with the stream: --duration counts from the first datagram

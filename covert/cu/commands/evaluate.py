@@ -1,7 +1,7 @@
 """`covert evaluate LOG --json OUT --plots DIR`: P_det and forecast error from a log alone.
 
 Forecasts and plans are scored against `/truth` when the log has it, else against the log's
-later `/tracks`. The figures come from `covert.summary.SummaryAccumulator` fed the log in the
+later `/tracks`. The figures come from `covert.cu.summary.SummaryAccumulator` fed the log in the
 order it was written: the same code and the same records as the live summary, which is in the
 log as `/cu/summary`; the command says whether the two agree.
 """
@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from covert.summary import SummaryAccumulator, format_table
+from covert.cu.summary import SummaryAccumulator, format_table
 from link.mcap_io import read_log, read_metadata
 
 NAME = "evaluate"
@@ -93,7 +93,7 @@ def run(args) -> int:
                                               indent=2))
         print(f"json: {args.json}")
     if args.plots:
-        from covert.plots import plot_run
+        from covert.cu.plots import plot_run
         d = Path(args.plots)
         d.mkdir(parents=True, exist_ok=True)
         stem = Path(args.log).stem

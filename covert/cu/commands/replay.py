@@ -10,13 +10,13 @@ import argparse
 import time
 from pathlib import Path
 
-from covert.commands.run import default_log, run_session
-from covert.config import CUConfig
-from covert.sources import McapReplaySource
+from covert.cu.commands.run import default_log, run_session
+from covert.cu.config import CUConfig
+from covert.cu.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
 
 NAME = "replay"
-BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.loop.run_loop
+BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.cu.loop.run_loop
 HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
 
 

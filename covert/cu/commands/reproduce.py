@@ -1,7 +1,7 @@
 """`covert reproduce predictors|covert`: the paper's tables and figures from held-out runs.
 
 The two targets live with the stages they measure: `predict.reproduce` (Table IV, Fig. 4) and
-`covert.experiments` (Figs. 5-6 and the allocator frontier). Each exposes
+`covert.reproduce` (Figs. 5-6 and the allocator frontier). Each exposes
 `add_arguments(parser)` and `run(args) -> int`.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ HELP = "reproduce the paper's tables and figures on held-out runs (predictors | 
 
 _TARGETS = {
     "predictors": ("predict.reproduce", "Table IV and Fig. 4: prediction error of every method"),
-    "covert": ("covert.experiments", "Figs. 5-6 and the allocator frontier: P_det and used power"),
+    "covert": ("covert.reproduce", "Figs. 5-6 and the allocator frontier: P_det and used power"),
 }
 
 

@@ -13,7 +13,7 @@ from matplotlib.colors import LogNorm  # noqa: E402
 
 
 def plot_run(acc, path, title: str = "covert central unit", area_m: float = 500.0) -> Path:
-    """Write the PNG for a `covert.summary.SummaryAccumulator` that kept paths. Returns the path."""
+    """Write the PNG for a `covert.cu.summary.SummaryAccumulator` that kept paths. Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(8, 7.5), dpi=110)

@@ -15,8 +15,8 @@ import signal
 import sys
 import time
 
-from covert.cli import CliError
-from covert.node import GroundNode, NodeConfig, NodeEvent
+from covert.cu.cli import CliError
+from covert.cu.node import GroundNode, NodeConfig, NodeEvent
 from link.connection import MavlinkReceiver
 from link.signing import key_from_passphrase, load_key_file
 

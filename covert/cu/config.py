@@ -2,7 +2,7 @@
 
 Precedence: the defaults below, then a TOML file (`--config FILE`, keys named as the fields),
 then command-line flags. The effective configuration is written into every log's metadata
-(`covert.config`), and `covert replay` rebuilds the same pipeline from it.
+(`covert.cu.config`), and `covert replay` rebuilds the same pipeline from it.
 """
 from __future__ import annotations
 

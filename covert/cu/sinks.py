@@ -169,7 +169,7 @@ class McapSink:
 
 
 class SummarySink:
-    """Feeds a `covert.summary.SummaryAccumulator` the same records the log gets."""
+    """Feeds a `covert.cu.summary.SummaryAccumulator` the same records the log gets."""
 
     def __init__(self, acc):
         self.acc = acc

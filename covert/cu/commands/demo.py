@@ -1,6 +1,6 @@
 """`covert demo`: the main job with no set-up.
 
-The simulated swarm runs as a separate process (`python -m covert.cli sim`), each UAV a MAVLink2
+The simulated swarm runs as a separate process (`python -m covert.cu.cli sim`), each UAV a MAVLink2
 vehicle sending over UDP loopback to the CU, with the simulation's truth on a side channel
 (`--truth-out`). The CU tracks, forecasts, allocates, records everything to `logs/`, then prints
 the summary table and writes the PNG next to the log.
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from link.mcap_io import check_log_path
-from covert.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
+from covert.cu.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
                                  run_session, sigterm_as_interrupt)
 
 NAME = "demo"
@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from covert.sources import TruthListener, UdpMavlinkSource
+    from covert.cu.sources import TruthListener, UdpMavlinkSource
 
     if not 1 <= args.uavs <= 255:
         raise ValueError(f"--uavs must be 1..255 (MAVLink sysids), got {args.uavs}")
@@ -58,7 +58,7 @@ def run(args) -> int:
         source = UdpMavlinkSource("udpin:127.0.0.1:0", cfg.rate_hz, cfg.time_scale, None, truth=truth,
                                   wait_first_s=60.0, stop_when=sim_exited, wall_timeout_s=wall_bound)
         port, tport = source.address[1], truth.address[1]
-        cmd = [sys.executable, "-m", "covert.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
+        cmd = [sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                "--truth-out", f"127.0.0.1:{tport}", "--uavs", str(args.uavs), "--dims", str(dims),
                "--duration", str(args.duration), "--rate", str(cfg.rate_hz), "--seed", str(args.seed),
                "--speedup", str(args.speedup), f"--origin={cfg.origin}"]
