@@ -148,7 +148,7 @@ class Margin:
 
     @classmethod
     def linear(cls, horizon_steps: int = 100, dt_s: float = 0.1, r0_m: float = 10.0,
-               growth_m_s: float = 12.0, r_z_m: float = 15.0) -> "Margin":
+               growth_m_s: float = 12.0, r_z_m: float = 15.0) -> Margin:
         """An uncalibrated margin growing linearly with lead time: r_h,k = r0 + growth·k·dt."""
         t = np.arange(1, int(horizon_steps) + 1) * dt_s
         return cls(dt_s, r0_m + growth_m_s * t, np.full(t.shape, float(r_z_m)))
@@ -161,7 +161,7 @@ class Margin:
                 "vz_max_m_s": self.vz_max_m_s}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Margin":
+    def from_json(cls, d: dict) -> Margin:
         return cls(float(d["dt_s"]), np.asarray(d["radius_h_m"], float), np.asarray(d["radius_z_m"], float),
                    float(d.get("alpha", 1.0)), d.get("target"), d.get("confidence"), d.get("quantile"),
                    int(d.get("n_runs", 0)), d.get("predictor", ""), d.get("v_max_m_s"),
@@ -171,7 +171,7 @@ class Margin:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def load(cls, path) -> "Margin":
+    def load(cls, path) -> Margin:
         return cls.from_json(json.loads(Path(path).read_text()))
 
 
@@ -192,7 +192,7 @@ class AdaptiveAllocator:
             object.__setattr__(self, "margin", Margin.linear())
 
     @classmethod
-    def from_file(cls, path, **kw) -> "AdaptiveAllocator":
+    def from_file(cls, path, **kw) -> AdaptiveAllocator:
         """An allocator with a calibrated margin saved by `covert reproduce covert --plots DIR`
         (DIR/margin_<predictor>.json) or `Margin.save`."""
         return cls(Margin.load(path), **kw)

@@ -82,7 +82,7 @@ class Nodes:
         return len(self.ids)
 
     @classmethod
-    def uniform(cls, n: int = 25, area_m: float = 500.0, seed: int = 0, z_m: float = 0.0) -> "Nodes":
+    def uniform(cls, n: int = 25, area_m: float = 500.0, seed: int = 0, z_m: float = 0.0) -> Nodes:
         """n nodes uniform over [0, area_m]^2 at altitude z_m (Table III: 25 over 500 m at z = 0).
         Ids are 1..n."""
         if int(n) < 1:
@@ -93,7 +93,7 @@ class Nodes:
         return cls(tuple(range(1, int(n) + 1)), p)
 
     @classmethod
-    def from_csv(cls, path) -> "Nodes":
+    def from_csv(cls, path) -> Nodes:
         """Read a CSV with header `id,e_m,n_m[,u_m]` (ENU metres; u_m defaults to 0)."""
         path = Path(path)
         with path.open(newline="") as f:
@@ -121,7 +121,7 @@ class Nodes:
         return {"t_ns": int(t_ns), "node": list(self.ids), "p_enu_m": np.round(self.p_enu_m, 4).tolist()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Nodes":
+    def from_json(cls, d: dict) -> Nodes:
         return cls(tuple(d["node"]), np.asarray(d["p_enu_m"], float).reshape(-1, 3))
 
 
@@ -180,7 +180,7 @@ class PowerPlan:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "PowerPlan":
+    def from_json(cls, d: dict) -> PowerPlan:
         node = tuple(int(i) for i in d["node"])
         pw = np.asarray(d["power_w"], float).reshape(len(node), -1)
         lam = d.get("lambda")

@@ -10,8 +10,8 @@ import socket
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -144,7 +144,7 @@ class FaultyRelay:
         while not self._stop.is_set():
             try:
                 data = self._in.recv(65535)
-            except socket.timeout:
+            except TimeoutError:
                 self._release()  # nothing came to overtake it: let it go
                 continue
             except OSError:
@@ -173,7 +173,7 @@ class FaultyRelay:
         self._in.close()
         self._out.close()
 
-    def __enter__(self) -> "FaultyRelay":
+    def __enter__(self) -> FaultyRelay:
         return self
 
     def __exit__(self, *exc) -> None:

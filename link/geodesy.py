@@ -27,7 +27,7 @@ class Origin:
             )
 
     @classmethod
-    def parse(cls, text: str) -> "Origin":
+    def parse(cls, text: str) -> Origin:
         """Parse 'LAT,LON,ALT' (degrees, degrees, metres MSL)."""
         parts = text.split(",")
         try:

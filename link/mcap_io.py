@@ -28,12 +28,13 @@ import json
 import os
 import struct
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Metadata, Schema
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -185,7 +186,7 @@ class McapRecorder:
         return LogWriteError(getattr(e, "errno", None) or 5, self.error)
 
     # -- context manager -------------------------------------------------------------------
-    def __enter__(self) -> "McapRecorder":
+    def __enter__(self) -> McapRecorder:
         return self
 
     def __exit__(self, *exc) -> None:

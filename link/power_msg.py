@@ -149,7 +149,7 @@ class PowerLimits:
         return head + np.asarray(self.codes, dtype="<u2").tobytes()
 
     @classmethod
-    def unpack(cls, payload: bytes) -> "PowerLimits":
+    def unpack(cls, payload: bytes) -> PowerLimits:
         """Decode a TUNNEL payload (trailing bytes past payload_length already cut off).
         Raises PowerMsgError naming what is wrong."""
         payload = bytes(payload)
@@ -170,7 +170,7 @@ class PowerLimits:
                    expiry_ms=expiry_ms, first_step=first, codes=codes, part_index=part,
                    part_count=count, t0_offset_ms=t0_ms)
 
-    def to_tunnel(self, target_system: int, target_component: int = 0) -> "mavlink.MAVLink_tunnel_message":
+    def to_tunnel(self, target_system: int, target_component: int = 0) -> mavlink.MAVLink_tunnel_message:
         """The TUNNEL message carrying this frame to `target_system`."""
         body = self.pack()
         return mavlink.MAVLink_tunnel_message(
@@ -179,7 +179,7 @@ class PowerLimits:
             payload=list(body) + [0] * (MAX_PAYLOAD - len(body)))
 
     @classmethod
-    def from_tunnel(cls, msg) -> "PowerLimits":
+    def from_tunnel(cls, msg) -> PowerLimits:
         """Decode a received TUNNEL message. Raises PowerMsgError for another payload type or a
         bad payload."""
         if msg.payload_type != PAYLOAD_TYPE_POWER_LIMITS:

@@ -18,8 +18,8 @@ import hmac
 import os
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from link.mav import mavlink
 
@@ -104,7 +104,7 @@ def check_key(key: bytes) -> bytes:
 
 
 def signed_mav(key: bytes | None, src_system: int, src_component: int, link_id: int = 0,
-               clock: Callable[[], float] = time.time) -> "mavlink.MAVLink":
+               clock: Callable[[], float] = time.time) -> mavlink.MAVLink:
     """A pymavlink encoder (no file) that signs every frame it packs with `key` (unsigned if None).
     Call `bump_timestamp` before each burst so the timestamp follows the wall clock."""
     mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
@@ -116,7 +116,7 @@ def signed_mav(key: bytes | None, src_system: int, src_component: int, link_id: 
     return mav
 
 
-def bump_timestamp(mav: "mavlink.MAVLink", clock: Callable[[], float] = time.time) -> int:
+def bump_timestamp(mav: mavlink.MAVLink, clock: Callable[[], float] = time.time) -> int:
     """Advance the encoder's signing timestamp to the wall clock if it is behind (it only moves
     10 µs per frame by itself, so a receiver that restarts would soon reject it as stale).
     Never moves it backwards. Returns the new timestamp."""

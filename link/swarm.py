@@ -10,7 +10,7 @@ alone or inside a batch; the dynamics themselves are deterministic.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -48,7 +48,7 @@ class SwarmConfig:
             if not ok:
                 raise ValueError(msg)
 
-    def with_(self, **kw) -> "SwarmConfig":
+    def with_(self, **kw) -> SwarmConfig:
         return replace(self, **kw)
 
 
@@ -60,7 +60,7 @@ class SwarmState:
     v_m_s: np.ndarray
     t_s: float = 0.0
 
-    def copy(self) -> "SwarmState":
+    def copy(self) -> SwarmState:
         return SwarmState(self.p_m.copy(), self.v_m_s.copy(), self.t_s)
 
 

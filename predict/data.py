@@ -71,7 +71,7 @@ class EvalSet:
     def __len__(self) -> int:
         return int(self.hist_p.shape[0])
 
-    def subset(self, idx) -> "EvalSet":
+    def subset(self, idx) -> EvalSet:
         f = lambda a: None if a is None else a[idx]  # noqa: E731
         return EvalSet(self.hist_p[idx], self.hist_v[idx], self.true_p0[idx], self.true_v0[idx],
                        self.future_p[idx], self.seeds[idx], self.t0_s[idx], self.dt_s, self.sigma_m,

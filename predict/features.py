@@ -61,7 +61,7 @@ class Normaliser:
     res_std: np.ndarray
 
     @classmethod
-    def fit(cls, feats: np.ndarray, residual: np.ndarray, isotropic_dims: int = 0) -> "Normaliser":
+    def fit(cls, feats: np.ndarray, residual: np.ndarray, isotropic_dims: int = 0) -> Normaliser:
         """feats (B, L, F) training features; residual (B, L, H+1, d) true − base on training data.
         isotropic_dims=d: features are groups of d-vectors whose (x, y) get mean 0 and one pooled
         std, so a rotation about z commutes with the normalisation (for rotation augmentation)."""
@@ -78,7 +78,7 @@ class Normaliser:
         return {k: torch.as_tensor(np.asarray(getattr(self, k), np.float32)) for k in ("feat_mean", "feat_std", "res_std")}
 
     @classmethod
-    def from_state(cls, d: dict) -> "Normaliser":
+    def from_state(cls, d: dict) -> Normaliser:
         return cls(*(np.asarray(d[k], np.float32) for k in ("feat_mean", "feat_std", "res_std")))
 
     def norm(self, feats: np.ndarray) -> np.ndarray:

@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from predict.base import BatchPredictor, check_hist
-from predict.baselines import KINDS as RECURRENT, RecurrentConfig, RecurrentForecaster
+from predict.baselines import KINDS as RECURRENT
+from predict.baselines import RecurrentConfig, RecurrentForecaster
 from predict.features import Normaliser, adjacency, base_forecast, node_features
 from predict.gkae import GKAE, PAPER_SIZES, GkaeConfig
 

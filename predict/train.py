@@ -19,12 +19,12 @@ import numpy as np
 import torch
 
 from link.swarm import SwarmConfig
+from predict.baselines import RecurrentConfig
+from predict.checkpoint import FORMAT_VERSION
 from predict.data import make_eval_set, split_seeds
 from predict.features import Normaliser, base_forecast, node_features
 from predict.gkae import GkaeConfig
 from predict.learned import RECIPES, WINDOW_STEPS, LearnedPredictor, build_model, n_params
-from predict.baselines import RecurrentConfig
-from predict.checkpoint import FORMAT_VERSION
 from predict.metrics import eps_by_step_m2, whole_second_steps
 
 PHASES = (0.1, 0.2, 0.7)

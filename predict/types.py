@@ -54,7 +54,7 @@ class Forecast:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "Forecast":
+    def from_json(cls, d: dict) -> Forecast:
         p = np.asarray(d["p_enu_m"], float).reshape(len(d["uav"]), -1, 3)
         s = d.get("spread_m")
         return cls(int(d["t_ns"]), d["predictor"], float(d["dt_s"]), tuple(int(u) for u in d["uav"]), p,

@@ -106,5 +106,5 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.delete_after_s ({self.delete_after_s}) must be >= "
                              f"coast_after_s ({self.coast_after_s})")
 
-    def with_(self, **kw) -> "TrackerConfig":
+    def with_(self, **kw) -> TrackerConfig:
         return replace(self, **kw)

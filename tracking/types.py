@@ -83,7 +83,7 @@ class TrackSet:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "TrackSet":
+    def from_json(cls, d: dict) -> TrackSet:
         return cls(
             int(d["t_ns"]),
             tuple(

@@ -7,9 +7,10 @@ then command-line flags. The effective configuration is written into every log's
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
+
+import tomllib
 
 from link.geodesy import Origin
 
@@ -99,7 +100,7 @@ class CUConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CUConfig":
+    def from_dict(cls, d: dict) -> CUConfig:
         """From a log's metadata or a TOML table; unknown keys are refused by name."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
@@ -112,7 +113,7 @@ class CUConfig:
             d["key"] = None
         return cls(**d)
 
-    def with_(self, **kw) -> "CUConfig":
+    def with_(self, **kw) -> CUConfig:
         return dataclasses.replace(self, **kw)
 
 

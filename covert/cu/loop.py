@@ -19,9 +19,10 @@ import importlib
 import multiprocessing
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Iterable
+from dataclasses import dataclass
 from functools import cached_property
-from typing import Iterable, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -187,7 +188,7 @@ class CentralUnit:
         self._k = 0
 
     @classmethod
-    def from_config(cls, cfg: CUConfig, nodes=None, publisher=None) -> "CentralUnit":
+    def from_config(cls, cfg: CUConfig, nodes=None, publisher=None) -> CentralUnit:
         """Every stage this checkout has, configured from `cfg`. `nodes`: covert.types.Nodes."""
         missing: list[str] = []
         radar = tracker = predictors = allocator = None
@@ -269,7 +270,7 @@ class CentralUnit:
                 break
         return out
 
-    def _front(self, t_ns: int, datagrams, truth) -> "_Front":
+    def _front(self, t_ns: int, datagrams, truth) -> _Front:
         """Decode, radar model, tracker step; with the stages' counters as they are after it."""
         lat: dict[str, float] = {}
         t_start = c = time.perf_counter()
@@ -298,7 +299,7 @@ class CentralUnit:
         return _Front(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
                       dec, time.perf_counter() - t_start)
 
-    def _back(self, f: "_Front", forecast, label, batched: int = 1) -> Tick:
+    def _back(self, f: _Front, forecast, label, batched: int = 1) -> Tick:
         """Allocate, publish, count, and make the tick record."""
         lat = f.lat
         t_start = c = time.perf_counter()

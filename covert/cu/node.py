@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from link.mav import mavlink
-from link.power_msg import (PAYLOAD_TYPE_POWER_LIMITS, PowerLimits, PowerMsgError,
-                            node_sysid)
+from link.power_msg import PAYLOAD_TYPE_POWER_LIMITS, PowerLimits, PowerMsgError, node_sysid
 from link.signing import OK, SigningVerifier
 
 ACTIVE = "active"

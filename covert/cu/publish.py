@@ -14,7 +14,7 @@ import socket
 import sys
 import time
 from collections import Counter
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -187,7 +187,7 @@ class PowerPublisher:
             if d is not None:
                 d.close()
 
-    def __enter__(self) -> "PowerPublisher":
+    def __enter__(self) -> PowerPublisher:
         return self
 
     def __exit__(self, *exc) -> None:

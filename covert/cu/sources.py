@@ -16,8 +16,9 @@ import struct
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator, Protocol
+from typing import Protocol
 
 from link.connection import Datagram, MavlinkReceiver
 from link.mcap_io import read_log

@@ -12,9 +12,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+from covert.cu.commands.run import (
+    add_cu_arguments,
+    config_from_args,
+    default_log,
+    foxglove_address,
+    make_nodes,
+    run_session,
+    sigterm_as_interrupt,
+)
 from link.mcap_io import check_log_path
-from covert.cu.commands.run import (add_cu_arguments, config_from_args, default_log, foxglove_address, make_nodes,
-                                 run_session, sigterm_as_interrupt)
 
 NAME = "demo"
 HELP = "the whole pipeline with no set-up: a simulated swarm over MAVLink/UDP loopback, the CU against it"

@@ -12,9 +12,9 @@ import sys
 import time
 from pathlib import Path
 
+from covert.cu.cli import CliError
 from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
 from covert.cu.loop import CentralUnit, RunStopped, run_loop
-from covert.cu.cli import CliError
 from covert.cu.sinks import McapSink, SinkFailed, SummarySink, nodes_record, summary_record
 from covert.cu.summary import SummaryAccumulator, format_table
 from link.mcap_io import McapRecorder, check_log_path
