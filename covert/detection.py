@@ -58,7 +58,7 @@ def detected_steps(true_w, tx_w, dt_s: float = 0.1, grid_s: float = PAPER_GRID_S
     """Per evaluated step: any node detected. Returns (B..., K) bool for the K grid steps."""
     d = detected(true_w, tx_w)
     idx = grid_steps(d.shape[-1], dt_s, grid_s)
-    return d[..., idx].any(axis=-2)
+    return np.asarray(d[..., idx].any(axis=-2))
 
 
 def detected_run(true_w, tx_w, dt_s: float = 0.1, grid_s: float = PAPER_GRID_S,
@@ -71,7 +71,7 @@ def detected_run(true_w, tx_w, dt_s: float = 0.1, grid_s: float = PAPER_GRID_S,
         if not 1 <= H <= d.shape[-1]:
             raise ValueError(f"horizon_s must be in [dt_s, {d.shape[-1] * dt_s:g}] s, got {horizon_s}")
     idx = grid_steps(H, dt_s, grid_s)
-    return d[..., idx].any(axis=(-2, -1))
+    return np.asarray(d[..., idx].any(axis=(-2, -1)))
 
 
 def first_detection_s(true_w, tx_w, dt_s: float = 0.1, grid_s: float = PAPER_GRID_S) -> np.ndarray:

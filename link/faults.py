@@ -234,6 +234,7 @@ def run_scenario(sc: Scenario, tick: Callable, origin: Origin = Origin(), t0_ns:
     dt_ns = int(round(1e9 / sc.rate_hz))
     steps = int(round(sc.duration_s * sc.rate_hz))
     rx = MavlinkReceiver("udpin:127.0.0.1:0")
+    assert rx.address is not None  # udpin binds at once
     cu_addr = ("127.0.0.1", rx.address[1])
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     spoofer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -77,7 +77,7 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
     seq = np.zeros(L, dtype=np.int64)
     swarm = Swarm(cfg, seed)
     fast = speedup == 0 or math.isinf(speedup)
-    counts = {"steps": 0, "frames": 0, "positions": 0, "heartbeats": 0, "dropped": 0}
+    counts: dict[str, float] = {"steps": 0, "frames": 0, "positions": 0, "heartbeats": 0, "dropped": 0}
     truth = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if truth_addr else None
     bar = None
     if progress:
@@ -107,7 +107,7 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
             counts["positions"] += L
             counts["steps"] += 1
             counts["frames"] = counts["positions"] + counts["heartbeats"]
-            if truth is not None:
+            if truth is not None and truth_addr is not None:
                 msg = {"t_s": round(t_s, 6), "time_boot_ms": boot_ms, "uav": sysids,
                        "p_enu_m": np.round(swarm.p_m, 6).tolist(), "v_enu_m_s": np.round(swarm.v_m_s, 6).tolist(),
                        "sent": counts["frames"]}
@@ -118,7 +118,7 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
     finally:
         counts["dropped"] = tx.stats["dropped"]
         tx.close()
-        if truth is not None:
+        if truth is not None and truth_addr is not None:
             truth.sendto(json.dumps({"done": True, "sent": counts["frames"]}).encode(), truth_addr)
             truth.close()
         if bar is not None:

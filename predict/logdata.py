@@ -62,10 +62,10 @@ def eval_set_from_log(path, dims: int = 3, horizon_steps: int = 100, window_step
     cum = np.concatenate([[0], np.cumsum(~gap_ok)])
     bad_truth = np.concatenate([[0], np.cumsum(~ok_truth)])
     starts = []
-    for n in range(W - 1, len(t) - span, stride_steps):
-        a, b = n - W + 1, n + span
-        if cum[b] - cum[a] == 0 and bad_truth[b + 1] - bad_truth[n] == 0:
-            starts.append(n)
+    for s0 in range(W - 1, len(t) - span, stride_steps):
+        a, b = s0 - W + 1, s0 + span
+        if cum[b] - cum[a] == 0 and bad_truth[b + 1] - bad_truth[s0] == 0:
+            starts.append(s0)
     if not starts:
         raise ValueError(f"{path}: no window of {W} + {span} regular ticks with {len(uavs)} UAVs and a reference")
     n = np.array(starts)
@@ -82,8 +82,9 @@ def concat_sets(a: EvalSet, b: EvalSet) -> EvalSet:
     """Samples of a then b (same W, H, L, F)."""
     if a.hist_p.shape[1:] != b.hist_p.shape[1:] or a.future_p.shape[1:] != b.future_p.shape[1:]:
         raise ValueError(f"cannot join sets of shapes {a.hist_p.shape}/{a.future_p.shape} and {b.hist_p.shape}/{b.future_p.shape}")
-    f = lambda x, y: None if x is None or y is None else np.concatenate([x, y])  # noqa: E731
-    return EvalSet(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in
-                     ("hist_p", "hist_v", "true_p0", "true_v0", "future_p", "seeds", "t0_s")),
+    f = lambda x, y: None if x is None or y is None else np.concatenate([x, y])
+    c = {k: np.concatenate([getattr(a, k), getattr(b, k)])
+         for k in ("hist_p", "hist_v", "true_p0", "true_v0", "future_p", "seeds", "t0_s")}
+    return EvalSet(c["hist_p"], c["hist_v"], c["true_p0"], c["true_v0"], c["future_p"], c["seeds"], c["t0_s"],
                    a.dt_s, a.sigma_m, a.swarm_cfg, f"{a.tracker} + {b.tracker}",
                    f(a.track_future_p, b.track_future_p), f(a.track_future_v, b.track_future_v), dict(a.meta))
