@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from covert import network
-from covert.adaptive import AdaptiveAllocator, Calibrator, allowed_detections
+from covert.adaptive import AdaptiveAllocator
+from covert.calibration import Calibrator, allowed_detections
 from covert.detection import detected_run, pdet, power_fraction
 from covert.power import check_lambda, safe_power_w
 from covert.types import uniform_nodes_p

@@ -7,8 +7,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from covert.adaptive import (AdaptiveAllocator, Calibrator, Margin, allowed_detections, calibrate, choose_alpha,
-                             run_scores, worst_case_distance_m)
+from covert.adaptive import AdaptiveAllocator, Margin, worst_case_distance_m
+from covert.calibration import Calibrator, allowed_detections, calibrate, choose_alpha, run_scores
 from covert.detection import detected, detected_run, pdet, power_fraction
 from covert.power import FixedLambdaAllocator, min_distance_m, safe_power_w
 from covert.types import Nodes, PowerPlan
