@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
+import sys
 from collections import Counter
 from functools import lru_cache
 
@@ -26,6 +27,9 @@ from link.types import PositionReport
 
 MSG_HEARTBEAT = 0
 MSG_GLOBAL_POSITION_INT = 33
+MSG_GPS_RAW_INT = 24
+MSG_GPS_GLOBAL_ORIGIN = 49
+MSG_HOME_POSITION = 242
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
 _SIGNED = 0x01  # MAVLink2 incompat flag: 13-byte signature follows the CRC
@@ -33,6 +37,7 @@ _HDR_V1 = struct.Struct("<BBBBBB")  # magic, len, seq, sysid, compid, msgid
 _HDR_V2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid lo16, hi8
 _CRC = struct.Struct("<H")
 _GPI = struct.Struct("<IiiiihhhH")  # time_boot_ms, lat, lon, alt, relative_alt, vx, vy, vz, hdg
+_LLA = struct.Struct("<iii")  # HOME_POSITION / GPS_GLOBAL_ORIGIN: latitude, longitude degE7, altitude mm
 _HB = struct.Struct("<IBBBBB")  # custom_mode, type, autopilot, base_mode, system_status, mavlink_version
 _GPI_LEN = _GPI.size  # 28
 _MAP = mavlink.mavlink_map
@@ -40,7 +45,11 @@ _crc16 = mavlink.mcrf4xx
 HDG_UNKNOWN = 65535
 
 STAT_KEYS = ("datagrams", "bytes", "frames", "positions", "heartbeats", "other", "rejected",
-             "rejected_bytes", "unknown", "signed", "sysid_collisions", "restarts", "out_of_order")
+             "rejected_bytes", "unknown", "signed", "sysid_collisions", "quarantined", "rebinds", "restarts",
+             "out_of_order", "no_fix_zero", "no_fix_gps", "bad_latlon", "bad_alt", "non_finite", "gps_raw",
+             "home_positions")
+QUALITY_KEYS = ("no_fix_zero", "no_fix_gps", "bad_latlon", "bad_alt", "non_finite")
+"""Decoder stats keys of position frames dropped as no position (see `Decoder`)."""
 
 
 # ----------------------------------------------------------------------------------- encoding
@@ -162,9 +171,45 @@ def encode_global_position_int_batch(sysids, time_boot_ms: int, p_enu_m, v_enu_m
         raise ValueError(f"need p_enu_m, v_enu_m_s of shape (L, 3) and L sysids and seqs, got shapes "
                          f"{p.shape}, {v.shape}, {len(sysids)} sysids, {len(seqs)} seqs")
     tb = int(time_boot_ms)
-    return [encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(tb, _enu_to_gpi_scalar(*pi, *vi, origin)),
+    return [encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(tb, _enu_to_gpi_scalar(
+                             pi[0], pi[1], pi[2], vi[0], vi[1], vi[2], origin)),
                          int(s), compid, int(q))
             for pi, vi, s, q in zip(p.tolist(), v.tolist(), sysids, seqs)]
+
+
+def encode_global_position_int_fields(sysid: int, time_boot_ms: int, lat_e7: int, lon_e7: int, alt_mm: int,
+                                      relative_alt_mm: int = 0, vx_cm_s: int = 0, vy_cm_s: int = 0, vz_cm_s: int = 0,
+                                      hdg_cdeg: int = HDG_UNKNOWN, compid: int = 1, seq: int = 0,
+                                      mavlink_version: int = 2) -> bytes:
+    """GLOBAL_POSITION_INT frame from its integer fields as they go on the wire (a log's fixes)."""
+    f = (lat_e7, lon_e7, alt_mm, relative_alt_mm, vx_cm_s, vy_cm_s, vz_cm_s, hdg_cdeg)
+    return encode_frame(MSG_GLOBAL_POSITION_INT, _gpi_payload(time_boot_ms, f), sysid, compid, seq, mavlink_version)
+
+
+_GPS_RAW = struct.Struct("<QiiiHHHHBB")  # time_usec, lat, lon, alt, eph, epv, vel, cog, fix_type, satellites
+_HOME = struct.Struct("<iiifff4ffffQ")  # lat, lon, alt, x, y, z, q[4], approach x, y, z, time_usec
+
+
+def encode_gps_raw_int(sysid: int, time_usec: int, lat_e7: int, lon_e7: int, alt_mm: int, fix_type: int,
+                       satellites: int = 10, compid: int = 1, seq: int = 0) -> bytes:
+    """GPS_RAW_INT frame (MAVLink2; eph/epv/vel/cog unknown, 65535)."""
+    payload = _GPS_RAW.pack(int(time_usec), int(lat_e7), int(lon_e7), int(alt_mm), 65535, 65535, 65535, 65535,
+                            int(fix_type), int(satellites))
+    return encode_frame(MSG_GPS_RAW_INT, payload, sysid, compid, seq)
+
+
+def encode_home_position(sysid: int, lat_e7: int, lon_e7: int, alt_mm: int, time_usec: int = 0, compid: int = 1,
+                         seq: int = 0, msgid: int = MSG_HOME_POSITION) -> bytes:
+    """HOME_POSITION frame (or, with msgid=MSG_GPS_GLOBAL_ORIGIN, GPS_GLOBAL_ORIGIN) at lat/lon/alt."""
+    if msgid == MSG_GPS_GLOBAL_ORIGIN:
+        payload = struct.pack("<iiiQ", int(lat_e7), int(lon_e7), int(alt_mm), int(time_usec))
+    elif msgid == MSG_HOME_POSITION:
+        payload = _HOME.pack(int(lat_e7), int(lon_e7), int(alt_mm), 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
+                             0.0, 0.0, 0.0, int(time_usec))
+    else:
+        raise ValueError(f"msgid must be HOME_POSITION ({MSG_HOME_POSITION}) or GPS_GLOBAL_ORIGIN "
+                         f"({MSG_GPS_GLOBAL_ORIGIN}), got {msgid}")
+    return encode_frame(msgid, payload, sysid, compid, seq)
 
 
 # ----------------------------------------------------------------------------------- decoding
@@ -275,25 +320,80 @@ class Decoder:
     frames are counted and decoded, every other run of bytes is counted as one `rejected` region,
     frames with an unknown message id are skipped and counted as `unknown` (only when no valid
     frame starts inside them, so garbage that looks like one costs no good frame). Nothing is
-    carried across calls: each datagram is parsed afresh. Per sender, the decoder only keeps who
-    owns which sysid.
+    carried across calls: each datagram is parsed afresh.
 
-    stats (a Counter): datagrams, bytes, frames (valid frames, any message), positions,
-    heartbeats, other, rejected, rejected_bytes, unknown, signed (signed MAVLink2 frames; the
-    signature is not verified here), sysid_collisions (a frame whose sysid last came from a
-    different sender), restarts (time_boot_ms went back more than `restart_tolerance_ms`),
-    out_of_order (went back by less).
+    Fix quality (`quality=True`): a GLOBAL_POSITION_INT is emitted only when it is a position.
+    Counted and dropped instead: lat = lon = 0 (`no_fix_zero`: what autopilots send before the GPS
+    fix), the sysid's latest GPS_RAW_INT says fix_type < 3 (`no_fix_gps`; only once the stream has
+    sent a GPS_RAW_INT for it), |lat| > 90 or |lon| > 180 deg (`bad_latlon`), altitude MSL outside
+    `alt_band_m` (`bad_alt`, default -1 000 .. 15 000 m), a non-finite ENU result (`non_finite`).
+    `quality=False` emits every CRC-valid position as it is (the parser alone).
+
+    Origin: `origin` is an `Origin` (configured; `origin_source` "configured") or None: found from
+    the stream. The first HOME_POSITION or GPS_GLOBAL_ORIGIN seen before the first valid fix gives
+    it ("home_position", "gps_global_origin"), else the first valid fix ("first_fix", at the fix's
+    home altitude alt - relative_alt). Convention: the ENU area of operation is [0, 500 m]^2 with
+    its south-west corner at the origin, so the discovered point is placed at ENU
+    (`center_m`, `center_m`, 0), i.e. the origin lies 250 m west and 250 m south of it (the default
+    ground nodes then lie around the vehicle). Until the origin is known nothing is emitted (the
+    first fix itself is emitted: it sets the origin). `propose_origin` takes a file source's
+    pre-scan; `first_fix` is (lat, lon, alt) of the first valid fix, None before it.
+
+    Sender binding: a sysid is bound to the sender that first sent a frame for it. Frames for that
+    sysid from any other sender are ignored (counted in `sysid_collisions`); their positions are
+    `quarantined`, never emitted, with one warning per (sysid, sender) through `warn` (default:
+    a line on stderr; all warnings are also kept in `warnings`). When the bound sender has sent
+    nothing for that sysid for `rebind_after_s` of feed time (default 10 s; None: never), the next
+    sender takes the sysid over (`rebinds`, warned): a vehicle whose link came back on another port.
+
+    stats (a Counter): datagrams, bytes, frames (valid frames, any message), positions (position
+    frames from the bound sender), heartbeats, other, rejected, rejected_bytes, unknown, signed
+    (signed MAVLink2 frames; the signature is not verified here), sysid_collisions, quarantined,
+    rebinds, restarts (time_boot_ms went back more than `restart_tolerance_ms`), out_of_order (went
+    back by less), the quality reasons above, gps_raw, home_positions.
     """
 
-    def __init__(self, origin: Origin = Origin(), restart_tolerance_ms: int = 1000):
-        self.origin = origin
-        self.frame = enu_frame(origin)
+    def __init__(self, origin: Origin | None = Origin(), restart_tolerance_ms: int = 1000, *, quality: bool = True,
+                 alt_band_m: tuple[float, float] = (-1000.0, 15000.0), rebind_after_s: float | None = 10.0,
+                 center_m: float = 250.0, warn=None):
+        self.origin: Origin | None = origin
+        self.origin_source: str | None = "configured" if origin is not None else None
+        self.frame: EnuFrame | None = enu_frame(origin) if origin is not None else None
+        self.first_fix: tuple[float, float, float] | None = None
         self.restart_tolerance_ms = int(restart_tolerance_ms)
+        self.quality = bool(quality)
+        self.alt_band_m = (float(alt_band_m[0]), float(alt_band_m[1]))
+        self.rebind_after_ns = None if rebind_after_s is None else int(rebind_after_s * 1e9)
+        self.center_m = float(center_m)
+        self.warn = warn if warn is not None else _warn_stderr
+        self.warnings: list[str] = []
         self.stats: Counter = Counter({k: 0 for k in STAT_KEYS})
-        self.owner: dict[int, object] = {}  # sysid -> sender it last came from
+        self.owner: dict[int, object] = {}  # sysid -> the sender it is bound to
+        self.owner_seen_ns: dict[int, int] = {}  # sysid -> feed time of the bound sender's last frame
+        self._warned: set = set()
         self.last_boot_ms: dict[int, int] = {}  # sysid -> last time_boot_ms
         self.vehicles: dict[int, tuple[int, int]] = {}  # sysid -> (mav_type, autopilot) from HEARTBEAT
+        self.gps_fix: dict[int, int] = {}  # sysid -> fix_type of its latest GPS_RAW_INT
+        self.home: dict[int, tuple[float, float, float]] = {}  # sysid -> its latest HOME_POSITION
 
+    # -- origin ----------------------------------------------------------------------------
+    def propose_origin(self, lat_deg: float, lon_deg: float, alt_m: float, source: str) -> bool:
+        """Take a discovered point (home, EKF origin, first fix) as the origin if none is known yet
+        (placed per the convention in the class docstring). Returns True if it was taken."""
+        if self.origin is not None or not _plausible(lat_deg, lon_deg, alt_m, self.alt_band_m):
+            return False
+        point = Origin(float(lat_deg), float(lon_deg), float(alt_m))
+        lat, lon, _ = enu_frame(point).to_geodetic(-self.center_m, -self.center_m, 0.0)
+        self.origin = Origin(round(lat, 7), round(lon, 7), round(float(alt_m), 3))
+        self.origin_source = source
+        self.frame = enu_frame(self.origin)
+        return True
+
+    def _say(self, text: str) -> None:
+        self.warnings.append(text)
+        self.warn(text)
+
+    # -- decoding --------------------------------------------------------------------------
     def feed(self, data: bytes, t_ns: int, sender=None) -> list[PositionReport]:
         """Decode one datagram received at CU time t_ns (int ns) from `sender`."""
         data = bytes(data)
@@ -318,7 +418,7 @@ class Decoder:
             st["frames"] += 1
             if incompat:
                 st["signed"] += 1
-            rep = self._message(data, i, flen, msgid, hlen, plen, version, t_ns, sender)
+            rep = self._message(data, i, flen, msgid, hlen, plen, version, int(t_ns), sender)
             if rep is not None:
                 out.append(rep)
         if junk >= 0:
@@ -326,41 +426,125 @@ class Decoder:
             st["rejected_bytes"] += n - junk
         return out
 
+    def _bound(self, sysid: int, sender, t_ns: int, msgid: int) -> bool:
+        """Whether this frame comes from the sender `sysid` is bound to (binding it if new)."""
+        prev = self.owner.get(sysid, _NOBODY)
+        if prev is _NOBODY or prev == sender:
+            self.owner[sysid] = sender
+            self.owner_seen_ns[sysid] = t_ns
+            return True
+        seen = self.owner_seen_ns.get(sysid, t_ns)
+        if self.rebind_after_ns is not None and t_ns - seen >= self.rebind_after_ns:
+            self.stats["rebinds"] += 1
+            self._say(f"sysid {sysid}: its sender {_who(prev)} has been silent {(t_ns - seen) / 1e9:.1f} s; "
+                      f"now bound to {_who(sender)}")
+            self.owner[sysid] = sender
+            self.owner_seen_ns[sysid] = t_ns
+            self.last_boot_ms.pop(sysid, None)
+            self.gps_fix.pop(sysid, None)
+            return True
+        self.stats["sysid_collisions"] += 1
+        if msgid == MSG_GLOBAL_POSITION_INT:
+            self.stats["quarantined"] += 1
+            if (sysid, sender) not in self._warned:
+                self._warned.add((sysid, sender))
+                self._say(f"sysid {sysid} is bound to {_who(prev)}; positions for it from {_who(sender)} "
+                          "are quarantined (never tracked)")
+        return False
+
     def _message(self, data, i, flen, msgid, hlen, plen, version, t_ns, sender):
         sysid = data[i + 5] if version == 2 else data[i + 3]
         compid = data[i + 6] if version == 2 else data[i + 4]
         st = self.stats
-        prev = self.owner.get(sysid, sender)
-        if prev != sender:
-            st["sysid_collisions"] += 1
-        self.owner[sysid] = sender
+        if not self._bound(sysid, sender, t_ns, msgid):
+            return None
         p0 = i + hlen
         if msgid == MSG_HEARTBEAT:
             st["heartbeats"] += 1
-            pl = data[p0:p0 + plen] + bytes(_HB.size - plen) if plen < _HB.size else data[p0:p0 + _HB.size]
-            hb = _HB.unpack(pl)
+            hb = _HB.unpack(_payload(data, p0, plen, _HB.size))
             self.vehicles[sysid] = (hb[1], hb[2])
+            return None
+        if msgid == MSG_GPS_RAW_INT:
+            st["gps_raw"] += 1
+            self.gps_fix[sysid] = data[p0 + 28] if plen > 28 else 0
+            return None
+        if msgid in (MSG_HOME_POSITION, MSG_GPS_GLOBAL_ORIGIN):
+            lat, lon, alt = _LLA.unpack(_payload(data, p0, plen, _LLA.size))
+            if msgid == MSG_HOME_POSITION:
+                st["home_positions"] += 1
+                self.home[sysid] = (lat * 1e-7, lon * 1e-7, alt * 1e-3)
+            if (lat, lon) != (0, 0):
+                self.propose_origin(lat * 1e-7, lon * 1e-7, alt * 1e-3,
+                                    "home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin")
             return None
         if msgid != MSG_GLOBAL_POSITION_INT:
             st["other"] += 1
             return None
         st["positions"] += 1
-        pl = data[p0:p0 + plen] + bytes(_GPI_LEN - plen) if plen < _GPI_LEN else data[p0:p0 + _GPI_LEN]
-        tb, lat, lon, alt, rel, vx, vy, vz, hdg = _GPI.unpack(pl)
+        tb, lat, lon, alt, rel, vx, vy, vz, hdg = _GPI.unpack(_payload(data, p0, plen, _GPI_LEN))
         last = self.last_boot_ms.get(sysid)
         if last is not None and tb < last:
             st["restarts" if last - tb > self.restart_tolerance_ms else "out_of_order"] += 1
         self.last_boot_ms[sysid] = tb
+        lat_deg, lon_deg, alt_m = lat * 1e-7, lon * 1e-7, alt * 1e-3
+        if self.quality:
+            reason = None
+            if lat == 0 and lon == 0:
+                reason = "no_fix_zero"
+            elif self.gps_fix.get(sysid, _FIX_3D) < _FIX_3D:
+                reason = "no_fix_gps"
+            elif not (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000):
+                reason = "bad_latlon"
+            elif not self.alt_band_m[0] <= alt_m <= self.alt_band_m[1]:
+                reason = "bad_alt"
+            if reason is not None:
+                st[reason] += 1
+                return None
+        if self.first_fix is None:
+            self.first_fix = (lat_deg, lon_deg, alt_m)
+        if self.frame is None:
+            self.propose_origin(lat_deg, lon_deg, alt_m - rel * 1e-3, "first_fix")
+            if self.frame is None:  # an implausible home altitude: the fix's own
+                self.propose_origin(lat_deg, lon_deg, alt_m, "first_fix")
+        if self.frame is None:
+            return None
         p, v = gpi_to_enu(self.frame, lat, lon, alt, vx, vy, vz)
+        if not all(map(math.isfinite, p)):
+            st["non_finite"] += 1
+            return None
         return PositionReport(
-            sysid=sysid, compid=compid, t_ns=int(t_ns), time_boot_ms=tb,
-            lat_deg=lat * 1e-7, lon_deg=lon * 1e-7, alt_m=alt * 1e-3, relative_alt_m=rel * 1e-3,
+            sysid=sysid, compid=compid, t_ns=t_ns, time_boot_ms=tb,
+            lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m, relative_alt_m=rel * 1e-3,
             p_enu_m=np.array(p), v_enu_m_s=np.array(v),
             hdg_deg=None if hdg == HDG_UNKNOWN else hdg * 0.01,
             raw=data[i:i + flen], mavlink_version=version,
         )
 
 
+_NOBODY = object()
+_FIX_3D = 3  # GPS_FIX_TYPE_3D_FIX
+
+
+def _payload(data: bytes, p0: int, plen: int, size: int) -> bytes:
+    """The first `size` bytes of a payload, zero-padded (MAVLink2 trims trailing zeros)."""
+    return data[p0:p0 + plen] + bytes(size - plen) if plen < size else data[p0:p0 + size]
+
+
+def _plausible(lat: float, lon: float, alt: float, band: tuple[float, float]) -> bool:
+    return (all(map(math.isfinite, (lat, lon, alt))) and abs(lat) <= 90.0 and abs(lon) <= 180.0
+            and (lat, lon) != (0.0, 0.0) and band[0] <= alt <= band[1])
+
+
+def _who(sender) -> str:
+    if isinstance(sender, (tuple, list)):
+        return ":".join(str(x) for x in sender)
+    return "an unknown sender" if sender is None else str(sender)
+
+
+def _warn_stderr(text: str) -> None:
+    print(f"covert: warning: {text}", file=sys.stderr, flush=True)
+
+
 def decode(data: bytes, t_ns: int, origin: Origin = Origin()) -> list[PositionReport]:
-    """One-shot pure decode of a buffer (a fresh Decoder)."""
+    """One-shot pure decode of a buffer (a fresh Decoder, quality checks on)."""
     return Decoder(origin).feed(data, t_ns)

@@ -4,8 +4,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from link.codec import (Decoder, complete_prefix, decode, encode_frame, encode_global_position_int,
-                        encode_global_position_int_batch, encode_heartbeat, enu_to_gpi)
+from link.codec import (
+    Decoder,
+    complete_prefix,
+    decode,
+    encode_frame,
+    encode_global_position_int,
+    encode_global_position_int_batch,
+    encode_heartbeat,
+    enu_to_gpi,
+)
 from link.geodesy import EnuFrame, Origin, enu_to_geodetic, geodetic_to_enu
 from link.mav import mavlink
 
@@ -35,7 +43,7 @@ def _random_gpi_fields(rng, n):
 
 
 def test_frames_are_byte_identical_to_pymavlink(rng, origin):
-    for k in range(200):
+    for _ in range(200):
         sysid, seq = int(rng.integers(1, 256)), int(rng.integers(0, 256))
         p, v = rng.uniform(-1000, 1000, 3), rng.uniform(-40, 40, 3)
         tb = int(rng.integers(0, 2**32))
@@ -102,7 +110,7 @@ def test_fast_path_matches_pymavlink_parser(rng, origin):
         frames.append(msg.pack(_mav(int(k % 255 + 1), 1, k % 256), force_mavlink1=v1))
         version.append(1 if v1 else 2)
     ref = _pymavlink_parse(b"".join(frames))
-    dec = Decoder(origin)
+    dec = Decoder(origin, quality=False)  # the parser alone: these fields span every integer, absurd ones too
     ours = dec.feed(b"".join(frames), 0)
     assert len(ours) == len(ref) == len(frames)
     frame = EnuFrame(origin)
@@ -262,7 +270,7 @@ def test_round_trip_property(e, n, u, ve, vn, vu, lat, lon, version):
     """Any state within 20 km of any origin on Earth survives ENU -> frame -> ENU."""
     origin = Origin(lat, lon, 100.0)
     frame = encode_global_position_int(9, 77, [e, n, u], [ve, vn, vu], origin, mavlink_version=version)
-    (r,) = decode(frame, 0, origin)
+    (r,) = Decoder(origin, quality=False).feed(frame, 0)  # the codec alone: (0, 0) itself reads as "no fix"
     assert np.hypot(r.p_enu_m[0] - e, r.p_enu_m[1] - n) < 0.02
     assert abs(r.p_enu_m[2] - u) < 0.01
     assert np.linalg.norm(r.v_enu_m_s - [ve, vn, vu]) < 0.01
