@@ -1,0 +1,241 @@
+"""Unknown is not empty: a fail-safe wrapper around any allocator (fixed λ, adaptive, online).
+
+`FailSafeAllocator(inner).allocate_tick(t_ns, tracks, forecast, nodes) -> PowerPlan` is called
+every tick, also when there is no forecast. It remembers every UAV it has seen tracked: the last
+position heard (the track's estimate while the track is fresh), its time, its position spread
+and the highest speed seen for it. A UAV whose track is no longer fresh (coasting, silent longer
+than `stale_after_s`, or deleted by the tracker) is still there, somewhere in a ball that grows at
+its top speed v = max(vmax_m_s, speed_margin · highest speed seen) from where it was last heard:
+
+    d_n,k = max(0, |w_n − p_last| − r0 − v · (t + k·dt − t_last)),   r0 = pos_sigmas · σ_pos
+    P_n,k = min(P_max, P̃_det · max(d_n,k, min_alt_m − z_n)^η)
+
+(`min_alt_m`: the lowest altitude a UAV can fly at; None, the default: anywhere, down to the
+node). The plan is the elementwise minimum of the inner allocator's plan and these limits, so
+the nodes near where an unheard UAV may be go quiet while the far ones keep transmitting. A UAV is
+dropped only after `forget_s` without a fresh track, and never silently: `tick_stats["forgotten"]`
+names it on that tick and `stats["forgotten"]` counts it.
+
+The safe minimum is the power that is safe against a UAV anywhere the physics allows: P̃_det ·
+(min_alt_m − z_n)^η, i.e. 0 W with the default min_alt_m = None, which is also the ground node's
+own fallback (covert.cu.node.NodeConfig.safe_min_w = 0 W, "do not transmit"). Every node gets it
+
+- at start-up, before the picture is established (no UAV tracked yet, or fewer UAVs known than
+  `expect_uavs` when given): mode "startup";
+- while the CU is blind: no UAV has had a fresh report for longer than `blind_after_s` (the source
+  is lost: link loss, jamming, a stalled router), or there are no tracks at all: mode "blind".
+
+A UAV that is freshly tracked but whose forecast is not to be trusted gets its ball too, grown
+from its current track: missing from the forecast (no forecast this tick, or the predictor left it
+out), or a track still in its start-up phase ('tentative': its velocity is not known yet; e.g.
+the first second after a stall) unless trust_tentative=True. Modes: "normal" (the inner
+plan as is), "reach" (limited by some UAVs' balls), "startup", "blind". Each tick's `tick_stats`
+says which mode served it and why (mode, reason, blind, known, unheard: the UAVs not freshly
+heard, reach: the UAVs allocated by their balls, limited: node-steps the balls lowered,
+forgotten); `stats` counts ticks per mode and the UAVs forgotten. The loop puts them in `/cu/stats`; the plan's
+`allocator` stays the inner allocator's name.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from covert.power import ETA, P_DET_W, P_MAX_W, check_power_params, power_from_distance_w
+from covert.types import Nodes, PowerPlan
+
+MODES = ("normal", "reach", "startup", "blind")
+VMAX_M_S = 30.0
+FORGET_S = 300.0
+
+
+@dataclass
+class _Seen:
+    """What is remembered of one UAV: last fresh position (ENU m), its time (ns), its 1-σ position
+    spread (m) and the highest speed seen (m/s)."""
+
+    p_enu_m: np.ndarray
+    t_ns: int
+    sigma_m: float
+    v_seen_m_s: float
+
+
+def _fresh(track, t_ns: int, stale_after_s: float) -> bool:
+    if getattr(track, "status", "confirmed") == "coasting":
+        return False
+    last = int(getattr(track, "last_update_ns", 0) or 0)
+    return last <= 0 or (t_ns - last) * 1e-9 <= stale_after_s
+
+
+def safe_minimum_w(nodes: Nodes, min_alt_m: float | None = None, p_max_w: float = P_MAX_W,
+                   p_det_w: float = P_DET_W, eta: float = ETA) -> np.ndarray:
+    """(N,) watts safe against a UAV anywhere at or above `min_alt_m` (None: anywhere, so 0 W)."""
+    if min_alt_m is None:
+        return np.zeros(len(nodes))
+    d = np.maximum(float(min_alt_m) - nodes.p_enu_m[:, 2], 0.0)
+    return power_from_distance_w(d, p_max_w, p_det_w, eta)
+
+
+class FailSafeAllocator:
+    """Wraps `inner` (any allocator with `allocate(forecast, nodes)`); see the module docstring.
+
+    vmax_m_s: the least top speed assumed for an unheard UAV (m/s); speed_margin: factor on the
+    highest speed seen for it; forget_s: how long an unheard UAV is kept (s); expect_uavs: how many
+    UAVs must be known before the picture counts as established (None: one); blind_after_s: no
+    fresh report of any UAV for this long means the CU is blind (s); stale_after_s: a track not
+    updated for this long is not fresh (s); pos_sigmas: how many position σ of the last track
+    widen the ball; horizon_steps, dt_s: the plan's shape when there is no forecast.
+    """
+
+    def __init__(self, inner, *, vmax_m_s: float = VMAX_M_S, speed_margin: float = 1.5,
+                 forget_s: float = FORGET_S, expect_uavs: int | None = None, blind_after_s: float = 1.0,
+                 stale_after_s: float = 0.5, pos_sigmas: float = 3.0, min_alt_m: float | None = None,
+                 trust_tentative: bool = False, horizon_steps: int = 100, dt_s: float = 0.1):
+        checks = [
+            (np.isfinite(vmax_m_s) and vmax_m_s > 0, f"vmax must be a speed > 0 m/s, got {vmax_m_s}"),
+            (np.isfinite(speed_margin) and speed_margin >= 1, f"speed_margin must be >= 1, got {speed_margin}"),
+            (forget_s > 0, f"forget_s must be > 0 s, got {forget_s}"),
+            (expect_uavs is None or int(expect_uavs) >= 1, f"expect_uavs must be >= 1, got {expect_uavs}"),
+            (blind_after_s > 0, f"blind_after_s must be > 0 s, got {blind_after_s}"),
+            (stale_after_s > 0, f"stale_after_s must be > 0 s, got {stale_after_s}"),
+            (pos_sigmas >= 0, f"pos_sigmas must be >= 0, got {pos_sigmas}"),
+            (int(horizon_steps) >= 1 and dt_s > 0, f"horizon_steps >= 1 and dt_s > 0, got {horizon_steps}, {dt_s}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+        self.inner = inner
+        self.name = getattr(inner, "name", "allocator")
+        self.p_max_w = float(getattr(inner, "p_max_w", P_MAX_W))
+        self.p_det_w = float(getattr(inner, "p_det_w", P_DET_W))
+        self.eta = float(getattr(inner, "eta", ETA))
+        check_power_params(self.p_max_w, self.p_det_w, self.eta)
+        self.vmax_m_s, self.speed_margin = float(vmax_m_s), float(speed_margin)
+        self.forget_s, self.blind_after_s, self.stale_after_s = float(forget_s), float(blind_after_s), float(stale_after_s)
+        self.expect_uavs = None if expect_uavs is None else int(expect_uavs)
+        self.pos_sigmas, self.min_alt_m = float(pos_sigmas), min_alt_m
+        self.horizon_steps, self.dt_s = int(horizon_steps), float(dt_s)
+        self.trust_tentative = bool(trust_tentative)
+        self.seen: dict[int, _Seen] = {}
+        self.last_fresh_ns: int | None = None
+        self.stats: Counter = Counter({m: 0 for m in MODES} | {"forgotten": 0})
+        self.tick_stats: dict = {}
+
+    # --- what the CU saw ----------------------------------------------------------------------
+    def _remember(self, t_ns: int, tracks) -> tuple[set[int], set[int]]:
+        """Update the memory from the fresh tracks; (fresh UAVs, those of them to trust)."""
+        fresh: set[int] = set()
+        trusted: set[int] = set()
+        for tr in () if tracks is None else tracks.tracks:
+            if not _fresh(tr, t_ns, self.stale_after_s):
+                continue
+            uav = int(tr.uav)
+            p = np.asarray(tr.p_enu_m, float).reshape(3)
+            v = float(np.linalg.norm(np.asarray(tr.v_enu_m_s, float)))
+            cov = np.asarray(getattr(tr, "cov", np.zeros((6, 6))), float)
+            sigma = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))) if cov.shape[-1] >= 3 else 0.0
+            if not (np.all(np.isfinite(p)) and np.isfinite(v) and np.isfinite(sigma)):
+                continue  # a diverged track is not a fresh position
+            prev = self.seen.get(uav)
+            self.seen[uav] = _Seen(p.copy(), int(t_ns), sigma, max(v, prev.v_seen_m_s if prev else 0.0))
+            fresh.add(uav)
+            if self.trust_tentative or getattr(tr, "status", "confirmed") != "tentative":
+                trusted.add(uav)
+        if fresh:
+            self.last_fresh_ns = int(t_ns)
+        return fresh, trusted
+
+    def _forget(self, t_ns: int) -> list[int]:
+        gone = [u for u, s in self.seen.items() if (t_ns - s.t_ns) * 1e-9 > self.forget_s]
+        for u in gone:
+            del self.seen[u]
+        self.stats["forgotten"] += len(gone)
+        return sorted(gone)
+
+    def _mode(self, t_ns: int, tracks) -> tuple[str, str]:
+        if self.last_fresh_ns is None:
+            return "startup", "no UAV tracked yet"
+        if self.expect_uavs is not None and len(self.seen) < self.expect_uavs:
+            return "startup", f"{len(self.seen)} of {self.expect_uavs} expected UAVs known"
+        if tracks is None:
+            return "blind", "no tracks this tick"
+        quiet = (t_ns - self.last_fresh_ns) * 1e-9
+        if quiet > self.blind_after_s:
+            return "blind", f"no fresh report of any UAV for {quiet:.1f} s (> {self.blind_after_s:g} s)"
+        return "normal", ""
+
+    # --- limits -------------------------------------------------------------------------------
+    def reach_limits_w(self, nodes: Nodes, uavs, t0_ns: int, horizon_steps: int, dt_s: float) -> np.ndarray:
+        """(N, H) watts safe against the reachable balls of the remembered UAVs `uavs` at
+        t0 + k·dt (k = 1..H); P_max where `uavs` is empty."""
+        N, H = len(nodes), int(horizon_steps)
+        if not uavs:
+            return np.full((N, H), self.p_max_w)
+        s = [self.seen[u] for u in uavs]
+        p = np.stack([x.p_enu_m for x in s])  # (G, 3)
+        r0 = self.pos_sigmas * np.array([x.sigma_m for x in s])  # (G,)
+        v = np.maximum(self.vmax_m_s, self.speed_margin * np.array([x.v_seen_m_s for x in s]))
+        tau = (t0_ns - np.array([x.t_ns for x in s], dtype=np.int64))[:, None] * 1e-9 \
+            + np.arange(1, H + 1)[None] * dt_s  # (G, H) seconds since last heard
+        dist = np.linalg.norm(nodes.p_enu_m[:, None, :] - p[None], axis=-1)  # (N, G)
+        d = np.maximum(dist[:, :, None] - r0[None, :, None] - (v[:, None] * np.maximum(tau, 0.0))[None], 0.0)
+        d = d.min(axis=1)  # (N, H): the nearest point of the nearest ball
+        if self.min_alt_m is not None:
+            d = np.maximum(d, np.maximum(float(self.min_alt_m) - nodes.p_enu_m[:, 2], 0.0)[:, None])
+        return power_from_distance_w(d, self.p_max_w, self.p_det_w, self.eta)
+
+    def safe_minimum_w(self, nodes: Nodes) -> np.ndarray:
+        return safe_minimum_w(nodes, self.min_alt_m, self.p_max_w, self.p_det_w, self.eta)
+
+    # --- the verbs ----------------------------------------------------------------------------
+    def observe(self, t_ns: int, tracks) -> None:
+        """Pass the tick's tracks to an inner allocator that learns from them (covert.online)."""
+        if hasattr(self.inner, "observe"):
+            self.inner.observe(t_ns, tracks)
+
+    def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
+        """The one-verb Allocator form: without the tracks nothing is known to be heard, so the
+        plan is the safe minimum (fail safe). Use `allocate_tick`."""
+        return self.allocate_tick(int(forecast.t_ns), None, forecast, nodes)
+
+    def allocate_tick(self, t_ns: int, tracks, forecast, nodes: Nodes) -> PowerPlan:
+        """The plan for this tick: the inner plan limited by every UAV not freshly heard, or the
+        safe minimum at start-up and while blind. forecast may be None."""
+        t_ns = int(t_ns)
+        fresh, trusted = self._remember(t_ns, tracks)
+        forgotten = self._forget(t_ns)
+        mode, reason = self._mode(t_ns, tracks)
+        if forecast is not None:
+            t0, H, dt = int(forecast.t_ns), int(forecast.horizon_steps), float(forecast.dt_s)
+        else:
+            t0, H, dt = t_ns, self.horizon_steps, self.dt_s
+        lam, label, safe_w = None, self.name, None
+        unheard = sorted(set(self.seen) - fresh)
+        reach = sorted(set(self.seen) - (trusted & set(() if forecast is None else forecast.uav)))
+        limited = 0
+        if mode in ("startup", "blind"):
+            power = np.repeat(self.safe_minimum_w(nodes)[:, None], H, axis=1)
+        else:
+            if forecast is not None:
+                base = self.inner.allocate(forecast, nodes)
+                power, lam, label, safe_w = base.power_w, base.lambda_, base.allocator, base.safe_w
+            else:
+                power = np.full((len(nodes), H), self.p_max_w)
+            if reach:
+                lim = self.reach_limits_w(nodes, reach, t0, H, dt)
+                limited = int(np.count_nonzero(lim < power))
+                power = np.minimum(power, lim)
+                why = [f"not freshly heard: {unheard}"] if unheard else []
+                if len(reach) > len(unheard):
+                    why.append(f"forecast missing or untrusted: {sorted(set(reach) - set(unheard))}")
+                mode, reason = "reach", "reachable sets for " + "; ".join(why)
+        self.stats[mode] += 1
+        self.tick_stats = {"mode": mode, "reason": reason, "blind": mode == "blind", "known": len(self.seen),
+                           "unheard": unheard, "reach": reach, "limited": limited, "forgotten": forgotten}
+        return PowerPlan(t0, lam, nodes.ids, power, dt, label, safe_w)
+
+    def margin_record(self, t_ns: int) -> dict | None:
+        """The inner allocator's online margin (covert.online), if it has one."""
+        f = getattr(self.inner, "margin_record", None)
+        return None if f is None else f(t_ns)

@@ -1,0 +1,177 @@
+"""The fail-safe allocator (covert.failsafe) with the real tracker, predictors and allocators.
+
+`run_stream` is the CU's per-tick chain without the network: simulated truth -> radar model ->
+KalmanTracker -> predictor -> allocator, every plan scored against the *true* positions over its
+horizon (covert.detection on the 0.1 s grid). Telemetry can stop (a stall) while the UAVs fly on.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from covert.adaptive import AdaptiveAllocator, Margin
+from covert.detection import detected_run, power_fraction
+from covert.failsafe import FailSafeAllocator, safe_minimum_w
+from covert.power import FixedLambdaAllocator, safe_power_w
+from covert.types import Nodes
+from link.swarm import SwarmConfig, init_state, rollout
+from predict.registry import get_predictor
+from tracking.radar import RadarConfig, RadarModel, truth_reports
+from tracking.tracker import KalmanTracker, TrackerConfig
+from tracking.types import Track, TrackSet
+
+DT, H = 0.1, 100
+T0_NS = 1_000_000_000_000
+NODES = Nodes.uniform(25, 500.0, 3)
+
+
+def swarm_truth(seed: int, seconds: float, n_uavs: int = 4):
+    cfg = SwarmConfig(n_uavs=n_uavs)
+    p, v = rollout(cfg, init_state(cfg, [seed]), int(round(seconds / DT)) + H)
+    return p[0], v[0]  # (T, L, 3)
+
+
+def run_stream(truth_p, truth_v, allocator, heard=None, predictor="ct", nodes=NODES, sigma_m=5.0, seed=0,
+               n_ticks=None):
+    """Per tick: (t_s, plan, detected against truth, used power fraction, allocator tick_stats).
+    heard: (T,) or (T, L) bool, False where no report arrives (a stall, a UAV not yet heard)."""
+    T = truth_p.shape[0] - H
+    n_ticks = T if n_ticks is None else n_ticks
+    L = truth_p.shape[1]
+    heard = np.ones((T, L), bool) if heard is None else np.broadcast_to(np.asarray(heard, bool).reshape(T, -1), (T, L))
+    radar = RadarModel(RadarConfig(sigma_m=sigma_m, seed=seed))
+    tracker = KalmanTracker(TrackerConfig(sigma_m=max(sigma_m, 0.5)))
+    pred = get_predictor(predictor, n_uavs=truth_p.shape[1])
+    out = []
+    for i in range(n_ticks):
+        t_ns = T0_NS + int(round(i * DT * 1e9))
+        ids = np.flatnonzero(heard[i])
+        reps = truth_reports(t_ns, truth_p[i, ids], truth_v[i, ids], ids + 1)
+        tracks = tracker.step(t_ns, radar.observe(t_ns, reps))
+        fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)  # as the loop: empty (L = 0) without tracks
+        if hasattr(allocator, "observe"):
+            allocator.observe(t_ns, tracks)
+        if hasattr(allocator, "allocate_tick"):
+            plan = allocator.allocate_tick(t_ns, tracks, fc, nodes)
+        else:
+            plan = allocator.allocate(fc, nodes)
+        true = np.swapaxes(truth_p[i + 1:i + 1 + H], 0, 1)  # (L, H, 3) at t + k·dt
+        true_w = safe_power_w(nodes.p_enu_m, true)
+        det = bool(detected_run(true_w, plan.power_w, DT, 0.1))
+        frac = float(power_fraction(plan.power_w, true_w).mean())
+        out.append((i * DT, plan, det, frac, dict(getattr(allocator, "tick_stats", {}))))
+    return out
+
+
+def _track(uav, p, v=(20.0, 0.0, 0.0), t_ns=T0_NS, status="confirmed", last=None):
+    return Track(uav, t_ns, np.asarray(p, float), np.asarray(v, float), np.eye(6), 10.0, status,
+                 t_ns if last is None else last)
+
+
+def test_startup_gets_the_safe_minimum_until_the_picture_is_established():
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5), expect_uavs=2)
+    plan = fs.allocate_tick(T0_NS, TrackSet(T0_NS, ()), None, NODES)
+    assert fs.tick_stats["mode"] == "startup" and np.all(plan.power_w == 0.0)
+    assert plan.power_w.shape == (25, 100)
+    ts = TrackSet(T0_NS + 10**8, (_track(1, (250, 250, 100), t_ns=T0_NS + 10**8),))
+    plan = fs.allocate_tick(ts.t_ns, ts, None, NODES)
+    assert fs.tick_stats["mode"] == "startup" and "1 of 2" in fs.tick_stats["reason"]
+    assert np.all(plan.power_w == 0.0)
+    t = T0_NS + 2 * 10**8
+    ts = TrackSet(t, (_track(1, (250, 250, 100), t_ns=t), _track(2, (0, 0, 100), t_ns=t)))
+    plan = fs.allocate_tick(t, ts, None, NODES)
+    st = fs.tick_stats  # no forecast: both fresh UAVs are allocated by their reachable sets
+    assert st["mode"] == "reach" and st["reach"] == [1, 2] and st["unheard"] == []
+    assert plan.power_w.max() > 0  # ...and it is no longer the safe minimum
+
+
+def test_safe_minimum_respects_a_floor_altitude():
+    assert np.all(safe_minimum_w(NODES) == 0.0)
+    w = safe_minimum_w(NODES, min_alt_m=50.0)
+    assert np.allclose(w, 1e-6 * 50.0)  # P̃_det · 50 m at η = 1
+
+
+def test_unheard_uav_is_a_growing_ball_and_is_forgotten_loudly():
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5), vmax_m_s=30.0, forget_s=20.0, pos_sigmas=0.0)
+    node = Nodes((1, 2), np.array([[100.0, 0.0, 0.0], [1000.0, 0.0, 0.0]]))
+    ts = TrackSet(T0_NS, (_track(7, (0, 0, 0), v=(10, 0, 0)),))
+    fs.allocate_tick(T0_NS, ts, None, node)
+    t1 = T0_NS + 2 * 10**9  # 2 s later the track is gone (deleted)
+    plan = fs.allocate_tick(t1, TrackSet(t1, ()), None, node)
+    st = fs.tick_stats
+    assert st["mode"] == "blind"  # nothing fresh for 2 s > blind_after_s: the safe minimum
+    assert np.all(plan.power_w == 0.0)
+    fs2 = FailSafeAllocator(FixedLambdaAllocator(0.5), vmax_m_s=30.0, forget_s=20.0, pos_sigmas=0.0,
+                            blind_after_s=60.0)
+    fs2.allocate_tick(T0_NS, ts, None, node)
+    plan = fs2.allocate_tick(t1, TrackSet(t1, ()), None, node)
+    assert fs2.tick_stats["mode"] == "reach" and fs2.tick_stats["unheard"] == [7]
+    tk = 2.0 + np.arange(1, 101) * 0.1  # seconds since last heard at each step
+    expect_near = np.minimum(20.0, 1e-6 * np.maximum(100.0 - 30.0 * tk, 0.0))  # speed: max(30, 1.5·10)
+    expect_far = np.minimum(20.0, 1e-6 * np.maximum(1000.0 - 30.0 * tk, 0.0))
+    assert np.allclose(plan.power_w[0], expect_near) and np.allclose(plan.power_w[1], expect_far)
+    assert plan.power_w[0, -1] == 0.0  # the ball has reached the near node
+    t2 = T0_NS + 21 * 10**9
+    fs2.allocate_tick(t2, TrackSet(t2, ()), None, node)
+    assert fs2.tick_stats["forgotten"] == [7] and fs2.stats["forgotten"] == 1
+    assert fs2.tick_stats["known"] == 0
+
+
+def test_highest_speed_seen_sets_the_growth():
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5), vmax_m_s=5.0, speed_margin=2.0, pos_sigmas=0.0,
+                           blind_after_s=60.0)
+    node = Nodes((1,), np.array([[1000.0, 0.0, 0.0]]))
+    fs.allocate_tick(T0_NS, TrackSet(T0_NS, (_track(3, (0, 0, 0), v=(40, 0, 0)),)), None, node)
+    fs.allocate_tick(T0_NS + 10**8, TrackSet(T0_NS + 10**8, (_track(3, (4, 0, 0), v=(10, 0, 0),
+                                                                      t_ns=T0_NS + 10**8),)), None, node)
+    t = T0_NS + 10**9
+    coasting = TrackSet(t, (_track(3, (40, 0, 0), t_ns=t, status="coasting", last=T0_NS + 10**8),))
+    plan = fs.allocate_tick(t, coasting, None, node)
+    tk = 0.9 + np.arange(1, 101) * 0.1
+    assert np.allclose(plan.power_w[0], np.minimum(20.0, 1e-6 * (996.0 - 80.0 * tk)))  # 2 × 40 m/s, from x = 4
+
+
+def test_bad_parameters_are_refused_by_name():
+    with pytest.raises(ValueError, match="vmax"):
+        FailSafeAllocator(FixedLambdaAllocator(), vmax_m_s=0)
+    with pytest.raises(ValueError, match="forget_s"):
+        FailSafeAllocator(FixedLambdaAllocator(), forget_s=-1)
+    with pytest.raises(ValueError, match="expect_uavs"):
+        FailSafeAllocator(FixedLambdaAllocator(), expect_uavs=0)
+
+
+def test_allocate_without_tracks_fails_safe():
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5))
+    from predict.types import Forecast
+    fc = Forecast(T0_NS, "ct", DT, (1, 2, 3, 4), np.full((4, H, 3), 100.0))
+    assert np.all(fs.allocate(fc, NODES).power_w == 0.0) and fs.tick_stats["mode"] == "startup"
+
+
+@pytest.mark.parametrize("inner", ["fixed", "adaptive"])
+def test_telemetry_stall_no_plan_issued_while_blind_is_a_detection(inner):
+    """The issue's stall: telemetry stops at 15 s for 12 s while the swarm flies on. Without the
+    wrapper most plans after the stall are detections; with it none issued while blind or while a
+    UAV is unheard is, and power comes back once the UAVs are heard again."""
+    truth_p, truth_v = swarm_truth(2_000_123, 32.0)
+    T = truth_p.shape[0] - H
+    heard = np.ones((T, 4), bool)
+    heard[150:270] = False  # the stall: 15 s to 27 s
+    heard[:20, 3] = False  # UAV 4 is first heard at 2 s
+    make = (lambda: FixedLambdaAllocator(0.5)) if inner == "fixed" else (lambda: AdaptiveAllocator(Margin.linear()))
+    bare = run_stream(truth_p, truth_v, make(), heard)
+    safe = run_stream(truth_p, truth_v, FailSafeAllocator(make(), expect_uavs=4), heard)
+    after = [r for r in bare if 18.5 <= r[0] < 27.0]
+    if inner == "fixed":  # the bare allocator tells every node the sky is clear once tracks are deleted
+        assert sum(r[2] for r in after) > 0.5 * len(after)
+    modes = [r[4]["mode"] for r in safe]
+    assert set(modes[:20]) == {"startup"} and modes[20] != "startup"  # 4 UAVs expected
+    assert "blind" in modes and "reach" in modes
+    during = [r for r in safe if r[4]["mode"] in ("blind", "reach", "startup")]
+    assert len(during) > 90
+    assert not any(r[2] for r in during), [r[0] for r in during if r[2]]
+    blind = [r for r in safe if r[4]["mode"] == "blind"]
+    assert all(np.all(r[1].power_w == 0.0) for r in blind) and all(r[4]["blind"] for r in blind)
+    assert 15.9 <= blind[0][0] <= 16.3  # blind_after_s = 1 s after the last report
+    late = [r for r in safe if r[0] >= 29.0]
+    assert all(r[4]["mode"] == "normal" for r in late)
+    assert np.mean([r[3] for r in late]) > 0.2  # power is back after the stall
