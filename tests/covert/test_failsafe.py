@@ -166,8 +166,10 @@ def test_telemetry_stall_no_plan_issued_while_blind_is_a_detection(inner):
     modes = [r[4]["mode"] for r in safe]
     assert set(modes[:20]) == {"startup"} and modes[20] != "startup"  # 4 UAVs expected
     assert "blind" in modes and "reach" in modes
-    during = [r for r in safe if r[4]["mode"] in ("blind", "reach", "startup")]
-    assert len(during) > 90
+    # issued while blind, at start-up, or with every UAV allocated by its reachable set
+    during = [r for r in safe if r[4]["mode"] in ("blind", "startup")
+              or (r[4]["mode"] == "reach" and len(r[4]["reach"]) == r[4]["known"])]
+    assert len(during) > 130
     assert not any(r[2] for r in during), [r[0] for r in during if r[2]]
     blind = [r for r in safe if r[4]["mode"] == "blind"]
     assert all(np.all(r[1].power_w == 0.0) for r in blind) and all(r[4]["blind"] for r in blind)
