@@ -9,7 +9,8 @@ of sha256(secret_key + frame[:-6]) (the whole frame up to and including the time
 pymavlink's own `check_signature` stores the stream's timestamp *before* it compares the
 signature, so a single forged frame stamped an hour in the future makes every genuine frame for
 that hour look like a replay. `SigningVerifier.verify` compares the signature first and advances
-the stream's timestamp only for an authentic frame.
+the stream's timestamp only for an authentic frame; `check` + `commit` let a receiver advance it
+only for a frame it goes on to accept.
 """
 from __future__ import annotations
 
@@ -132,16 +133,23 @@ def frame_signature_fields(frame: bytes) -> tuple[int, int, int, int] | None:
 
 
 class SigningVerifier:
-    """Checks MAVLink2 signatures, one monotonic timestamp per stream (link_id, sysid, compid).
+    """Checks MAVLink2 signatures, one monotonic timestamp per stream (link_id, sysid, compid),
+    optionally split further by a `scope` the caller takes from the authenticated payload (the
+    ground node uses the CU's session, so a restarted CU whose clock stepped back starts afresh
+    while replays within a session stay rejected; see covert/cu/node.py).
 
-    `verify(frame)` returns one of `VERDICTS` and counts it in `stats`:
+    `verify(frame)` returns one of `VERDICTS`, counts it in `stats` and, for `ok`, advances the
+    stream's timestamp. `check(frame)` returns the verdict and a token without advancing
+    anything; `commit(token)` advances it later, for a caller that checks more (freshness,
+    addressing) before it accepts the frame, so that an authentic frame it rejects (one signed
+    an hour ahead by a CU whose clock jumped) moves nothing.
     - `unsigned`: a MAVLink1 frame, or a MAVLink2 frame without the signed flag;
     - `malformed`: the length does not match the header's payload length plus the signature block;
     - `bad_signature`: wrong key or altered bytes (stream state untouched);
     - `replayed`: authentic, but its timestamp is not newer than the stream's last one;
     - `stale`: authentic, first frame of a stream, but older than `new_stream_window_s` before
       the local clock (a recorded frame replayed to a freshly started receiver);
-    - `ok`: authentic and fresh; only then does the stream's timestamp advance.
+    - `ok`: authentic and fresh.
     """
 
     def __init__(self, key: bytes, new_stream_window_s: float = 60.0,
@@ -151,7 +159,7 @@ class SigningVerifier:
             raise ValueError(f"new_stream_window_s must be >= 0 s, got {new_stream_window_s}")
         self._window = int(new_stream_window_s * SIGNING_TICKS_PER_S)
         self._clock = clock
-        self.stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self.stream_timestamps: dict[tuple, int] = {}
         self.stats: Counter = Counter({v: 0 for v in VERDICTS})
 
     def signature_ok(self, frame: bytes) -> bool:
@@ -159,26 +167,46 @@ class SigningVerifier:
         digest = hashlib.sha256(self._key + bytes(frame[:-6])).digest()[:6]
         return hmac.compare_digest(digest, bytes(frame[-6:]))
 
-    def verify(self, frame: bytes) -> str:
-        verdict = self._verify(bytes(frame))
-        self.stats[verdict] += 1
+    def verify(self, frame: bytes, scope: object = None) -> str:
+        verdict, token = self.check(frame, scope)
+        if token is not None:
+            self.commit(token)
         return verdict
 
-    def _verify(self, frame: bytes) -> str:
+    def check(self, frame: bytes, scope: object = None) -> tuple[str, tuple | None]:
+        """(verdict, token): token is not None only for `ok`; pass it to `commit` to accept."""
+        verdict, token = self._check(bytes(frame), scope)
+        self.stats[verdict] += 1
+        return verdict, token
+
+    def commit(self, token: tuple) -> None:
+        """Advance the stream of an `ok` frame to its timestamp (never backwards)."""
+        stream, ts = token
+        if ts > self.stream_timestamps.get(stream, -1):
+            self.stream_timestamps[stream] = ts
+
+    def forget(self, scope: object) -> None:
+        """Drop the streams of one scope (the caller no longer tracks it)."""
+        for stream in [s for s in self.stream_timestamps if len(s) == 4 and s[3] == scope]:
+            del self.stream_timestamps[stream]
+
+    def _check(self, frame: bytes, scope: object) -> tuple[str, tuple | None]:
         if len(frame) < 3 or frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & IFLAG_SIGNED:
-            return UNSIGNED
+            return UNSIGNED, None
         if len(frame) != 10 + frame[1] + 2 + SIGNATURE_BLOCK_LEN:
-            return MALFORMED
+            return MALFORMED, None
         # Authenticity first: a forged frame must not touch any state.
         if not self.signature_ok(frame):
-            return BAD_SIGNATURE
-        sysid, compid, link_id, ts = frame_signature_fields(frame)
-        stream = (link_id, sysid, compid)
+            return BAD_SIGNATURE, None
+        fields = frame_signature_fields(frame)
+        if fields is None:  # shorter than a header and a signature block
+            return MALFORMED, None
+        sysid, compid, link_id, ts = fields
+        stream: tuple = (link_id, sysid, compid) if scope is None else (link_id, sysid, compid, scope)
         last = self.stream_timestamps.get(stream)
         if last is not None:
             if ts <= last:
-                return REPLAYED
+                return REPLAYED, None
         elif ts + self._window < signing_timestamp(self._clock()):
-            return STALE
-        self.stream_timestamps[stream] = ts
-        return OK
+            return STALE, None
+        return OK, (stream, ts)
