@@ -250,6 +250,11 @@ def _candidate(data: bytes, i: int, n: int):
     return (flen, msgid, hlen, plen, version, incompat, True)
 
 
+def count_frames(data: bytes) -> int:
+    """How many CRC-valid frames of known messages `data` holds (e.g. to tell a tlog from junk)."""
+    return sum(1 for _, c in _scan(data, len(data)) if c is not None and c[6])
+
+
 def _needed(data: bytes, i: int, n: int) -> int:
     """Bytes the frame starting at data[i] claims (12 when its header is not complete yet)."""
     if data[i] == MAGIC_V2:
@@ -337,7 +342,8 @@ class Decoder:
     (`center_m`, `center_m`, 0), i.e. the origin lies 250 m west and 250 m south of it (the default
     ground nodes then lie around the vehicle). Until the origin is known nothing is emitted (the
     first fix itself is emitted: it sets the origin). `propose_origin` takes a file source's
-    pre-scan; `first_fix` is (lat, lon, alt) of the first valid fix, None before it.
+    pre-scan; `first_fix` is (lat, lon, alt) of the first valid fix, None before it; `discovered`
+    maps each origin source seen to its first point (lat, lon, alt), whether or not it was used.
 
     Sender binding: a sysid is bound to the sender that first sent a frame for it. Frames for that
     sysid from any other sender are ignored (counted in `sysid_collisions`); their positions are
@@ -375,6 +381,7 @@ class Decoder:
         self.vehicles: dict[int, tuple[int, int]] = {}  # sysid -> (mav_type, autopilot) from HEARTBEAT
         self.gps_fix: dict[int, int] = {}  # sysid -> fix_type of its latest GPS_RAW_INT
         self.home: dict[int, tuple[float, float, float]] = {}  # sysid -> its latest HOME_POSITION
+        self.discovered: dict[str, tuple[float, float, float]] = {}  # the first point of each origin source
 
     # -- origin ----------------------------------------------------------------------------
     def propose_origin(self, lat_deg: float, lon_deg: float, alt_m: float, source: str) -> bool:
@@ -474,6 +481,8 @@ class Decoder:
                 st["home_positions"] += 1
                 self.home[sysid] = (lat * 1e-7, lon * 1e-7, alt * 1e-3)
             if (lat, lon) != (0, 0):
+                self.discovered.setdefault("home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin",
+                                           (lat * 1e-7, lon * 1e-7, alt * 1e-3))
                 self.propose_origin(lat * 1e-7, lon * 1e-7, alt * 1e-3,
                                     "home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin")
             return None
@@ -502,6 +511,7 @@ class Decoder:
                 return None
         if self.first_fix is None:
             self.first_fix = (lat_deg, lon_deg, alt_m)
+            self.discovered["first_fix"] = (lat_deg, lon_deg, alt_m - rel * 1e-3)
         if self.frame is None:
             self.propose_origin(lat_deg, lon_deg, alt_m - rel * 1e-3, "first_fix")
             if self.frame is None:  # an implausible home altitude: the fix's own

@@ -345,6 +345,26 @@ def read_log(path, topics=None, order: str = "log_time") -> Iterator[LogMessage]
                              f"try `covert recover {path}`") from None
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def log_header(path) -> tuple[str, str] | None:
+    """(profile, library) from an MCAP file's header record, or None when the file is no MCAP.
+    A CU log's profile is "covert"; another tool's log has its own (or "")."""
+    with _open_for_reading(path) as f:
+        head = f.read(8 + 9 + 4096)
+    if not head.startswith(MCAP_MAGIC) or len(head) < 8 + 9 + 4 or head[8] != 0x01:
+        return None
+    try:
+        (n,) = struct.unpack_from("<I", head, 17)
+        profile = head[21:21 + n].decode("utf-8", "replace")
+        (m,) = struct.unpack_from("<I", head, 21 + n)
+        library = head[25 + n:25 + n + m].decode("utf-8", "replace")
+    except struct.error:
+        return None
+    return profile, library
+
+
 def read_metadata(path) -> dict:
     """The effective configuration stored in a log (`covert.cu.config`), values JSON-decoded."""
     with _open_for_reading(path) as f:
