@@ -42,15 +42,27 @@ def read_checkpoint(path) -> dict:
         raise ValueError(f"checkpoint {path} is not a covert predictor checkpoint (missing {missing})")
     if ckpt["format_version"] != FORMAT_VERSION:
         raise ValueError(f"checkpoint {path} has format_version {ckpt['format_version']}, expected {FORMAT_VERSION}")
-    if ckpt["method"] not in RECIPES:
+    if ckpt["method"] not in RECIPES and ckpt["model_kind"] != "gkae_node":
         raise ValueError(f"checkpoint {path} holds unknown method {ckpt['method']!r}")
     return ckpt
 
 
-def load_predictor(path, n_uavs: int | None = None, dims: int | None = None) -> LearnedPredictor:
-    """Rebuild the predictor in `path`; refuse (ValueError) one made for other dims or another L."""
+def load_predictor(path, n_uavs: int | None = None, dims: int | None = None):
+    """Rebuild the predictor in `path`; refuse (ValueError) one made for other dims or another L.
+    An any-L checkpoint (model_kind "gkae_node", data dims and n_uavs "any") serves every L >= 1
+    and dims 2 and 3 (predict.gkae_any)."""
     ckpt = read_checkpoint(path)
     data = ckpt["data"]
+    if ckpt["model_kind"] == "gkae_node":
+        from predict.gkae_any import load_any
+        if dims is not None and int(dims) not in (2, 3):
+            raise ValueError(f"dims must be 2 or 3, got {dims}")
+        if n_uavs is not None and int(n_uavs) < 1:
+            raise ValueError(f"n_uavs must be >= 1, got {n_uavs}")
+        try:
+            return load_any(ckpt, path, dims)
+        except (RuntimeError, TypeError, KeyError) as e:
+            raise ValueError(f"checkpoint {path} does not rebuild its model: {e}") from e
     if dims is not None and int(data["dims"]) != int(dims):
         raise ValueError(f"checkpoint {path} was made for dims={data['dims']}, not dims={dims}")
     if n_uavs is not None and int(data["n_uavs"]) != int(n_uavs):

@@ -82,6 +82,28 @@ class EvalSet:
 TRACKER_NAME = "tracking.batch.track_runs"
 
 
+def _cat(parts: dict, k: str) -> np.ndarray:
+    return np.concatenate(parts[k])
+
+
+def _cat_opt(parts: dict, k: str) -> np.ndarray | None:
+    return np.concatenate(parts[k]) if parts[k] else None
+
+
+def _cut(parts: dict, p, v, tp, tv, k0, b_idx, W: int, H: int, F: int) -> None:
+    """Append the windows ending at ticks k0 of runs b_idx (true p, v; tracked tp, tv: (b, T, L, 3))."""
+    win = k0[:, None] + np.arange(-W + 1, 1)[None]  # (n, W)
+    fut = k0[:, None] + np.arange(1, H + 1)[None]  # (n, H)
+    parts["hp"].append(tp[b_idx[:, None], win])
+    parts["hv"].append(tv[b_idx[:, None], win])
+    parts["p0"].append(p[b_idx, k0])
+    parts["v0"].append(v[b_idx, k0])
+    parts["fp"].append(np.swapaxes(p[b_idx[:, None], fut], 1, 2))
+    if F:
+        tf = k0[:, None] + np.arange(1, F + 1)[None]
+        parts["tfp"].append(tp[b_idx[:, None], tf])
+        parts["tfv"].append(tv[b_idx[:, None], tf])
+
 
 def make_eval_set(swarm_cfg: SwarmConfig, seeds, sigma_m: float = 5.0, horizon_steps: int = 100,
                   window_steps: int = 8, t0_range_s=(5, 50), windows_per_run: int = 1,
@@ -109,7 +131,7 @@ def make_eval_set(swarm_cfg: SwarmConfig, seeds, sigma_m: float = 5.0, horizon_s
     W, H, F = window_steps, horizon_steps, track_future_steps
     t0_k = np.stack([np.random.default_rng([int(s), 17]).integers(lo_k, hi_k + 1, size=windows_per_run)
                      for s in seeds])  # (R, windows)
-    parts = {k: [] for k in ("hp", "hv", "p0", "v0", "fp", "tfp", "tfv")}
+    parts: dict[str, list] = {k: [] for k in ("hp", "hv", "p0", "v0", "fp", "tfp", "tfv")}
     chunks = range(0, len(seeds), _CHUNK)
     if progress:
         from tqdm import tqdm
@@ -124,25 +146,66 @@ def make_eval_set(swarm_cfg: SwarmConfig, seeds, sigma_m: float = 5.0, horizon_s
         else:
             tr = track_fn(p, dt, sigma_m, int(cs[0]) * 31 + 7)
             tp, tv = np.asarray(tr.p_enu_m), np.asarray(tr.v_enu_m_s)
-        b_idx = np.repeat(np.arange(len(cs)), windows_per_run)
-        k0 = ck.reshape(-1)
-        win = k0[:, None] + np.arange(-W + 1, 1)[None]  # (n, W)
-        fut = k0[:, None] + np.arange(1, H + 1)[None]  # (n, H)
-        parts["hp"].append(tp[b_idx[:, None], win])
-        parts["hv"].append(tv[b_idx[:, None], win])
-        parts["p0"].append(p[b_idx, k0])
-        parts["v0"].append(v[b_idx, k0])
-        parts["fp"].append(np.swapaxes(p[b_idx[:, None], fut], 1, 2))
-        if F:
-            tf = k0[:, None] + np.arange(1, F + 1)[None]
-            parts["tfp"].append(tp[b_idx[:, None], tf])
-            parts["tfv"].append(tv[b_idx[:, None], tf])
-    cat = lambda k: np.concatenate(parts[k]) if parts[k] else None  # noqa: E731
+        _cut(parts, p, v, tp, tv, ck.reshape(-1), np.repeat(np.arange(len(cs)), windows_per_run), W, H, F)
     return EvalSet(
-        hist_p=cat("hp"), hist_v=cat("hv"), true_p0=cat("p0"), true_v0=cat("v0"), future_p=cat("fp"),
+        hist_p=_cat(parts, "hp"), hist_v=_cat(parts, "hv"), true_p0=_cat(parts, "p0"), true_v0=_cat(parts, "v0"), future_p=_cat(parts, "fp"),
         seeds=np.repeat(seeds, windows_per_run), t0_s=t0_k.reshape(-1) * dt, dt_s=dt, sigma_m=float(sigma_m),
         swarm_cfg=swarm_cfg, tracker="truth" if truth_inputs else tracker_name,
-        track_future_p=cat("tfp"), track_future_v=cat("tfv"),
+        track_future_p=_cat_opt(parts, "tfp"), track_future_v=_cat_opt(parts, "tfv"),
         meta={"window_steps": W, "horizon_steps": H, "t0_range_s": list(t0_range_s),
+              "windows_per_run": windows_per_run, "n_runs": int(len(seeds))},
+    )
+
+
+# Off-swarm families (link.families): seed ranges that never meet the families' own tuning range
+# (1000-1999, used here for validation) or their held-out range (20000+, the test sets).
+FAMILY_TRAIN_SEED0 = 300_000
+FAMILY_VAL_SEED0 = 1000
+FAMILY_TEST_SEED0 = 20_000
+
+
+def family_seeds(split: str, n_runs: int, offset: int = 0) -> np.ndarray:
+    """Seeds of `n_runs` family runs of one split ('train' | 'val' | 'test'), from `offset` in it."""
+    base = {"train": FAMILY_TRAIN_SEED0, "val": FAMILY_VAL_SEED0, "test": FAMILY_TEST_SEED0}
+    if split not in base:
+        raise ValueError(f"split must be one of {sorted(base)}, got {split!r}")
+    cap = {"train": 600_000, "val": 1000, "test": 10_000}[split]
+    if n_runs < 1 or offset < 0 or offset + n_runs > cap:
+        raise ValueError(f"{split} family seeds: offset + n_runs must be in 1..{cap}, got {offset} + {n_runs}")
+    return base[split] + offset + np.arange(n_runs, dtype=np.int64)
+
+
+def make_family_set(family: str, seeds, n_uavs: int, dims: int = 3, sigma_m: float = 5.0,
+                    horizon_steps: int = 100, window_steps: int = 8, t0_range_s=(5, 50),
+                    windows_per_run: int = 1, track_future_steps: int = 0, dt_s: float = 0.1) -> EvalSet:
+    """`make_eval_set` for a path family of link.families (circles, figure_eights, waypoints,
+    loiter, near_hover, swarm): the same radar model, tracker and windowing; `swarm_cfg` of the
+    result only records L, dims and dt (the vehicles do not fly the swarm rule)."""
+    from link.families import FAMILIES, family_batch
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; expected one of {', '.join(FAMILIES)}")
+    seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
+    if seeds.ndim != 1 or len(seeds) == 0:
+        raise ValueError("seeds must be a non-empty 1-D sequence of ints")
+    W, H, F = window_steps, horizon_steps, track_future_steps
+    lo_k, hi_k = int(round(t0_range_s[0] / dt_s)), int(round(t0_range_s[1] / dt_s))
+    if lo_k < W - 1 or hi_k < lo_k:
+        raise ValueError(f"t0_range_s {t0_range_s} must satisfy {(W - 1) * dt_s} <= lo <= hi")
+    t0_k = np.stack([np.random.default_rng([int(s), 19]).integers(lo_k, hi_k + 1, size=windows_per_run)
+                     for s in seeds])
+    parts: dict = {k: [] for k in ("hp", "hv", "p0", "v0", "fp", "tfp", "tfv")}
+    duration = (int(t0_k.max()) + max(H, F)) * dt_s
+    for c0 in range(0, len(seeds), _CHUNK):
+        cs, ck = seeds[c0:c0 + _CHUNK], t0_k[c0:c0 + _CHUNK]
+        _, p, v = family_batch(family, cs, n_uavs, duration, dt_s, dims)
+        tr = track_runs(p, dt_s, sigma_m, int(cs[0]) * 31 + 11)
+        _cut(parts, p, v, np.asarray(tr.p_enu_m), np.asarray(tr.v_enu_m_s), ck.reshape(-1),
+             np.repeat(np.arange(len(cs)), windows_per_run), W, H, F)
+    return EvalSet(
+        hist_p=_cat(parts, "hp"), hist_v=_cat(parts, "hv"), true_p0=_cat(parts, "p0"), true_v0=_cat(parts, "v0"), future_p=_cat(parts, "fp"),
+        seeds=np.repeat(seeds, windows_per_run), t0_s=t0_k.reshape(-1) * dt_s, dt_s=dt_s, sigma_m=float(sigma_m),
+        swarm_cfg=SwarmConfig(n_uavs=n_uavs, dims=dims, dt_s=dt_s), tracker=TRACKER_NAME,
+        track_future_p=_cat_opt(parts, "tfp"), track_future_v=_cat_opt(parts, "tfv"),
+        meta={"family": family, "window_steps": W, "horizon_steps": H, "t0_range_s": list(t0_range_s),
               "windows_per_run": windows_per_run, "n_runs": int(len(seeds))},
     )

@@ -141,3 +141,123 @@ class GKAE(nn.Module):
         if steps is not None:
             zs = zs[:, steps]
         return self.decode_graph(self.koopman_decoder(zs))
+
+
+# --------------------------------------------------------------------------------------------
+# One model for any L: the Koopman part per node with shared blocks (compositional Koopman,
+# Li et al., ICLR 2020). Node features are translation-invariant (velocity and the window's own
+# offsets); where the UAVs are relative to each other enters as edge features r_ij = p_j − p_i.
+#
+# x (B, L, F), a (B, L, L), r (B, L, L, d) (relative positions / EDGE_SCALE_M)
+#   -> SAGE layer 1 with edge messages: h_i = W_s x_i + mean_{j∈N(i)} φ([x_j, r_ij, |r_ij|]), ELU
+#   -> SAGE layer 2 (as DenseSAGE), ELU                                    h   (B, L, G)
+#   -> Koopman encoder per node: 3 FC layers, tanh                          z_i (B, L, M)
+#   -> one step: z_i' = K_self z_i + K_nbr mean_{j∈N(i)} z_j + K_pool mean_j z_j (graph at t)
+#   -> Koopman decoder per node: 3 FC layers, tanh; graph decoder as GKAE  y (B, H, L, out_dims)
+# Every weight is shared across nodes, so one set of weights serves any L (L = 1: no neighbours).
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NodeGkaeConfig:
+    in_features: int = 45
+    out_dims: int = 3
+    rel_dims: int = 3
+    graph_hidden: int = 32
+    koopman_hidden: int = 96
+    latent: int = 32
+    decoder_hidden: int = 32
+    decoder_layers: int = 3
+    pool: bool = True  # the pooled swarm term K_pool · mean_j z_j
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class EdgeSAGE(nn.Module):
+    """x_i' = W_s x_i + mean_{j∈N(i)} φ([x_j, r_ij, |r_ij|]) + b, φ a 2-layer ELU MLP."""
+
+    def __init__(self, in_ch: int, rel_dims: int, out_ch: int) -> None:
+        super().__init__()
+        self.lin_self = nn.Linear(in_ch, out_ch)
+        self.msg = _mlp([in_ch + rel_dims + 1, out_ch, out_ch], nn.ELU)
+
+    def forward(self, x, a, r):
+        B, L, _ = x.shape
+        xj = x[:, None, :, :].expand(B, L, L, x.shape[-1])
+        m = self.msg(torch.cat([xj, r, torch.linalg.vector_norm(r, dim=-1, keepdim=True)], -1))  # (B, L, L, C)
+        deg = a.sum(-1, keepdim=True).clamp(min=1.0)
+        return self.lin_self(x) + torch.einsum("bij,bijc->bic", a, m) / deg
+
+
+class NodeGKAE(nn.Module):
+    """The per-node graph Koopman autoencoder: see the block comment above."""
+
+    def __init__(self, cfg: NodeGkaeConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        G, Hk, M = cfg.graph_hidden, cfg.koopman_hidden, cfg.latent
+        self.sage1 = EdgeSAGE(cfg.in_features, cfg.rel_dims, G)
+        self.sage2 = DenseSAGE(G, G)
+        self.koopman_encoder = _mlp([G, Hk, Hk, M], nn.Tanh)
+        self.K_self = nn.Parameter(torch.eye(M) * 0.9 + 0.01 * torch.randn(M, M))
+        self.K_nbr = nn.Parameter(0.01 * torch.randn(M, M))
+        self.K_pool = nn.Parameter(0.01 * torch.randn(M, M)) if cfg.pool else None
+        self.koopman_decoder = _mlp([M, Hk, Hk, G], nn.Tanh)
+        self.graph_decoder = _mlp([G] + [cfg.decoder_hidden] * cfg.decoder_layers + [cfg.out_dims], nn.ELU)
+
+    def embed(self, x, a, r):
+        return F.elu(self.sage2(F.elu(self.sage1(x, a, r)), a))  # (B, L, G)
+
+    def koopman_blocks(self) -> list[torch.Tensor]:
+        """[K_self, K_nbr(, K_pool)] scaled together so the sum of their spectral norms is <= 1:
+        the graph operator then has norm <= 1 (mean aggregation is an average), and its
+        100-step power stays bounded."""
+        ks = [self.K_self, self.K_nbr] + ([self.K_pool] if self.K_pool is not None else [])
+        total = sum(torch.linalg.matrix_norm(k, 2) for k in ks)
+        scale = torch.clamp(total, min=1.0)
+        return [k / scale for k in ks]
+
+    def advance(self, z, a, n_steps: int, steps=None):
+        """z (B, L, M), a (B, L, L) -> (B, n_steps + 1, L, M): the graph Koopman operator applied
+        k = 0..n_steps times (the graph held at the one of time t); with `steps` (sorted, unique)
+        only those k, (B, len(steps), L, M)."""
+        ks = self.koopman_blocks()
+        an = a / a.sum(-1, keepdim=True).clamp(min=1.0)
+        B, L, M = z.shape
+        if not torch.is_grad_enabled() and L * M <= 512:
+            # inference on a small graph: one (L·M)² operator, one matmul per step
+            T = torch.einsum("bij,mn->bimjn", torch.eye(L).expand(B, L, L), ks[0].t())
+            T = T + torch.einsum("bij,mn->bjmin", an, ks[1].t())
+            if len(ks) > 2:
+                T = T + torch.einsum("bij,mn->bimjn", torch.full((B, L, L), 1.0 / L), ks[2].t())
+            T = T.reshape(B, L * M, L * M)
+            zs = [z.reshape(B, 1, L * M)]
+            for _ in range(n_steps):
+                zs.append(torch.bmm(zs[-1], T))
+            out = torch.cat(zs, 1).view(B, n_steps + 1, L, M)
+            return out if steps is None else out[:, torch.as_tensor(steps)]
+        Kst, Knt = ks[0].t(), ks[1].t()
+        Kpt = ks[2].t() if len(ks) > 2 else None
+        keep = None if steps is None else set(int(k) for k in steps)
+        zk, zs = z, [z] if keep is None or 0 in keep else []
+        for k in range(1, n_steps + 1):
+            if L <= 8:  # many tiny graphs: a broadcast sum beats bmm's per-matrix loop
+                nb = (an[..., None] * zk[:, None]).sum(2)
+            else:
+                nb = torch.bmm(an, zk)
+            nxt = zk @ Kst + nb @ Knt
+            if Kpt is not None:
+                nxt = nxt + zk.mean(1, keepdim=True) @ Kpt
+            zk = nxt
+            if keep is None or k in keep:
+                zs.append(zk)
+        return torch.stack(zs, 1)
+
+    def forward(self, x, a, r, n_steps: int, steps=None):
+        """Outputs y (B, len(steps), L, out_dims) at the given steps (default 0..n_steps)."""
+        z = self.koopman_encoder(self.embed(x, a, r))
+        if steps is not None:
+            steps = sorted(set(int(k) for k in steps))
+        zs = self.advance(z, a, n_steps, steps)
+        return self.graph_decoder(self.koopman_decoder(zs))

@@ -16,6 +16,7 @@ FORECAST_SCHEMA = {
         "uav": {"type": "array", "items": {"type": "integer"}},
         "p_enu_m": {"type": "array"},
         "spread_m": {"type": ["array", "null"]},
+        "served": {"type": "array", "items": {"type": "string"}},
     },
 }
 
@@ -26,6 +27,9 @@ class Forecast:
 
     p_enu_m: (L, H, 3) ENU metres, UAVs in the order of `uav` (sysids).
     spread_m: optional (L, H) one-sigma position spread in metres.
+    served: optional, per UAV (in the order of `uav`) the name of the candidate that made its
+    forecast, for a predictor that picks per UAV (predict.guard); None for a single model. It is
+    written to JSON only when set, so records without it read back as before.
     """
 
     t_ns: int
@@ -34,6 +38,7 @@ class Forecast:
     uav: tuple[int, ...]
     p_enu_m: np.ndarray
     spread_m: np.ndarray | None = None
+    served: tuple[str, ...] | None = None
 
     topic = "/forecast"
     schema_name = "covert.Forecast"
@@ -44,7 +49,7 @@ class Forecast:
         return int(self.p_enu_m.shape[1])
 
     def to_json(self) -> dict:
-        return {
+        d = {
             "t_ns": int(self.t_ns),
             "predictor": self.predictor,
             "dt_s": float(self.dt_s),
@@ -52,13 +57,20 @@ class Forecast:
             "p_enu_m": np.round(np.asarray(self.p_enu_m, float), 4).tolist(),
             "spread_m": None if self.spread_m is None else np.round(np.asarray(self.spread_m, float), 4).tolist(),
         }
+        if self.served is not None:
+            d["served"] = [str(s) for s in self.served]
+        return d
 
     @classmethod
     def from_json(cls, d: dict) -> Forecast:
         p = np.asarray(d["p_enu_m"], float).reshape(len(d["uav"]), -1, 3)
         s = d.get("spread_m")
+        served = d.get("served")
+        if served is not None and len(served) != len(d["uav"]):
+            raise ValueError(f"forecast 'served' has {len(served)} names for {len(d['uav'])} UAVs")
         return cls(int(d["t_ns"]), d["predictor"], float(d["dt_s"]), tuple(int(u) for u in d["uav"]), p,
-                   None if s is None else np.asarray(s, float).reshape(p.shape[:2]))
+                   None if s is None else np.asarray(s, float).reshape(p.shape[:2]),
+                   None if served is None else tuple(str(x) for x in served))
 
 
 @runtime_checkable
