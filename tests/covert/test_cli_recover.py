@@ -73,3 +73,55 @@ def test_sigterm_ends_a_live_run_cleanly(tmp_path):
     assert b"covert run: summary" in out
     (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]  # a finished file: no recover needed
     assert summary["interrupted"] is True and summary["ticks"] > 10
+
+
+# ---------------------------------------------------------------- damaged logs, bad outputs (issue 13)
+
+def _damaged_log(tmp_path):
+    from tests.link.test_mcap_damage import damage, make_log
+    good = make_log(tmp_path / "good.mcap")
+    return good, damage(good, tmp_path / "damaged.mcap", 0.5)
+
+
+def _cli(capsys, *argv):
+    from covert.cu.cli import main
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("command", ["replay", "evaluate"])
+def test_replay_and_evaluate_of_a_damaged_log_are_one_line(tmp_path, capsys, command):
+    _, bad = _damaged_log(tmp_path)
+    extra = ["--log", str(tmp_path / "replayed.mcap")] if command == "replay" else []
+    rc, out, err = _cli(capsys, command, str(bad), *extra)
+    assert rc == 2, (out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "damaged" in lines[0] and "covert recover" in lines[0], err
+    assert "Traceback" not in err + out
+
+
+def test_recover_skips_the_damaged_chunk_and_goes_on(tmp_path, capsys):
+    good, bad = _damaged_log(tmp_path)
+    rc, out, err = _cli(capsys, "recover", str(bad), "--out", str(tmp_path / "rec.mcap"))
+    assert rc == 0, err
+    assert "skipped 1 damaged stretch" in out
+    n_good = sum(1 for _ in read_log(good))
+    assert n_good - 120 <= sum(1 for _ in read_log(tmp_path / "rec.mcap")) < n_good
+
+
+def test_recover_refusals_are_one_line_and_exit_2(tmp_path, capsys):
+    txt = tmp_path / "notes.txt"
+    txt.write_text("not a log\n")
+    good, _ = _damaged_log(tmp_path)
+    size = os.path.getsize(good)
+    link = tmp_path / "link.mcap"
+    link.symlink_to(good)
+    for argv, says in ((["recover", str(txt)], "not an MCAP log"),
+                       (["recover", str(good), "--out", "/"], "is a folder"),
+                       (["recover", str(good), "--out", str(link)], "different file from the input"),
+                       (["recover", str(link), "--out", str(good)], "different file from the input"),
+                       (["recover", str(tmp_path / "missing.mcap")], "no log at")):
+        rc, out, err = _cli(capsys, *argv)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and says in err, (argv, out, err)
+    assert os.path.getsize(good) == size and sum(1 for _ in read_log(good)) > 0
