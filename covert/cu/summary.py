@@ -4,234 +4,97 @@
 feed it the very records they log; `covert evaluate` feeds it the log), so the live summary and
 the offline evaluation agree by construction. Figures:
 
-- frames in (datagrams on /mavlink/in), decoder frames / positions / rejected (last /cu/stats);
+- datagrams in (/mavlink/in), and what the decoder made of them (last /cu/stats), in counts that
+  add up: frames = positions + heartbeats + GPS_RAW_INT + HOME_POSITION + other message types +
+  frames from a second sender of a sysid; positions = reports used + no fix + implausible + not
+  placed (before the origin was known);
 - UAVs tracked (at the end, the most at once, every sysid ever tracked);
-- tracking RMSE (m) of /tracks against /truth interpolated to the tick time, after `warmup_s`;
-- forecast error ε_mean (m², mean over UAVs and the H steps, DESIGN.md's metric) of each /forecast
-  against /truth at t + k·dt, or, in a log without truth, against the later /tracks;
-- P_det: the fraction of ticks whose /power plan is detected (any node, any step; on the paper's
-  1 s grid and on the 0.1 s plan grid), with the truly safe power from the same reference
-  positions (covert.power.safe_power_w), and the mean used power fraction
-  (covert.detection.power_fraction: min(P_tx, P_true)/P_true);
+- the reference (`reference`): where the UAVs really were. The simulated `/truth` when the stream
+  has it ("truth"), else the vehicles' own reports ("reports": the raw fixes `/uav/<sysid>/fix`, or
+  positions re-decoded from `/mavlink/in` with `reports_from="mavlink"`), never the CU's own
+  tracks unless a log holds neither ("tracks", flagged: it understates every error);
+- tracking RMSE (m) of /tracks against the reference at the tick time, after `warmup_s`;
+- forecast error ε_mean (m², `eps_mean_m2`): the paper's, as in predict.metrics: per forecast the
+  mean over its UAVs of the squared 3D error, averaged over the whole seconds Δt = 1..10 s of the
+  horizon, then over forecasts; `eps_by_step_m2` keeps every 0.1 s step for the plot;
+- P_det: the fraction of plans detected (any node, any step; on the paper's 1 s grid and on the
+  0.1 s plan grid) against the truly safe power at the reference positions
+  (covert.power.safe_power_w), and the mean used power fraction (covert.detection.power_fraction);
 - tick latency p50/p99 (ms, /cu/stats total) and the predictor that served each tick.
 
-A forecast or plan is scored once the reference stream has passed the end of its horizon, so
-the last H seconds of a run are not scored (`*_ticks` say how many were).
+A forecast or plan is scored once the reference has passed the end of its horizon, so the last H
+seconds of a run are not scored (`*_ticks` say how many were; `unscored`: those the reference
+never covered). Memory is bounded (covert.cu.scoring): what waits to be scored advances on time
+as well as on the reference, and the plot's paths are thinned past `MAX_PATH_POINTS` per UAV.
 """
 from __future__ import annotations
 
+from array import array
 from collections import Counter, deque
 
 import numpy as np
 
-REF_MAX_GAP_S = 0.5  # reference samples further apart than this are not interpolated across
+from covert.cu.scoring import STALE_S, FixRef, FrameRef, Scorer, parse_origin
+from link.codec import Decoder
+from link.geodesy import Origin
+
+MAX_PATH_POINTS = 5000  # per UAV in the plot's paths; past it every other point is dropped
+KEPT_FORECASTS = 60  # forecasts kept for the plot (one every 10 s, the latest)
+REFERENCE_NOTE = {
+    "truth": "simulated truth",
+    "reports": "the vehicles' own reports (raw fixes)",
+    "tracks": "the CU's own tracks (no truth, no reports in the stream: understates every error)",
+}
+QUALITY_KEYS = ("no_fix_zero", "no_fix_gps", "bad_latlon", "bad_alt", "non_finite")
 
 
-class _Ref:
-    """Reference positions (truth or tracks) over time, for interpolation: a buffer of frames
-    (t_ns, every UAV's position or NaN where a UAV was absent), trimmed as scoring moves on."""
-
-    def __init__(self, keep_s: float):
-        self.keep_ns = int(keep_s * 1e9)
-        self.col: dict[int, int] = {}  # sysid -> column
-        self._t = np.zeros(64, np.int64)
-        self._p = np.full((64, 4, 3), np.nan)
-        self._a = 0  # first live frame
-        self._n = 0  # one past the last frame
-        self.latest_ns: int | None = None
-        self.version = 0  # changes with every add and trim (for caches of interpolated values)
-
-    def add(self, t_ns: int, uavs, p) -> None:
-        p = np.asarray(p, float).reshape(-1, 3)
-        for u in uavs:
-            if int(u) not in self.col:
-                self.col[int(u)] = len(self.col)
-        if len(self.col) > self._p.shape[1]:
-            grown = np.full((self._p.shape[0], max(2 * self._p.shape[1], len(self.col)), 3), np.nan)
-            grown[:, :self._p.shape[1]] = self._p
-            self._p = grown
-        if self._n == len(self._t):  # full: drop trimmed frames, grow if still needed
-            live = self._n - self._a
-            cap = max(64, 2 * live) if live > len(self._t) // 2 else len(self._t)
-            t, pp = np.zeros(cap, np.int64), np.full((cap,) + self._p.shape[1:], np.nan)
-            t[:live], pp[:live] = self._t[self._a:self._n], self._p[self._a:self._n]
-            self._t, self._p, self._a, self._n = t, pp, 0, live
-        row = self._p[self._n]
-        row[:] = np.nan
-        if len(uavs):
-            row[[self.col[int(u)] for u in uavs]] = p
-        self._t[self._n] = int(t_ns)
-        self._n += 1
-        self.version += 1
-        self.latest_ns = t_ns if self.latest_ns is None else max(self.latest_ns, t_ns)
-
-    def trim(self, before_ns: int) -> None:
-        """Forget frames older than `before_ns`, keeping the last one before it (to interpolate from)."""
-        k = int(np.searchsorted(self._t[self._a:self._n], before_ns, side="left"))
-        self._a = min(self._a + max(k - 1, 0), self._n)
-        self.version += 1
-
-    def uavs(self) -> list[int]:
-        return sorted(self.col)
-
-    def at_many(self, uavs, t_ns) -> np.ndarray:
-        """(len(uavs), K, 3) positions at times t_ns (K,); NaN where a UAV is absent or the time is
-        not bracketed by two frames at most REF_MAX_GAP_S apart (or hit exactly)."""
-        q = np.asarray(t_ns, np.int64)
-        out = np.full((len(uavs), len(q), 3), np.nan)
-        ts = self._t[self._a:self._n]
-        if len(ts) == 0 or len(uavs) == 0:
-            return out
-        cols = np.array([self.col.get(int(u), -1) for u in uavs])
-        known = cols >= 0
-        if not known.any():
-            return out
-        ps = self._p[self._a:self._n][:, cols[known]]  # (T, U', 3)
-        i0 = np.searchsorted(ts, q, side="right") - 1
-        c0 = np.clip(i0, 0, len(ts) - 1)
-        c1 = np.clip(i0 + 1, 0, len(ts) - 1)
-        exact = (i0 >= 0) & (ts[c0] == q)
-        between = (i0 >= 0) & (i0 + 1 < len(ts)) & ((ts[c1] - ts[c0]) <= REF_MAX_GAP_S * 1e9)
-        w = ((q - ts[c0]) / np.maximum(ts[c1] - ts[c0], 1)).astype(float)[None, :, None]
-        p0 = ps[c0].transpose(1, 0, 2)  # (U', K, 3)
-        p1 = ps[c1].transpose(1, 0, 2)
-        val = np.where(exact[None, :, None], p0, p0 * (1 - w) + p1 * w)
-        val[:, ~(exact | between)] = np.nan
-        out[known] = val
-        return out
-
-    def at(self, uav: int, t_ns) -> np.ndarray:
-        """(K, 3) positions of one UAV at times t_ns (K,) (see at_many)."""
-        return self.at_many([uav], t_ns)[0]
+def is_fix_topic(topic: str) -> bool:
+    return topic.startswith("/uav/") and topic.endswith("/fix")
 
 
-class _Scorer:
-    """Scores forecasts and plans against one reference stream (truth or tracks)."""
+class _Paths(dict):
+    """sysid -> list of [x, y] (what covert.cu.plots draws), thinned to at most MAX_PATH_POINTS."""
 
-    def __init__(self, cfg: dict, horizon_s: float):
-        self.ref = _Ref(keep_s=horizon_s + 2.0)
-        self.cfg = cfg
-        self.pending: deque = deque()  # (t_end_ns, kind, t_ns, payload)
-        self.eps_sum = 0.0
-        self.eps_n = 0
-        self.eps_by_step: np.ndarray | None = None
-        self.eps_by_step_n = 0
-        self.det_01 = 0
-        self.det_1s = 0
-        self.det_n = 0
-        self.frac_sum = 0.0
-        self.frac_n = 0
-        self._at_cache = None
-        self._pos_cache = None
+    def __init__(self) -> None:
+        super().__init__()
+        self._stride: dict[int, int] = {}
+        self._seen: dict[int, int] = {}
 
-    def push(self, kind: str, t_ns: int, payload: dict, nodes) -> None:
-        if kind == "power":
-            pw = payload["power_w"]
-            h = len(pw[0]) if len(pw) else 0
-        else:
-            h = len(payload["p_enu_m"][0]) if len(payload["uav"]) else 0  # (L, H, 3)
-        t_end = t_ns + int(round(h * float(payload.get("dt_s", 0.1)) * 1e9))
-        self.pending.append((t_end, kind, t_ns, payload, nodes))
-
-    def advance(self) -> None:
-        lt = self.ref.latest_ns
-        while self.pending and lt is not None and self.pending[0][0] <= lt:
-            _, kind, t_ns, payload, nodes = self.pending.popleft()
-            if kind == "forecast":
-                self._forecast(t_ns, payload)
-            elif nodes is not None:
-                self._power(t_ns, payload, nodes)
-        oldest = self.pending[0][2] if self.pending else lt
-        if oldest is not None:
-            self.ref.trim(oldest - int(1e9))
-
-    def _times(self, t_ns, h, dt_s):
-        return t_ns + np.round(np.arange(1, h + 1) * dt_s * 1e9).astype(np.int64)
-
-    def _ref_at(self, t_ns, h, dt_s, uavs=None) -> np.ndarray:
-        """(len(uavs), h, 3) reference positions at t_ns + k·dt_s, k = 1..h (every reference UAV,
-        sorted, when uavs is None). A tick's forecast and plan are scored back to back against
-        the same reference, so the interpolation of every UAV is made once and shared."""
-        key = (t_ns, h, dt_s, self.ref.version)
-        if self._at_cache is None or self._at_cache[0] != key:
-            all_uavs = self.ref.uavs()
-            self._at_cache = (key, {u: i for i, u in enumerate(all_uavs)},
-                              self.ref.at_many(all_uavs, self._times(t_ns, h, dt_s)))
-        _, index, at = self._at_cache
-        if uavs is None:
-            return at
-        out = np.full((len(uavs), h, 3), np.nan)
-        rows = [(k, index[int(u)]) for k, u in enumerate(uavs) if int(u) in index]
-        if rows:
-            dst, src = zip(*rows)
-            out[list(dst)] = at[list(src)]
-        return out
-
-    def _forecast(self, t_ns, d) -> None:
-        uav = list(d["uav"])
-        if not uav:
+    def append(self, u: int, xy) -> None:
+        k = self._seen.get(u, 0)
+        self._seen[u] = k + 1
+        stride = self._stride.setdefault(u, 1)
+        if k % stride:
             return
-        p = np.asarray(d["p_enu_m"], float).reshape(len(uav), -1, 3)
-        H = p.shape[1]
-        true = self._ref_at(t_ns, H, float(d["dt_s"]), uav)  # (L, H, 3)
-        ok = ~np.isnan(true).any(axis=(1, 2))  # a UAV that left the reference within the horizon is not scored
-        if not ok.any():
-            return
-        e = np.sum((p[ok] - true[ok]) ** 2, axis=-1).mean(axis=0)  # (H,) mean over UAVs
-        self.eps_sum += float(e.mean())
-        self.eps_n += 1
-        if self.eps_by_step is None or len(self.eps_by_step) != H:
-            self.eps_by_step, self.eps_by_step_n = np.zeros(H), 0
-        self.eps_by_step += e
-        self.eps_by_step_n += 1
-
-    def _power(self, t_ns, d, nodes) -> None:
-        from covert.detection import detected, grid_steps, power_fraction
-        from covert.power import safe_power_w
-        tx = np.asarray(d["power_w"], float)
-        ids = tuple(int(i) for i in d["node"])
-        c = self._pos_cache  # (the nodes dict itself, ids, positions): a new /nodes is a new dict
-        if c is None or c[0] is not nodes or c[1] != ids:
-            c = self._pos_cache = (nodes, ids, np.array([nodes[i] for i in ids], float))
-        pos = c[2]
-        H, dt_s = tx.shape[1], float(d.get("dt_s", 0.1))
-        if not self.ref.col:
-            return
-        up = self._ref_at(t_ns, H, dt_s)  # (L, H, 3)
-        up = np.where(np.isnan(up), 1e12, up)  # a UAV absent at a step cannot detect anyone then
-        true_w = safe_power_w(pos, up, self.cfg.get("p_max_w", 20.0), self.cfg.get("p_det_w", 1e-6),
-                              self.cfg.get("eta", 1.0))
-        det = detected(true_w, tx)  # (N, H): P_true < P_tx
-        self.det_n += 1
-        self.det_01 += bool(det.any())  # every plan step (the 0.1 s grid)
-        if abs(round(1.0 / dt_s) * dt_s - 1.0) < 1e-9 and H * dt_s >= 1.0 - 1e-9:
-            self.det_1s += bool(det[:, grid_steps(H, dt_s, 1.0)].any())  # the paper's 1 s grid
-        self.frac_sum += float(power_fraction(tx, true_w).mean())
-        self.frac_n += 1
-
-    def result(self) -> dict:
-        return {
-            "forecast_eps_m2": self.eps_sum / self.eps_n if self.eps_n else None,
-            "forecast_ticks": self.eps_n,
-            "pdet": self.det_01 / self.det_n if self.det_n else None,
-            "pdet_1s": self.det_1s / self.det_n if self.det_n else None,
-            "pdet_ticks": self.det_n,
-            "power_fraction": self.frac_sum / self.frac_n if self.frac_n else None,
-            "eps_by_step_m2": None if not self.eps_by_step_n else (self.eps_by_step / self.eps_by_step_n).round(3).tolist(),
-        }
+        path = self.setdefault(u, [])
+        path.append(xy)
+        if len(path) > MAX_PATH_POINTS:
+            del path[1::2]
+            self._stride[u] = 2 * stride
 
 
 class SummaryAccumulator:
     """Builds the run summary from records. cfg: the run's effective configuration (CUConfig.to_dict
-    or the log's metadata): horizon_steps, rate_hz, p_max_w, p_det_w, eta are read from it."""
+    or the log's metadata): horizon_steps, rate_hz, p_max_w, p_det_w, eta, origin are read from it.
+    reports_from: "fix" (the /uav/<sysid>/fix records, what a CU log holds) or "mavlink" (re-decode
+    the raw /mavlink/in datagrams: a log without fixes)."""
 
-    def __init__(self, cfg: dict | None = None, warmup_s: float = 5.0, keep_paths: bool = True):
+    def __init__(self, cfg: dict | None = None, warmup_s: float = 5.0, keep_paths: bool = True,
+                 reports_from: str = "fix"):
+        if reports_from not in ("fix", "mavlink"):
+            raise ValueError(f"reports_from {reports_from!r}: expected 'fix' or 'mavlink'")
         self.cfg = dict(cfg or {})
-        horizon_s = int(self.cfg.get("horizon_steps", 100)) / float(self.cfg.get("rate_hz", 10.0))
         self.warmup_ns = int(warmup_s * 1e9)
-        self.vs_truth = _Scorer(self.cfg, horizon_s)
-        self.vs_tracks = _Scorer(self.cfg, horizon_s)
-        self.truth_ref = _Ref(keep_s=5.0)
+        self.stale_ns = int(STALE_S * 1e9)
+        origin = parse_origin(self.cfg.get("origin")) or Origin()
+        self.reports_from = reports_from
+        self._decoder = Decoder(origin) if reports_from == "mavlink" else None
+        self.vs_truth = Scorer(FrameRef(), self.cfg)
+        self.vs_reports = Scorer(FixRef(origin), self.cfg)
+        self.vs_tracks = Scorer(FrameRef(), self.cfg)
+        self.truth_ref = FrameRef()  # for the tracking error
+        self.fix_ref = FixRef(origin)
+        self.reports_seen = 0  # positions the CU decoded (its /uav/<sysid>/fix records, or re-decoded)
         self.counts: Counter = Counter()
         self.nodes: dict[int, list] = {}
         self.t_first: int | None = None
@@ -239,7 +102,7 @@ class SummaryAccumulator:
         self.t_first_track: int | None = None
         self.tick_first: int | None = None
         self.tick_last: int | None = None
-        self.latency: list[float] = []
+        self.latency = array("d")
         self.last_counters: dict = {}
         self.predictor_ticks: Counter = Counter()
         self.uavs_ever: set[int] = set()
@@ -252,13 +115,23 @@ class SummaryAccumulator:
         self.sim_sent: int | None = None
         self.keep_paths = keep_paths
         # For the plot: paths per UAV, a few forecasts, the latest plan.
-        self.truth_path: dict[int, list] = {}
-        self.track_path: dict[int, list] = {}
-        self.forecasts_kept: list[dict] = []
+        self.truth_path = _Paths()
+        self.track_path = _Paths()
+        self.forecasts_kept: deque = deque(maxlen=KEPT_FORECASTS)
         self.last_power: dict | None = None
         self.power_sum_w: dict[int, float] = {}  # per node, the sum over plans of the first step's limit
         self.power_n = 0
         self._last_kept_fc_ns: int | None = None
+
+    @property
+    def reference(self) -> str:
+        """What forecasts, plans and tracks are scored against: "truth", "reports" or "tracks"."""
+        if self.counts["/truth"]:
+            return "truth"
+        return "reports" if self.fix_ref.added else "tracks"
+
+    def _scorer(self) -> Scorer:
+        return {"truth": self.vs_truth, "reports": self.vs_reports, "tracks": self.vs_tracks}[self.reference]
 
     def add(self, topic: str, t_ns: int, payload) -> None:
         self.counts[topic] += 1
@@ -269,38 +142,54 @@ class SummaryAccumulator:
             self._truth(t_ns, payload)
         elif topic == "/tracks":
             self._tracks(t_ns, payload)
+        elif is_fix_topic(topic):
+            if self.reports_from == "fix":
+                md = {m.get("key"): m.get("value") for m in payload.get("metadata", ())}
+                sysid = md.get("sysid", topic.split("/")[2])
+                self._fix(int(sysid), t_ns, payload["latitude"], payload["longitude"], payload["altitude"])
+        elif topic == "/mavlink/in":
+            if self._decoder is not None:
+                for r in self._decoder.feed(payload, t_ns):
+                    self._fix(r.sysid, r.t_ns, r.lat_deg, r.lon_deg, r.alt_m)
         elif topic == "/forecast":
-            self.vs_truth.push("forecast", t_ns, payload, None)
-            if not self.counts["/truth"]:  # with truth in the log, tracks are not the reference
-                self.vs_tracks.push("forecast", t_ns, payload, None)
+            self._scorer().push("forecast", t_ns, payload, None)
             mature = self.t_first_track is not None and t_ns - self.t_first_track >= self.warmup_ns
             if self.keep_paths and mature and len(payload["uav"]) and (self._last_kept_fc_ns is None or
                                                                   t_ns - self._last_kept_fc_ns >= 10e9):
                 self.forecasts_kept.append(payload)
                 self._last_kept_fc_ns = t_ns
         elif topic == "/power":
-            self.vs_truth.push("power", t_ns, payload, self.nodes)
-            if not self.counts["/truth"]:
-                self.vs_tracks.push("power", t_ns, payload, self.nodes)
+            self._scorer().push("power", t_ns, payload, self.nodes)
             self.last_power = payload
             pw = np.asarray(payload["power_w"], float)
-            now_w = pw[:, 0] if pw.ndim == 2 and pw.shape[1] else []
+            now_w = pw[:, 0] if pw.ndim == 2 and pw.shape[1] else np.zeros(0)
             for i, w in zip(payload["node"], now_w):
                 self.power_sum_w[int(i)] = self.power_sum_w.get(int(i), 0.0) + float(w)
             self.power_n += 1
         elif topic == "/nodes":
             self.nodes = {int(i): p for i, p in zip(payload["node"], payload["p_enu_m"])}
+        elif topic == "/origin":
+            o = parse_origin(payload)
+            if o is not None:
+                self.vs_reports.ref.set_origin(o)
+                self.fix_ref.set_origin(o)
         elif topic == "/cu/stats":
-            self.tick_first = t_ns if self.tick_first is None else self.tick_first
-            self.tick_last = t_ns
-            self.latency.append(float(payload["latency_ms"]["total_ms"]))
-            self.last_counters = payload["counters"]
-            if payload.get("positions_tick", 0) > 0:  # the end = the last tick the stream was alive
-                self.uavs_last = self._uavs_now
-            if payload.get("predictor"):
-                self.predictor_ticks[payload["predictor"]] += 1
+            self._stats(t_ns, payload)
         elif topic == "/cu/summary" and payload.get("sim_sent") is not None:
             self.sim_sent = int(payload["sim_sent"])
+
+    def _stats(self, t_ns, payload) -> None:
+        self.tick_first = t_ns if self.tick_first is None else self.tick_first
+        self.tick_last = t_ns
+        self.latency.append(float(payload["latency_ms"]["total_ms"]))
+        self.last_counters = payload["counters"]
+        if payload.get("positions_tick", 0) > 0:  # the end = the last tick the stream was alive
+            self.uavs_last = self._uavs_now
+        if payload.get("predictor"):
+            self.predictor_ticks[payload["predictor"]] += 1
+        for sc in (self.vs_truth, self.vs_reports, self.vs_tracks):  # time moves on, reference or not
+            sc.advance(t_ns)
+        self._score_tracks(t_ns)
 
     def _truth(self, t_ns, d) -> None:
         p = np.asarray(d["p_enu_m"], float).reshape(-1, 3)
@@ -309,8 +198,16 @@ class SummaryAccumulator:
         self.vs_truth.advance()
         if self.keep_paths:
             for u, x in zip(d["uav"], p):
-                self.truth_path.setdefault(int(u), []).append(x[:2].tolist())
+                self.truth_path.append(int(u), x[:2].tolist())
         self._score_tracks()
+
+    def _fix(self, sysid: int, t_ns: int, lat, lon, alt) -> None:
+        self.reports_seen += 1
+        lat, lon, alt = float(lat), float(lon), float(alt)
+        self.vs_reports.ref.add_fix(sysid, t_ns, lat, lon, alt)
+        if self.fix_ref.add_fix(sysid, t_ns, lat, lon, alt):
+            self.vs_reports.advance()
+            self._score_tracks()
 
     def _tracks(self, t_ns, d) -> None:
         tr = d["tracks"]
@@ -325,37 +222,76 @@ class SummaryAccumulator:
         self.vs_tracks.advance()
         if self.keep_paths:
             for u, x in zip(uavs, p):
-                self.track_path.setdefault(u, []).append(x[:2].tolist())
-        if tr and self.t_first_track is not None and t_ns - self.t_first_track >= self.warmup_ns:
+                self.track_path.append(u, x[:2].tolist())
+        if tr and self.t_first_track is not None and t_ns - self.t_first_track >= self.warmup_ns \
+                and self.reference != "tracks":
             self.track_pending.append((t_ns, uavs, p))
         self._score_tracks()
 
-    def _score_tracks(self) -> None:
-        lt = self.truth_ref.latest_ns
+    def _score_tracks(self, now_ns: int | None = None) -> None:
+        """Tracks against the reference at their tick time, once it covers them; tracks the
+        reference never covers are dropped STALE_S later."""
+        ref = self.truth_ref if self.counts["/truth"] else self.fix_ref
+        lt = ref.ready_ns()
         while self.track_pending and lt is not None and self.track_pending[0][0] <= lt:
             t_ns, uavs, p = self.track_pending.popleft()
-            true = self.truth_ref.at_many(uavs, np.array([t_ns]))[:, 0]  # (L, 3)
-            ok = ~np.isnan(true).any(axis=1)  # anonymous tracks and UAVs without truth are not scored
+            true = ref.at_many(uavs, np.array([t_ns]))[:, 0]  # (L, 3)
+            ok = ~np.isnan(true).any(axis=1)  # anonymous tracks and UAVs without a reference are not scored
             self.trk_se += float(np.sum((p[ok] - true[ok]) ** 2))
             self.trk_n += int(ok.sum())
-        if self.track_pending and lt is not None:
-            self.truth_ref.trim(self.track_pending[0][0] - int(1e9))
-        elif lt is not None:
-            self.truth_ref.trim(lt - int(1e9))
+        if now_ns is not None:
+            while self.track_pending and self.track_pending[0][0] < now_ns - self.stale_ns:
+                self.track_pending.popleft()
+        for r in (self.truth_ref, self.fix_ref):
+            if self.track_pending and r is ref:
+                r.trim(self.track_pending[0][0] - int(1e9))
+            elif r.latest_ns is not None:
+                r.trim(r.latest_ns - int(1e9) - int(r.max_gap_s * 1e9))
+
+    def pending_sizes(self) -> dict:
+        """How much scoring state is held (queue lengths, reference samples): bounded over any run."""
+        return {"forecasts_and_plans": sum(len(s.pending) for s in (self.vs_truth, self.vs_reports, self.vs_tracks)),
+                "tracks": len(self.track_pending),
+                "reference_samples": sum(len(s.ref) for s in (self.vs_truth, self.vs_reports, self.vs_tracks))
+                + len(self.truth_ref) + len(self.fix_ref),
+                "path_points": sum(map(len, self.truth_path.values())) + sum(map(len, self.track_path.values())),
+                "forecasts_kept": len(self.forecasts_kept)}
+
+    def _frame_counts(self) -> dict:
+        """The decoder's counters (last /cu/stats) in rows that add up (module docstring)."""
+        c = self.last_counters
+
+        def g(k):
+            return c.get(f"decoder_{k}")
+        frames, positions = g("frames"), g("positions")
+        out = {"frames_decoded": frames, "positions": positions, "rejected": g("rejected"),
+               "rejected_bytes": g("rejected_bytes"), "unknown_messages": g("unknown"),
+               "heartbeats": g("heartbeats"), "gps_raw": g("gps_raw") or 0, "home_positions": g("home_positions") or 0,
+               "wrong_sender_frames": g("sysid_collisions"), "other_messages": None,
+               "reports_used": self.reports_seen if self.reference != "tracks" else None,
+               "positions_no_fix": (g("no_fix_zero") or 0) + (g("no_fix_gps") or 0),
+               "positions_implausible": sum(g(k) or 0 for k in QUALITY_KEYS[2:]), "positions_not_placed": None}
+        if frames is not None and positions is not None:
+            known = positions + (out["heartbeats"] or 0) + out["gps_raw"] + out["home_positions"] \
+                + (out["wrong_sender_frames"] or 0)
+            out["other_messages"] = frames - known  # GPS_GLOBAL_ORIGIN and every type the CU does not use
+            if out["reports_used"] is not None and self.reports_from == "fix":
+                out["positions_not_placed"] = positions - out["reports_used"] - out["positions_no_fix"] \
+                    - out["positions_implausible"]
+        return out
 
     def result(self) -> dict:
         """The summary as a JSON-ready dict (None where a figure cannot be computed)."""
-        has_truth = self.counts["/truth"] > 0
-        sc = (self.vs_truth if has_truth else self.vs_tracks).result()
+        ref = self.reference
+        sc = self._scorer().result()
         lat = np.asarray(self.latency, float)
         c = self.last_counters
         return {
-            "duration_s": None if self.tick_first is None else round((self.tick_last - self.tick_first) / 1e9, 3),
+            "duration_s": None if self.tick_first is None or self.tick_last is None
+            else round((self.tick_last - self.tick_first) / 1e9, 3),
             "ticks": self.counts["/cu/stats"],
             "frames_in": self.counts["/mavlink/in"],
-            "frames_decoded": c.get("decoder_frames"),
-            "positions": c.get("decoder_positions"),
-            "rejected": c.get("decoder_rejected"),
+            **self._frame_counts(),
             "sysid_collisions": c.get("decoder_sysid_collisions"),
             "restarts": c.get("decoder_restarts"),
             "out_of_order": c.get("decoder_out_of_order"),
@@ -367,7 +303,8 @@ class SummaryAccumulator:
             "uavs_tracked_max": self.uavs_max,
             "uav_ids": sorted(self.uavs_ever),
             "tracking_rmse_m": float(np.sqrt(self.trk_se / self.trk_n)) if self.trk_n else None,
-            "reference": "truth" if has_truth else "tracks",
+            "reference": ref,
+            "reference_note": REFERENCE_NOTE[ref],
             **sc,
             "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
@@ -383,13 +320,29 @@ def _fmt(v, spec="") -> str:
     return format(v, spec) if spec else str(v)
 
 
+def _frame_rows(s: dict) -> list[tuple[str, str]]:
+    rows = [("frames in / decoded / rejected", f"{s.get('frames_in')} datagrams / {_fmt(s.get('frames_decoded'))} "
+             f"MAVLink frames / {_fmt(s.get('rejected'))} junk regions ({_fmt(s.get('rejected_bytes'))} bytes), "
+             f"{_fmt(s.get('unknown_messages'))} unknown message ids")]
+    if s.get("other_messages") is not None:
+        rows.append(("  frames = positions + heartbeats + GPS_RAW_INT + HOME + other types + wrong sender",
+                     f"{s['frames_decoded']} = {s['positions']} + {_fmt(s.get('heartbeats'))} + {s.get('gps_raw')} + "
+                     f"{s.get('home_positions')} + {s['other_messages']} + {_fmt(s.get('wrong_sender_frames'))}"))
+    if s.get("positions_not_placed") is not None:
+        rows.append(("  positions = reports used + no fix + implausible + before the origin",
+                     f"{s['positions']} = {s['reports_used']} + {s['positions_no_fix']} + "
+                     f"{s['positions_implausible']} + {s['positions_not_placed']}"))
+    return rows
+
+
 def format_table(s: dict, title: str = "covert central unit: run summary") -> str:
     """A plain-text table of the summary dict from `SummaryAccumulator.result()`."""
     ref = s.get("reference", "truth")
+    note = s.get("reference_note") or REFERENCE_NOTE.get(ref, ref)
     pt = s.get("predictor_ticks") or {}
     rows = [
         ("duration (source clock)", f"{_fmt(s.get('duration_s'), '.1f')} s, {s.get('ticks')} ticks"),
-        ("frames in / decoded / rejected", f"{s.get('frames_in')} / {_fmt(s.get('frames_decoded'))} / {_fmt(s.get('rejected'))}"),
+        *_frame_rows(s),
         ("sysid collisions / restarts / out-of-order", f"{_fmt(s.get('sysid_collisions'))} / "
          f"{_fmt(s.get('restarts'))} / {_fmt(s.get('out_of_order'))}" + (
              "   <- SYSID COLLISION: a second sender used a UAV's sysid (spoofed or misconfigured UAV)"
@@ -399,9 +352,13 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
         ("publish errors / sink errors", f"{_fmt(s.get('publish_errors'))} / {_fmt(s.get('sink_errors'))}"
          + (f"   <- dropped: {'; '.join(s['sinks_dropped'])}" if s.get("sinks_dropped") else "")),
         ("UAVs tracked (end / max / ids)", f"{s.get('uavs_tracked')} / {s.get('uavs_tracked_max')} / {s.get('uav_ids')}"),
-        ("tracking RMSE vs truth", f"{_fmt(s.get('tracking_rmse_m'), '.2f')} m"),
-        (f"forecast error eps_mean vs {ref}", f"{_fmt(s.get('forecast_eps_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
-        (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over {s.get('pdet_ticks')} plans"),
+        ("scored against", note),
+        (f"tracking RMSE vs {ref}", f"{_fmt(s.get('tracking_rmse_m'), '.2f')} m"),
+        (f"forecast error eps_mean (dt = 1..10 s) vs {ref}",
+         f"{_fmt(s.get('eps_mean_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
+        (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over "
+         f"{s.get('pdet_ticks')} plans" + (f" ({s['unscored']} forecasts/plans never covered)" if s.get("unscored")
+                                          else "")),
         ("mean used power fraction", _fmt(s.get("power_fraction"), ".3f")),
         ("tick latency p50 / p99", f"{_fmt(s.get('latency_p50_ms'), '.2f')} / {_fmt(s.get('latency_p99_ms'), '.2f')} ms"
          + (f" ({s['source_stats']['late_ticks']} late ticks)" if (s.get("source_stats") or {}).get("late_ticks")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from covert.cu.cli import main
@@ -50,7 +49,7 @@ def test_known_answers(tmp_path):
     _write_log(path, offset_m=3.0, tx_w=150e-6)
     res, live, _ = evaluate_log(path)
     assert live is None and res["reference"] == "truth"
-    assert res["forecast_eps_m2"] == pytest.approx(9.0, rel=1e-6)  # 3 m off at every step
+    assert res["eps_mean_m2"] == pytest.approx(9.0, rel=1e-6)  # 3 m off at every step
     assert res["tracking_rmse_m"] == pytest.approx(0.0, abs=1e-6)
     assert res["pdet"] == 0.0 and res["pdet_ticks"] == 100 - H - 1
     assert res["predictor_ticks"] == {"cv": 100}
@@ -58,7 +57,7 @@ def test_known_answers(tmp_path):
     # 5 mW is far above what is safe at any distance in the area: every plan is detected
     _write_log(path, offset_m=0.0, tx_w=5e-3)
     res, _, _ = evaluate_log(path)
-    assert res["pdet"] == 1.0 and res["forecast_eps_m2"] == pytest.approx(0.0, abs=1e-9)
+    assert res["pdet"] == 1.0 and res["eps_mean_m2"] == pytest.approx(0.0, abs=1e-9)
     assert res["power_fraction"] == pytest.approx(1.0)
 
 
@@ -67,7 +66,7 @@ def test_cli_writes_json_and_plots(tmp_path, capsys):
     _write_log(path, offset_m=3.0, tx_w=150e-6)
     assert main(["evaluate", str(path), "--json", str(tmp_path / "e.json"), "--plots", str(tmp_path / "p")]) == 0
     j = json.loads((tmp_path / "e.json").read_text())
-    assert j["summary"]["forecast_eps_m2"] == pytest.approx(9.0) and j["agrees_with_live"] is None
+    assert j["summary"]["eps_mean_m2"] == pytest.approx(9.0) and j["agrees_with_live"] is None
     assert len(list((tmp_path / "p").glob("*.png"))) == 2
     assert "forecast error" in capsys.readouterr().out
 

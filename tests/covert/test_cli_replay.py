@@ -38,7 +38,7 @@ def test_replay_of_a_raw_mavlink_log_from_another_writer(tmp_path):
     out = tmp_path / "replayed.mcap"
     s = replay(src, out, plot=False, printer=lambda *a: None)
     assert s["frames_in"] == 450 and s["rejected"] == 0
-    assert s["uav_ids"] == [1, 2, 3] and s["reference"] == "tracks"
+    assert s["uav_ids"] == [1, 2, 3] and s["reference"] == "reports"
     tracks = [m.data for m in read_log(out, topics=["/tracks"])]
     assert len(tracks) == s["ticks"] >= 150
     assert [t["uav"] for t in tracks[-1]["tracks"]] == [1, 2, 3]
@@ -76,7 +76,7 @@ def test_pipelined_batched_replay_gives_the_tick_by_tick_replay(tmp_path):
         assert np.allclose(x["power_w"], y["power_w"], rtol=1e-5, atol=1e-12)
     assert [s["counters"] for s in ra["/cu/stats"]] == [s["counters"] for s in rb["/cu/stats"]]
     assert all(s.get("batched") for s in rb["/cu/stats"]) and not any(s.get("batched") for s in ra["/cu/stats"])
-    assert sb["pdet"] == pytest.approx(sa["pdet"]) and sb["forecast_eps_m2"] == pytest.approx(sa["forecast_eps_m2"], rel=1e-5)
+    assert sb["pdet"] == pytest.approx(sa["pdet"]) and sb["eps_mean_m2"] == pytest.approx(sa["eps_mean_m2"], rel=1e-5)
 
 
 def test_a_failure_in_the_replays_tracking_process_is_raised_here(tmp_path, monkeypatch):

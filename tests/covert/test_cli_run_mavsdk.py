@@ -95,6 +95,6 @@ def test_mavsdk_vehicles_are_tracked_and_predicted(tmp_path):
             off.append(abs(math.hypot(p[i, 9, 0] - cx, p[i, 9, 1] - cy) - R_M))
     assert np.median(off) < 12.0 and max(off) < 40.0, (np.median(off), max(off))
     res, live, _ = evaluate_log(log)
-    assert res["reference"] == "tracks" and res["forecast_ticks"] > 50
+    assert res["reference"] == "reports" and res["forecast_ticks"] > 50
     assert differences(res, live) == []
     assert live["rejected"] == 0 and live["uav_ids"] == [1, 2, 3, 4]

@@ -97,7 +97,7 @@ def test_replay_reproduces_tracks_forecasts_and_plans(demo, tmp_path):
                 assert np.allclose(x[key], y[key], rtol=0, atol=tol)
             else:
                 assert np.allclose(x[key], y[key], rtol=tol, atol=1e-12)
-    assert s["forecast_eps_m2"] == pytest.approx(live["forecast_eps_m2"], rel=1e-6)
+    assert s["eps_mean_m2"] == pytest.approx(live["eps_mean_m2"], rel=1e-6)
     assert s["pdet"] == pytest.approx(live["pdet"])
 
 

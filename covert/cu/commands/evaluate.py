@@ -18,7 +18,7 @@ from link.mcap_io import read_log, read_metadata
 NAME = "evaluate"
 HELP = "offline P_det, forecast and tracking error from a log, as a table, JSON and plots"
 
-COMPARED = ("frames_in", "ticks", "uavs_tracked", "tracking_rmse_m", "forecast_eps_m2", "forecast_ticks", "pdet",
+COMPARED = ("frames_in", "ticks", "uavs_tracked", "tracking_rmse_m", "eps_mean_m2", "forecast_ticks", "pdet",
             "pdet_1s", "pdet_ticks", "power_fraction", "latency_p50_ms", "latency_p99_ms", "predictor_ticks")
 
 
