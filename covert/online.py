@@ -1,0 +1,247 @@
+"""Margins that learn online: the adaptive allocator's cylinders follow the stream's own errors.
+
+The CU sees, Δt later, where each UAV really went (its later fresh tracks). `OnlineMargin` keeps
+every plan it was asked to remember (the forecast, the nodes, the margin it was made with) and,
+tick by tick (`observe(t_ns, tracks)`), scores the steps that have come due:
+
+- the shape, per horizon step k and shared by the swarm: s_h,k and s_z,k track the q-quantile of
+  the horizontal / vertical forecast error at step k by online quantile tracking (the P part of a
+  conformal PID controller, Angelopoulos et al. 2023):  log s_k += η_s · (1{e_k > s_k} − (1 − q));
+- the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
+  adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
+  which none of its nodes is detected (covert.calibration's exact bound, here against the tracks
+  of the steps seen so far). When a plan's score is known to exceed the current α (a detection,
+  known as soon as its step comes due) or the plan has come due in full without one (H steps
+  later), log α += η · (err − target), err = 1{α* > α}.
+
+With bounded scores this keeps the long-run share of scored plans detected at the target on any
+stream (the quantile-tracking argument: |mean err − target| ≤ (log-range of α + η) / (η · T));
+comparing with the current α, not the one a plan was issued with, keeps a burst of overlapping
+plans that all see one surprise from counting many times. Radii are r_k = α · s_k; warm-started
+from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound).
+
+`OnlineAdaptiveAllocator` is the AdaptiveAllocator with such a margin: `observe` feeds it,
+`allocate` uses the current margin and remembers the plan, `margin_record(t_ns)` is the `/margin`
+record of the tick. Truth here is the tracker's estimate (σ ≈ 2 m at σ = 5 m radar noise), not
+the vehicles' true positions; the benches (bench/covert_offswarm.py) score against the truth.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from covert.adaptive import AdaptiveAllocator, Margin
+from covert.calibration import _alpha_bound
+from covert.power import power_from_distance_w
+from covert.types import Nodes, PowerPlan
+
+MARGIN_SCHEMA = {
+    "type": "object", "title": "online margin",
+    "properties": {"t_ns": {"type": "integer"}, "alpha": {"type": "number"}, "target": {"type": "number"},
+                   "radius_h_m": {"type": "array"}, "radius_z_m": {"type": "array"},
+                   "scored": {"type": "integer"}, "missed": {"type": "integer"},
+                   "miss_rate": {"type": ["number", "null"]}, "pending": {"type": "integer"}},
+    "required": ["t_ns", "alpha", "radius_h_m"],
+}
+
+
+@dataclass(eq=False)
+class _Pending:
+    t_ns: int
+    uav: tuple[int, ...]
+    pred: np.ndarray  # (L, H, 3)
+    nodes_p: np.ndarray  # (N, 3)
+    s_h: np.ndarray  # (H,) the shape the plan was made with
+    s_z: np.ndarray
+    score: float = 0.0
+    done: set = field(default_factory=set)
+
+
+def _fresh_positions(tracks, t_ns: int, stale_after_s: float) -> dict[int, np.ndarray]:
+    out = {}
+    for tr in () if tracks is None else tracks.tracks:
+        if getattr(tr, "status", "confirmed") in ("coasting", "tentative"):
+            continue
+        last = int(getattr(tr, "last_update_ns", 0) or 0)
+        if last > 0 and (t_ns - last) * 1e-9 > stale_after_s:
+            continue
+        p = np.asarray(tr.p_enu_m, float).reshape(3)
+        if np.all(np.isfinite(p)):
+            out[int(tr.uav)] = p
+    return out
+
+
+class OnlineMargin:
+    """The online learner (module docstring). base: the warm start (Margin); target: the plans'
+    detection rate to hold; lr: η of log α; lr_shape: η_s of the per-step shape (0: shape fixed);
+    quantile: q of the shape (default the base's, else 0.9); alpha_range: (lo, hi) factors on the base α that α stays within."""
+
+    def __init__(self, base: Margin, target: float | None = None, lr: float = 0.1, lr_shape: float = 0.02,
+                 quantile: float | None = None, alpha_range=(0.05, 50.0),
+                 stale_after_s: float = 0.5, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+        target = base.target if target is None else target
+        target = 0.01 if target is None else float(target)
+        q = base.quantile if quantile is None else quantile
+        q = 0.9 if q is None else float(q)
+        checks = [(0 < target < 1, f"target must be in (0, 1), got {target}"),
+                  (lr > 0 and lr_shape >= 0, f"lr must be > 0 and lr_shape >= 0, got {lr}, {lr_shape}"),
+                  (0 < q < 1, f"quantile must be in (0, 1), got {q}"),
+                  (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}")]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+        self.base, self.target, self.lr, self.lr_shape, self.q = base, target, float(lr), float(lr_shape), q
+        self.stale_after_s = float(stale_after_s)
+        self.power = (p_max_w, p_det_w, eta)
+        a0 = float(base.alpha) if base.alpha > 0 else 1.0
+        self.log_alpha = np.log(a0)
+        self.log_range = (np.log(a0 * alpha_range[0]), np.log(a0 * alpha_range[1]))
+        self.s_h = np.maximum(base.radius_h_m / a0, 0.01)
+        self.s_z = np.maximum(base.radius_z_m / a0, 0.01)
+        self.pending: list[_Pending] = []
+        self.scored = 0
+        self.missed = 0
+
+    @property
+    def alpha(self) -> float:
+        return float(np.exp(self.log_alpha))
+
+    @property
+    def miss_rate(self) -> float | None:
+        return None if self.scored == 0 else self.missed / self.scored
+
+    def margin(self) -> Margin:
+        """The margin to use now."""
+        b, a = self.base, self.alpha
+        return Margin(b.dt_s, a * self.s_h, a * self.s_z, a, self.target, b.confidence,
+                      self.q, b.n_runs, b.predictor, b.v_max_m_s, b.vz_max_m_s)
+
+    def remember(self, forecast, nodes: Nodes) -> None:
+        """Keep a plan's forecast for scoring (call when the plan is made with `margin()`)."""
+        pred = np.asarray(forecast.p_enu_m, float)
+        if pred.shape[0] == 0:
+            return
+        self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
+                                     np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy()))
+
+    def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
+        """Per plan (all with the same UAVs and nodes), the smallest α of its shape at which none of
+        its nodes is detected at its step ks (0-based) against the fresh tracks; None if none of
+        their UAVs is seen. Also moves the per-step shape by the errors seen."""
+        uav = ps[0].uav
+        seen = [i for i, u in enumerate(uav) if u in truth]
+        if not seen:
+            return None
+        y = np.stack([truth[uav[i]] for i in seen])  # (l, 3)
+        w = ps[0].nodes_p  # (N, 3)
+        d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
+        capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
+        b = np.arange(len(ps))
+        pred = np.stack([p.pred for p in ps])  # (B, L, H, 3)
+        pk = pred[b, :, ks]  # (B, L, 3)
+        sh = np.maximum(np.stack([p.s_h for p in ps])[b, ks], 1e-9)[:, None, None]  # (B, 1, 1)
+        sz = np.maximum(np.stack([p.s_z for p in ps])[b, ks], 1e-9)[:, None, None]
+        diff = pk[:, None] - w[None, :, None]  # (B, N, L, 3)
+        rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
+        dt = d_true[None, :, None]
+        al = _alpha_bound(rho, zz, sh, sz, dt)  # (B, N, L)
+        m = self.base
+        if m.v_max_m_s is not None:
+            d1 = pred[:, None, :, 0] - w[None, :, None]  # (B, N, L, 3)
+            g = (ks * m.dt_s)[:, None, None]
+            rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * g, 0.0)
+            z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * g, 0.0)
+            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
+            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
+            al = np.maximum(al, _alpha_bound(rho1, z1, sh1, sz1, dt))
+        scores = np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)  # (B,)
+        if self.lr_shape > 0:  # per-step quantile tracking of the seen UAVs' errors (ks are distinct)
+            e = pk[:, seen] - y[None]  # (B, l, 3)
+            over_h = np.mean(np.hypot(e[..., 0], e[..., 1]) > self.s_h[ks][:, None], axis=1)
+            over_z = np.mean(np.abs(e[..., 2]) > self.s_z[ks][:, None], axis=1)
+            self.s_h[ks] = np.maximum(0.01, self.s_h[ks] * np.exp(self.lr_shape * (over_h - (1 - self.q))))
+            self.s_z[ks] = np.maximum(0.01, self.s_z[ks] * np.exp(self.lr_shape * (over_z - (1 - self.q))))
+        return scores
+
+    def _update(self, err: bool) -> None:
+        self.scored += 1
+        self.missed += int(err)
+        self.log_alpha = float(np.clip(self.log_alpha + self.lr * (float(err) - self.target), *self.log_range))
+
+    def observe(self, t_ns: int, tracks) -> None:
+        """Score every pending plan's step that falls on t_ns against this tick's fresh tracks."""
+        t_ns = int(t_ns)
+        truth = _fresh_positions(tracks, t_ns, self.stale_after_s)
+        dt_ns = self.base.dt_s * 1e9
+        groups: dict[tuple, list] = {}
+        for p in self.pending:
+            k = int(round((t_ns - p.t_ns) / dt_ns))  # 1-based step now due
+            if (truth and 1 <= k <= p.pred.shape[1] and k not in p.done
+                    and abs(t_ns - p.t_ns - k * dt_ns) <= dt_ns / 2):
+                p.done.add(k)
+                groups.setdefault((p.uav, id(p.nodes_p), p.pred.shape[1]), []).append((p, k - 1))
+        for members in groups.values():
+            ps = [m[0] for m in members]
+            scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
+            for p, s in zip(ps, () if scores is None else scores):
+                p.score = max(p.score, float(s))
+        keep = []
+        for p in sorted(self.pending, key=lambda x: x.t_ns):
+            if p.score > self.alpha:  # known detected now (under the current α)
+                self._update(True)
+                continue
+            if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
+                if p.done:  # came due in full without a detection
+                    self._update(False)
+                continue
+            keep.append(p)
+        self.pending = keep
+
+    def record(self, t_ns: int) -> dict:
+        """The `/margin` record: the margin in force and the running detection rate."""
+        m = self.margin()
+        return {"t_ns": int(t_ns), "alpha": self.alpha, "target": self.target,
+                "radius_h_m": np.round(m.radius_h_m, 3).tolist(), "radius_z_m": np.round(m.radius_z_m, 3).tolist(),
+                "scored": self.scored, "missed": self.missed, "miss_rate": self.miss_rate,
+                "pending": len(self.pending)}
+
+
+@dataclass(frozen=True, eq=False)
+class OnlineAdaptiveAllocator(AdaptiveAllocator):
+    """AdaptiveAllocator whose margin is an `OnlineMargin` warm-started from `margin` (default the
+    linear one; target, lr, lr_shape as OnlineMargin's). observe(t_ns, tracks) feeds it; allocate
+    uses the margin in force and remembers the plan."""
+
+    online: OnlineMargin | None = None
+    name: str = "adaptive-online"
+    target: float | None = None
+    lr: float = 0.1
+    lr_shape: float = 0.02
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.online is None:
+            object.__setattr__(self, "online", OnlineMargin(self._margin(), self.target, self.lr, self.lr_shape,
+                                                            p_max_w=self.p_max_w, p_det_w=self.p_det_w, eta=self.eta))
+
+    @classmethod
+    def from_file(cls, path, **kw) -> OnlineAdaptiveAllocator:
+        return cls(Margin.load(path), **kw)
+
+    def _learner(self) -> OnlineMargin:
+        assert self.online is not None  # set in __post_init__
+        return self.online
+
+    def observe(self, t_ns: int, tracks) -> None:
+        self._learner().observe(t_ns, tracks)
+
+    def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
+        ol = self._learner()
+        object.__setattr__(self, "margin", ol.margin())  # the margin in force this tick
+        plan = super().allocate(forecast, nodes)
+        ol.remember(forecast, nodes)
+        return plan
+
+    def margin_record(self, t_ns: int) -> dict:
+        return self._learner().record(t_ns)

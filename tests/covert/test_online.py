@@ -1,0 +1,94 @@
+"""Margins that learn online (covert.online) with the real tracker, predictor and allocators."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from covert.adaptive import AdaptiveAllocator, Margin
+from covert.calibration import run_scores
+from covert.failsafe import FailSafeAllocator
+from covert.online import OnlineAdaptiveAllocator, OnlineMargin
+from covert.types import Nodes
+from link.families import family_runs
+from predict.types import Forecast
+from tests.covert.test_failsafe import DT, H, T0_NS, run_stream
+from tracking.types import Track, TrackSet
+
+NODES = Nodes.uniform(25, 500.0, 5)
+
+
+def _tracks(t_ns, p):
+    return TrackSet(t_ns, tuple(Track(i + 1, t_ns, np.asarray(x, float), np.zeros(3), np.eye(6), 5.0, "confirmed",
+                                      t_ns) for i, x in enumerate(p)))
+
+
+@pytest.mark.parametrize("v_max", [None, 20.0])
+def test_a_plans_score_is_the_exact_calibration_score(v_max):
+    """Fed the truth step by step, the learner's score of a plan is covert.calibration's exact
+    per-run score of the same forecast and truth."""
+    rng = np.random.default_rng(4)
+    L = 3
+    pred = rng.uniform(0, 500, (L, 1, 3)) + np.cumsum(rng.normal(0, 2, (L, H, 3)), axis=1)
+    pred[..., 2] = 100.0
+    true = pred + np.cumsum(rng.normal(0, 1.5, (L, H, 3)), axis=1)
+    base = Margin.linear(H, DT)
+    ol = OnlineMargin(base, lr_shape=0.0, alpha_range=(0.05, 50.0))
+    ol.log_alpha = np.log(49.0)  # too wide to be exceeded: the plan stays pending to the end
+    ol.remember(Forecast(T0_NS, "x", DT, tuple(range(1, L + 1)), pred), NODES)
+    if v_max is not None:
+        ol.base = Margin(DT, base.radius_h_m, base.radius_z_m, v_max_m_s=v_max)
+    p = ol.pending[0]
+    for k in range(1, H):
+        ol.observe(T0_NS + k * 10**8, _tracks(T0_NS + k * 10**8, true[:, k - 1]))
+    want = run_scores(pred[None], true[None], NODES.p_enu_m, ol.s_h, ol.s_z, DT, 0.1, v_max_m_s=v_max)[0]
+    ol.observe(T0_NS + H * 10**8, _tracks(T0_NS + H * 10**8, true[:, H - 1]))
+    assert want > 0 and p.score == pytest.approx(want, rel=1e-9)
+    assert ol.scored == 1 and ol.missed == 0 and ol.pending == []
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(ValueError, match="target"):
+        OnlineMargin(Margin.linear(), target=1.5)
+    with pytest.raises(ValueError, match="lr"):
+        OnlineMargin(Margin.linear(), lr=0.0)
+
+
+def test_warm_start_from_the_calibration_file(tmp_path):
+    m = Margin(DT, np.linspace(5, 80, H), np.full(H, 10.0), alpha=2.0, target=0.02, quantile=0.97, v_max_m_s=20.0)
+    m.save(tmp_path / "margin.json")
+    al = OnlineAdaptiveAllocator.from_file(tmp_path / "margin.json")
+    assert al.online.alpha == pytest.approx(2.0) and al.online.target == 0.02 and al.online.q == 0.97
+    assert np.allclose(al.online.margin().radius_h_m, m.radius_h_m)
+    rec = al.margin_record(T0_NS)
+    assert rec["alpha"] == pytest.approx(2.0) and rec["scored"] == 0 and rec["miss_rate"] is None
+    assert len(rec["radius_h_m"]) == H
+
+
+def test_off_swarm_the_margin_grows_until_the_detection_rate_is_held():
+    """Circling vehicles, the constant-velocity forecast and a warm start far too narrow: the
+    plain adaptive allocator is detected on most plans; the online one learns a wider margin and
+    its detection rate against the *true* paths falls well below (and its own count nears target)."""
+    _, p, v = family_runs("circles", n_uavs=3, duration_s=70 + H * DT, dt_s=DT, seed=20002, dims=3)
+    narrow = Margin.linear(H, DT, r0_m=2.0, growth_m_s=1.0, r_z_m=3.0)
+    bare = run_stream(p, v, FailSafeAllocator(AdaptiveAllocator(narrow)), predictor="cv", nodes=NODES)
+    online = OnlineAdaptiveAllocator(narrow, target=0.02)
+    rows = run_stream(p, v, FailSafeAllocator(online), predictor="cv", nodes=NODES)
+    late = slice(400, None)  # after 40 s
+    pd_bare = np.mean([r[2] for r in bare[late]])
+    pd_online = np.mean([r[2] for r in rows[late]])
+    assert pd_bare > 0.5
+    assert pd_online < 0.2 * pd_bare, (pd_bare, pd_online)
+    assert online.online.alpha > 3.0  # it had to widen
+    assert online.online.miss_rate < 0.08  # the learner's own running count, start included
+    assert np.mean([r[3] for r in rows[late]]) > 0.2  # and it still transmits
+
+
+def test_a_margin_too_wide_shrinks_and_gives_power_back():
+    _, p, v = family_runs("swarm", n_uavs=4, duration_s=50 + H * DT, dt_s=DT, seed=20003, dims=3)
+    wide = Margin.linear(H, DT, r0_m=150.0, growth_m_s=30.0, r_z_m=100.0)
+    online = OnlineAdaptiveAllocator(wide, target=0.02)
+    rows = run_stream(p, v, FailSafeAllocator(online), predictor="ct", nodes=NODES)
+    assert online.online.alpha < 0.8  # narrowed from 1
+    early = np.mean([r[3] for r in rows[20:100]])
+    late = np.mean([r[3] for r in rows[-100:]])
+    assert late > early + 0.05, (early, late)
