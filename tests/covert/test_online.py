@@ -11,7 +11,7 @@ from covert.online import OnlineAdaptiveAllocator, OnlineMargin
 from covert.types import Nodes
 from link.families import family_runs
 from predict.types import Forecast
-from tests.covert.test_failsafe import DT, H, T0_NS, run_stream
+from tests.covert.test_failsafe import DT, T0_NS, H, run_stream
 from tracking.types import Track, TrackSet
 
 NODES = Nodes.uniform(25, 500.0, 5)
