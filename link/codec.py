@@ -10,6 +10,10 @@ next, so a truncated or corrupt datagram can never cost the next good frame.
 Unit conversions live in one place, `gpi_to_enu` / `enu_to_gpi`: degE7 <-> deg, mm <-> m,
 cm/s NED <-> m/s ENU, cdeg <-> deg. Velocity axes are the origin's ENU axes; over a few km the
 vehicle's local NED differs from them by < 1e-3 rad, which the vehicle cannot resolve anyway.
+
+This module is ~560 lines, over the ~400 guide: the encoders, the frame scanner and the Decoder
+share the wire-format constants and the decoder's hot-path helpers (one module keeps the fast path
+free of cross-module look-ups, and every importer's `from link.codec import ...` as it was).
 """
 from __future__ import annotations
 
