@@ -130,7 +130,7 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
     each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
     speed of its tick loop alone)} (seconds of log per wall second) and the label."""
     from covert.cu.commands.replay import replay
-    from covert.cu.commands.run import run_session
+    from covert.cu.session import run_session
 
     class _Src:
         sim_sent = None

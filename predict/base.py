@@ -4,14 +4,22 @@ Every predictor works on tracked-state windows `hist_p, hist_v` of shape (B, W, 
 m/s, latest last) and returns positions (B, L, H, 3) at t + k·dt, k = 1..H. `forecast(tracks)`
 keeps the last W TrackSets itself (padding by repeating the oldest one until W have been seen)
 and forgets them on `reset()` or when the set of tracked sysids changes.
+
+The CU loop talks to predictors through `Predictor` (below): `window` takes one tick's tracks
+into the history and returns that tick's `Window` (None when no UAV is tracked); `forecast_windows`
+forecasts many windows of one L with one model call (a replay batches ticks that way). A predictor
+with only the one-tick `forecast` verb is wrapped by `OneTick`.
 """
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from predict.types import Forecast
+from predict.types import Predictor as OneTickPredictor
 
 
 def check_hist(hist_p, hist_v) -> tuple[np.ndarray, np.ndarray]:
@@ -21,12 +29,41 @@ def check_hist(hist_p, hist_v) -> tuple[np.ndarray, np.ndarray]:
     return hist_p, hist_v
 
 
+@dataclass(frozen=True, eq=False)
+class Window:
+    """One tick's predictor input: the tracked UAVs (sysids, in order) and their last W states.
+
+    hist_p, hist_v: (W, L, 3) ENU m and m/s, latest last. tracks: the TrackSet of this tick (what
+    a one-tick predictor, see `OneTick`, forecasts from)."""
+
+    t_ns: int
+    uavs: tuple[int, ...]
+    hist_p: np.ndarray
+    hist_v: np.ndarray
+    tracks: Any = None
+
+
+def empty_forecast(t_ns: int, name: str, dt_s: float, horizon_steps: int) -> Forecast:
+    """The forecast of a tick with no UAV tracked (no model call)."""
+    return Forecast(int(t_ns), name, float(dt_s), (), np.zeros((0, horizon_steps, 3)))
+
+
+@runtime_checkable
+class Predictor(OneTickPredictor, Protocol):
+    """The loop's predictor: `predict.types.Predictor` (forecast, reset) plus the two halves of
+    `forecast`, so that a replay can call the model once for many ticks."""
+
+    def window(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Window | None: ...
+
+    def forecast_windows(self, windows, horizon_steps: int = 100, dt_s: float = 0.1) -> list[Forecast]: ...
+
+
 class BatchPredictor:
     """Base class: subclasses implement `predict_batch(hist_p, hist_v, horizon_steps)`."""
 
     name = "base"
     window_steps = 8  # how many past ticks predict_batch wants (it accepts any W >= 1)
-    dt_s = 0.1  # the tick the predictor was built for; None = any
+    dt_s: float | None = 0.1  # the tick the predictor was built for; None = any
 
     def __init__(self) -> None:
         self._hist: deque = deque(maxlen=self.window_steps)
@@ -39,15 +76,10 @@ class BatchPredictor:
     def predict_batch(self, hist_p, hist_v, horizon_steps: int = 100) -> np.ndarray:
         raise NotImplementedError
 
-    def _forecast_p_batch(self, hp, hv, horizon_steps: int) -> tuple[np.ndarray, str]:
-        """(B, W, L, 3) windows -> (positions (B, L, H, 3), the name that served them)."""
-        return self.predict_batch(hp, hv, horizon_steps), self.name
-
-    def window(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1):
-        """Take `tracks` (a TrackSet) into the history; return this tick's window
-        (t_ns, uavs, hist_p (W, L, 3), hist_v (W, L, 3)), or an empty Forecast when L = 0.
-        `forecast` is `window` then `forecast_windows`; a replay calls `window` tick by tick
-        and `forecast_windows` once for many ticks (one model call for all of them)."""
+    def window(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Window | None:
+        """Take `tracks` (a TrackSet) into the history; return this tick's Window, or None when
+        no UAV is tracked. `forecast` is `window` then `forecast_windows`; a replay calls `window`
+        tick by tick and `forecast_windows` once for many ticks (one model call for all of them)."""
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
         if self.dt_s is not None and abs(dt_s - self.dt_s) > 1e-9:
@@ -57,26 +89,56 @@ class BatchPredictor:
             self._hist.clear()
             self._uavs = uavs
         if not uavs:
-            return Forecast(int(tracks.t_ns), self.name, float(dt_s), (), np.zeros((0, horizon_steps, 3)))
+            return None
         self._hist.append((tracks.positions(), tracks.velocities()))
         items = list(self._hist)
         items = [items[0]] * (self.window_steps - len(items)) + items
-        return int(tracks.t_ns), uavs, np.stack([a for a, _ in items]), np.stack([b for _, b in items])
+        return Window(int(tracks.t_ns), uavs, np.stack([a for a, _ in items]), np.stack([b for _, b in items]),
+                      tracks)
 
     def forecast_windows(self, windows, horizon_steps: int = 100, dt_s: float = 0.1) -> list[Forecast]:
         """Forecasts for windows made by `window` that share one L: one batched model call."""
         if not windows:
             return []
-        hp = np.stack([w[2] for w in windows])  # (B, W, L, 3)
-        hv = np.stack([w[3] for w in windows])
-        p, name = self._forecast_p_batch(hp, hv, horizon_steps)
+        hp = np.stack([w.hist_p for w in windows])  # (B, W, L, 3)
+        hv = np.stack([w.hist_v for w in windows])
+        p = self.predict_batch(hp, hv, horizon_steps)
         spread = self.spread_batch(hp, hv, horizon_steps) if hasattr(self, "spread_batch") else None
-        return [Forecast(t, name, float(dt_s), uavs, p[i], None if spread is None else spread[i])
-                for i, (t, uavs, _, _) in enumerate(windows)]
+        return [Forecast(w.t_ns, self.name, float(dt_s), w.uavs, p[i], None if spread is None else spread[i])
+                for i, w in enumerate(windows)]
 
     def forecast(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Forecast:
         """tracks: a TrackSet. Returns a Forecast with p_enu_m (L, H, 3) in sysid order."""
         w = self.window(tracks, horizon_steps, dt_s)
-        if isinstance(w, Forecast):
-            return w
+        if w is None:
+            return empty_forecast(tracks.t_ns, self.name, dt_s, horizon_steps)
         return self.forecast_windows([w], horizon_steps, dt_s)[0]
+
+
+class OneTick:
+    """A predictor with only `forecast` (and `reset`) seen as a `Predictor`: `window` keeps the
+    tracks, `forecast_windows` calls `forecast` on each, in order."""
+
+    def __init__(self, inner: OneTickPredictor):
+        self.inner = inner
+        self.name = inner.name
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def window(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Window | None:
+        if not tracks.uavs:
+            return None
+        z = np.zeros((0, len(tracks.uavs), 3))
+        return Window(int(tracks.t_ns), tuple(tracks.uavs), z, z, tracks)
+
+    def forecast_windows(self, windows, horizon_steps: int = 100, dt_s: float = 0.1) -> list[Forecast]:
+        return [self.inner.forecast(w.tracks, horizon_steps=horizon_steps, dt_s=dt_s) for w in windows]
+
+    def forecast(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Forecast:
+        return self.inner.forecast(tracks, horizon_steps=horizon_steps, dt_s=dt_s)
+
+
+def as_predictor(pred) -> Predictor:
+    """`pred` itself when it has the batched verbs, else wrapped in `OneTick`."""
+    return pred if isinstance(pred, Predictor) else OneTick(pred)

@@ -36,7 +36,10 @@ def n_params(model: torch.nn.Module) -> int:
 
 class LearnedPredictor(BatchPredictor):
     """A trained model. predict_batch: (B, W, L, 3) tracked windows -> (B, L, H, 3), H <= trained H.
-    spread_batch: the validation RMS error per step (B, L, H), metres, as a one-sigma spread."""
+    spread_batch: the validation RMS error per step (B, L, H), metres, as a one-sigma spread.
+
+    Tracks of another L than the model was trained for are refused (ValueError); the CU's one
+    fallback path (predict.selector.PredictorSelector, counted in /cu/stats) serves them."""
 
     def __init__(self, method: str, model: torch.nn.Module, norm: Normaliser, dims: int, n_uavs: int,
                  horizon_steps: int, dt_s: float, val_rmse_by_step=None, info: dict | None = None) -> None:
@@ -51,7 +54,6 @@ class LearnedPredictor(BatchPredictor):
         self.info = info or {}
         self.params = n_params(model)
         self.epochs = int(self.info.get("epochs", 0))
-        self.fallbacks = 0  # forecasts served by constant velocity because L differed
         self.centroid = bool((self.info.get("features") or {}).get("centroid", False))
 
     def inputs(self, hist_p, hist_v):
@@ -83,7 +85,8 @@ class LearnedPredictor(BatchPredictor):
     def assemble(self, hist_p, hist_v, y: np.ndarray, horizon_steps: int) -> np.ndarray:
         """Base forecast + s_k·y_k -> (B, L, H, 3)."""
         d = self.dims
-        base = base_forecast(hist_p, hist_v, horizon_steps, self.dt_s, self.recipe["use_velocity"])[:, :, 1:]
+        assert self.dt_s is not None  # a learned model is always built for one tick
+        base = base_forecast(hist_p, hist_v, horizon_steps, self.dt_s, bool(self.recipe["use_velocity"]))[:, :, 1:]
         if d == 2:
             base[..., 2] = hist_p[:, -1, :, None, 2]  # altitude is fixed in 2D
         s = self.norm.res_std[1:horizon_steps + 1][None, None, :, None]
@@ -99,13 +102,6 @@ class LearnedPredictor(BatchPredictor):
         with torch.no_grad():
             y = self.model_outputs(self.inputs(hist_p, hist_v), horizon_steps).numpy()
         return self.assemble(hist_p, hist_v, y, horizon_steps)
-
-    def _forecast_p_batch(self, hp, hv, horizon_steps):
-        if hp.shape[2] != self.n_uavs:  # e.g. a track is still tentative: serve constant velocity
-            self.fallbacks += hp.shape[0]
-            k = np.arange(1, horizon_steps + 1)[None, None, :, None] * self.dt_s
-            return hp[:, -1, :, None] + k * hv[:, -1, :, None], f"{self.name}:cv_fallback"
-        return self.predict_batch(hp, hv, horizon_steps), self.name
 
     def spread_batch(self, hist_p, hist_v, horizon_steps: int = 100) -> np.ndarray:
         B, L = np.shape(hist_p)[0], np.shape(hist_p)[2]

@@ -7,10 +7,9 @@ import pkgutil
 import sys
 
 import covert.cu.commands as _commands
+from covert.cu.commands import CliError
 
-
-class CliError(Exception):
-    """A user error: printed as one line, exit status 2."""
+__all__ = ["CliError", "build_parser", "main"]
 
 
 class _Parser(argparse.ArgumentParser):

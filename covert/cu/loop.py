@@ -2,38 +2,99 @@
 
 Each tick, for the datagrams a source received since the last one (times on the source's clock):
 decode (link.codec.Decoder) -> radar model (tracking.radar) -> tracker step (tracking.tracker)
--> forecast (predict.registry) -> allocate (covert.power / covert.adaptive) -> publish
-(covert.cu.publish.PowerPublisher) -> a `Tick` record that the loop hands to every sink.
+-> forecast (predict.selector) -> allocate (covert.power / covert.adaptive) -> publish
+(covert.cu.publish.PowerPublisher) -> a `Tick` record that `run_loop` hands to every sink.
 
-A changing swarm: the predictor is chosen per tick for the number L of tracked UAVs. A learned
-predictor (gkae, ...) serves L only where `predict.registry` has a checkpoint for that L and the
-dims; otherwise the documented fallback (`CUConfig.fallback_predictor`, default the constant-turn
-baseline `ct`) serves that tick. `Tick.predictor` (and `/forecast`'s "predictor") names which one
-served it. Stages that are not built in this checkout are listed in `CentralUnit.missing` and
-skipped (their topics are then absent from the log), never faked.
+The tick has three halves, named by what they make: `track()` -> `Tracked` (decode, radar,
+tracker), `forecast_batch()` -> `Forecasts` (one model call for many ticks in a replay), and
+`allocate_and_publish()` -> `Tick`s. `tick()` is the three for one tick; `tick_many()` the three
+for a batch.
+
+A changing swarm: the predictor is chosen per tick for the number L of tracked UAVs by
+`predict.selector.PredictorSelector`. A learned predictor serves L only where there is a
+checkpoint for that L and the dims, and only for tracks it accepts; otherwise the documented
+fallback (`CUConfig.fallback_predictor`, default the constant-turn baseline `ct`) serves that
+tick. That is the one fallback path: `Tick.predictor` (and `/forecast`'s "predictor") names the
+fallback, `/cu/stats` counts `fallbacks` (every tick it served) and `predict_errors` (those where
+the model refused the tracks).
+
+Allocator verbs. The allocator has `allocate(forecast, nodes) -> PowerPlan` (covert.power.Allocator),
+called on the ticks with a forecast. Two optional verbs, looked up on the allocator object every tick:
+- `observe(t_ns, tracks)`: called every tick, before allocating, with the tick's TrackSet (an
+  allocator that learns from the tracks, e.g. the error it sees, gets every tick);
+- `allocate_tick(t_ns, tracks, forecast, nodes) -> PowerPlan | None`: when present it is called
+  every tick INSTEAD of `allocate`, also when `forecast` is None (no UAV tracked, no predictor):
+  a fail-safe allocator decides the plan of every tick itself.
+
+Stops: a publish failure with `publish_on_error` "stop" raises covert.cu.commands.RunStopped
+right after that tick has been handed out (so it is still recorded); nothing later is allocated
+or published.
+
+(Over ~400 lines because it holds the pipelined replay, `_front_worker` / `_run_pipelined`,
+which must share `track` and `forecast_batch` with the live path.)
 """
 from __future__ import annotations
 
-import dataclasses
-import importlib
 import multiprocessing
 import time
 from collections import Counter
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Protocol
 
-import numpy as np
-
+from covert.adaptive import AdaptiveAllocator, Margin
+from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
+from covert.cu.publish import PowerPublisher, PublishError
+from covert.cu.sinks import LogRec, Sink, nodes_record, tick_records
+from covert.power import FixedLambdaAllocator
+from covert.types import Nodes, PowerPlan
 from link.codec import Decoder
+from link.connection import Datagram
+from link.signing import load_key
+from link.types import PositionReport
+from predict.base import Window, empty_forecast
+from predict.selector import PredictorSelector
+from predict.types import Forecast
+from tracking.radar import RadarConfig, RadarModel
+from tracking.tracker import KalmanTracker, TrackerConfig
+from tracking.types import TrackSet
 
-try:
-    from covert.cu.publish import PublishError
-except ImportError:  # publishing not built in this checkout: nothing can raise it
-    class PublishError(ValueError):
-        pass
+__all__ = ["Allocator", "CentralUnit", "Forecasts", "Publisher", "Radar", "RunStopped", "Tick", "Tracked", "Tracker",
+           "run_loop"]
+
+
+class Radar(Protocol):
+    """The radar stand-in between the receiver and the tracker (tracking.radar.RadarModel)."""
+
+    def observe(self, t_ns: int, reports) -> list[PositionReport]: ...
+
+
+class Tracker(Protocol):
+    """The tracker (tracking.tracker.KalmanTracker): one step per tick; `stats` its counters."""
+
+    stats: Counter
+
+    def step(self, t_ns: int, reports) -> TrackSet: ...
+
+
+class Allocator(Protocol):
+    """The power allocator (covert.power.FixedLambdaAllocator, covert.adaptive.AdaptiveAllocator).
+    Optional verbs `observe` and `allocate_tick`: see the module docstring."""
+
+    def allocate(self, forecast: Forecast, nodes: Nodes) -> PowerPlan: ...
+
+
+class Publisher(Protocol):
+    """Sends a plan to the ground nodes (covert.cu.publish.PowerPublisher); returns the frames sent.
+    Raises PublishError only when configured to stop on a failed send."""
+
+    stats: Counter
+
+    def publish(self, plan: PowerPlan) -> Iterable[bytes]: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,196 +103,116 @@ class Tick:
 
     datagrams: link.connection.Datagram received this tick; reports: decoded PositionReports;
     observed: what the radar model passed to the tracker; truth: simulation truth dicts (may be
-    empty); tracks: TrackSet | None; forecast: Forecast | None; plan: PowerPlan | None;
+    empty); tracks: the tracker's TrackSet; forecast: Forecast | None; plan: PowerPlan | None;
     out_frames: bytes sent to the ground nodes; stats: the `/cu/stats` dict; predictor: the name
-    that served the forecast (None: no forecast this tick); stop: why the run must stop after
-    this tick (a publish failure with publish_on_error "stop"), else None.
+    that served the forecast (None: no forecast this tick).
     """
 
     t_ns: int
     index: int
-    datagrams: tuple
-    reports: tuple
-    observed: tuple
-    truth: tuple
-    tracks: object | None
-    forecast: object | None
-    plan: object | None
-    out_frames: tuple
+    datagrams: tuple[Datagram, ...]
+    reports: tuple[PositionReport, ...]
+    observed: tuple[PositionReport, ...]
+    truth: tuple[dict, ...]
+    tracks: TrackSet
+    forecast: Forecast | None
+    plan: PowerPlan | None
+    out_frames: tuple[bytes, ...]
     stats: dict
     predictor: str | None
-    stop: str | None = None
 
     @cached_property
-    def records(self) -> list:
+    def records(self) -> list[LogRec]:
         """The tick as log records, built once and shared by every sink (see covert.cu.sinks)."""
-        from covert.cu.sinks import tick_records
         return tick_records(self)
 
 
 @dataclass(eq=False)
-class _Front:
-    """What a tick's first half (decode, radar, tracker) made; `stage_counters` are the decoder's,
-    radar's and tracker's counters right after it, `front_s` its duration (s)."""
+class Tracked:
+    """What `track()` made of one tick (decode, radar, tracker): `stage_counters` are the decoder's,
+    radar's and tracker's counters right after it, `track_s` its duration (s), `lat` the
+    latencies so far (ms)."""
 
     t_ns: int
-    datagrams: tuple
-    truth: tuple
-    reports: tuple
-    observed: tuple
-    tracks: object | None
-    lat: dict
-    stage_counters: dict
-    front_s: float
+    datagrams: tuple[Datagram, ...]
+    truth: tuple[dict, ...]
+    reports: tuple[PositionReport, ...]
+    observed: tuple[PositionReport, ...]
+    tracks: TrackSet
+    lat: dict[str, float]
+    stage_counters: dict[str, int]
+    track_s: float
 
 
-class Sink(Protocol):
-    """One verb: consume a tick."""
+@dataclass(frozen=True)
+class Forecasts:
+    """What `forecast_batch()` made of some `Tracked` ticks: per tick (forecast, label) (None, None
+    where there is no predictor), the indices where the model refused and the fallback served,
+    and each tick's share of the time (ms). Pickled across the pipelined replay's pipe."""
 
-    def write(self, tick: Tick) -> None: ...
-
-
-def _optional(module: str, missing: list[str]):
-    try:
-        return importlib.import_module(module)
-    except ImportError as e:
-        missing.append(f"{module} ({e})")
-        return None
-
-
-class PredictorSelector:
-    """The predictor for L tracked UAVs: `name` where it exists for that L and dims, else `fallback`.
-
-    Instances are cached per (name, L); the name returned with each is what goes in `/forecast`
-    and the summary.
-    """
-
-    def __init__(self, name: str, dims: int, fallback: str = "ct", registry=None, checkpoints=()):
-        self.registry = registry or importlib.import_module("predict.registry")
-        if name not in self.registry.NAMES:
-            raise ValueError(f"unknown predictor {name!r}; expected one of {', '.join(self.registry.NAMES)}")
-        if fallback not in self.registry.PHYSICAL:
-            raise ValueError(f"fallback predictor {fallback!r} must work for any L: expected one of "
-                             f"{', '.join(self.registry.PHYSICAL)}")
-        self.name, self.dims, self.fallback = name, int(dims), fallback
-        self._cache: dict[tuple[str, int], object] = {}
-        self._choice: dict[int, str] = {}
-        self.errors: dict[int, str] = {}  # L -> why the requested predictor could not serve it
-        for path in checkpoints:  # extra checkpoints of `name`, each serving its own L
-            from predict.checkpoint import load_predictor
-            pred = load_predictor(path, dims=self.dims)
-            if pred.method != name:
-                raise ValueError(f"checkpoint {path} holds {pred.method!r}, not the predictor {name!r}")
-            self._cache[(name, pred.n_uavs)] = self._warm(pred, pred.n_uavs)
-            self._choice[pred.n_uavs] = name
-
-    def choose(self, n_uavs: int) -> str:
-        L = max(1, int(n_uavs))
-        if L not in self._choice:  # checkpoints do not appear mid-run: look once per L
-            self._choice[L] = self.name if self.name in self.registry.available(L, self.dims) else self.fallback
-        return self._choice[L]
-
-    def get(self, n_uavs: int):
-        """(predictor, label) for L = n_uavs. A checkpoint that cannot be loaded (corrupt, made for
-        other dims) is reported once in `errors` and the fallback serves that L from then on."""
-        L = max(1, int(n_uavs))
-        name = self.choose(L)
-        key = (name, L)
-        if key not in self._cache:
-            try:
-                self._cache[key] = self._warm(self.registry.get_predictor(name, n_uavs=L, dims=self.dims), L)
-            except (ValueError, FileNotFoundError) as e:
-                if name == self.fallback:
-                    raise
-                self.errors[L] = f"{name} for L={L}: {e}"
-                self._choice[L] = self.fallback
-                return self.get(L)
-        return self._cache[key], name
-
-    def fallback_for(self, n_uavs: int):
-        """(the fallback predictor for L, its name), cached like the others."""
-        L = max(1, int(n_uavs))
-        key = (self.fallback, L)
-        if key not in self._cache:
-            self._cache[key] = self.registry.get_predictor(self.fallback, n_uavs=L, dims=self.dims)
-        return self._cache[key], self.fallback
-
-    @staticmethod
-    def _warm(pred, L: int):
-        """One throw-away batch, so the first real tick does not pay torch's first-call set-up."""
-        if hasattr(pred, "model"):
-            z = np.zeros((1, 8, L, 3))
-            z[..., 0] = np.arange(L) * 50.0
-            pred.predict_batch(z, z + 1.0, 10)
-        return pred
+    results: list[tuple[Forecast | None, str | None]]
+    refused: frozenset[int] = frozenset()
+    share_ms: float = 0.0
+    fallback: frozenset[int] = field(default_factory=frozenset)  # every index the fallback served
 
 
 class CentralUnit:
     """Composes the stages. Build with `CentralUnit.from_config(cfg, nodes)`; push with `tick()`.
 
-    Collaborators are passed in (any may be None: that stage is skipped): radar (`observe`),
-    tracker (`step`), predictors (a PredictorSelector), allocator (`allocate`), publisher
-    (`publish`). `decoder` defaults to `link.codec.Decoder(origin)`.
+    radar: None passes reports through; predictors: None makes no forecasts; allocator or nodes
+    None: no plans; publisher None: nothing is sent. `decoder` defaults to
+    `link.codec.Decoder(cfg.origin_obj)`.
     """
 
-    def __init__(self, cfg: CUConfig, nodes=None, *, decoder=None, radar=None, tracker=None, predictors=None,
-                 allocator=None, publisher=None, missing: Iterable[str] = ()):
+    def __init__(self, cfg: CUConfig, nodes: Nodes | None = None, *, tracker: Tracker,
+                 decoder: Decoder | None = None, radar: Radar | None = None,
+                 predictors: PredictorSelector | None = None, allocator: Allocator | None = None,
+                 publisher: Publisher | None = None):
         self.cfg = cfg
         self.nodes = nodes
         self.decoder = decoder or Decoder(cfg.origin_obj)
         self.radar, self.tracker, self.predictors = radar, tracker, predictors
         self.allocator, self.publisher = allocator, publisher
-        self.missing = list(missing)
         self.counters: Counter = Counter(ticks=0, datagrams=0, positions=0, observed=0, forecasts=0, plans=0,
-                                         out_frames=0, predict_errors=0, publish_errors=0, sink_errors=0)
+                                         out_frames=0, predict_errors=0, fallbacks=0, publish_errors=0,
+                                         sink_errors=0)
         self.predictor_ticks: Counter = Counter()
         self._k = 0
 
     @classmethod
-    def from_config(cls, cfg: CUConfig, nodes=None, publisher=None) -> CentralUnit:
-        """Every stage this checkout has, configured from `cfg`. `nodes`: covert.types.Nodes."""
-        missing: list[str] = []
-        radar = tracker = predictors = allocator = None
-        rmod = _optional("tracking.radar", missing)
-        if rmod is not None:
-            radar = rmod.RadarModel(rmod.RadarConfig(sigma_m=cfg.radar_sigma_m, p_detect=cfg.radar_p_detect,
-                                                     seed=cfg.radar_seed))
-        tmod = _optional("tracking.tracker", missing)
-        if tmod is not None:
-            tcfg = tmod.TrackerConfig(sigma_m=max(cfg.radar_sigma_m, 0.5))
-            tracker = tmod.KalmanTracker(tcfg)
-        if _optional("predict.registry", missing) is not None:
-            if cfg.predictor not in ("cv", "ct", "oracle"):  # a learned model: torch is in use
-                import torch
-                # a tiny model per tick: more threads only add hand-off latency (and the CPU is shared)
-                torch.set_num_threads(int(cfg.torch_threads))
-            predictors = PredictorSelector(cfg.predictor, cfg.dims, cfg.fallback_predictor,
-                                           checkpoints=cfg.checkpoints)
+    def from_config(cls, cfg: CUConfig, nodes: Nodes | None = None,
+                    publisher: Publisher | None = None) -> CentralUnit:
+        """Every stage, configured from `cfg`. `nodes`: covert.types.Nodes (None: no allocation)."""
+        radar = RadarModel(RadarConfig(sigma_m=cfg.radar_sigma_m, p_detect=cfg.radar_p_detect, seed=cfg.radar_seed))
+        tracker = KalmanTracker(TrackerConfig(sigma_m=max(cfg.radar_sigma_m, 0.5)))
+        if cfg.predictor not in ("cv", "ct", "oracle"):  # a learned model: torch is in use (imported only then)
+            import torch
+            # a tiny model per tick: more threads only add hand-off latency (and the CPU is shared)
+            torch.set_num_threads(int(cfg.torch_threads))
+        predictors = PredictorSelector(cfg.predictor, cfg.dims, cfg.fallback_predictor, checkpoints=cfg.checkpoints)
+        allocator: Allocator | None = None
         if nodes is not None:
             if cfg.allocator == "fixed":
-                pmod = _optional("covert.power", missing)
-                if pmod is not None:
-                    allocator = pmod.FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
+                allocator = FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
             else:
-                amod = _optional("covert.adaptive", missing)
-                if amod is not None:
-                    margin = amod.Margin.load(cfg.margin_file) if cfg.margin_file else None
-                    allocator = amod.AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w,
-                                                       eta=cfg.eta)
+                margin = Margin.load(cfg.margin_file) if cfg.margin_file else None
+                allocator = AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
         if publisher is None and cfg.publish:
-            pub = _optional("covert.cu.publish", missing)
-            if pub is not None:
-                key = None
-                if cfg.key:
-                    key = importlib.import_module("link.signing").load_key(cfg.key)
-                on_error = "raise" if cfg.publish_on_error == "stop" else "continue"
-                publisher = pub.PowerPublisher(cfg.publish, key, on_error=on_error)
+            key = load_key(cfg.key) if cfg.key else None
+            on_error = "raise" if cfg.publish_on_error == "stop" else "continue"
+            publisher = PowerPublisher(cfg.publish, key, on_error=on_error)
         return cls(cfg, nodes, radar=radar, tracker=tracker, predictors=predictors, allocator=allocator,
-                   publisher=publisher, missing=missing)
+                   publisher=publisher)
+
+    # -- the whole tick ---------------------------------------------------------------------------
 
     def tick(self, t_ns: int, datagrams, truth=()) -> Tick:
         """Run one tick at source time t_ns (int ns) over the datagrams received since the last."""
-        return self.tick_fronts([self._front(t_ns, datagrams, truth)])[0]  # a batch of one: the same code path
+        tracked = [self.track(t_ns, datagrams, truth)]  # a batch of one: the same code path as tick_many
+        ticks = self.allocate_and_publish(tracked, self.forecast_batch(tracked))
+        tick = next(ticks)
+        next(ticks, None)  # raises RunStopped (with this tick) if its publish stopped the run
+        return tick
 
     def tick_many(self, items) -> list[Tick]:
         """Replay's batched form of `tick`: items [(t_ns, datagrams, truth)] in time order.
@@ -241,233 +222,256 @@ class CentralUnit:
         once for all the ticks that share a predictor. The results are the live ones within float
         rounding (a float32 model rounds a batch differently from one window: ~1e-7 relative,
         ~0.2 mm at 10 s); `/cu/stats` predict_ms is then each tick's share of the batched call and
-        `batched` says how many shared it."""
-        return self.tick_fronts([self._front(t, d, tr) for t, d, tr in items])
+        `batched` says how many shared it. A RunStopped carries the tick that stopped the run (the
+        ticks before it are lost to the caller: run_loop consumes `allocate_and_publish` instead)."""
+        tracked = [self.track(t, d, tr) for t, d, tr in items]
+        return list(self.allocate_and_publish(tracked, self.forecast_batch(tracked)))
 
-    def tick_fronts(self, fronts) -> list[Tick]:
-        """The rest of `tick_many` for fronts made by `_front`: forecast, then `back_fronts`."""
-        return self.back_fronts(fronts, self.forecast_fronts(fronts))
+    # -- the three halves -------------------------------------------------------------------------
 
-    def forecast_fronts(self, fronts) -> tuple:
-        """The batched forecasts of `tick_many`: (results [(forecast, label)], refused indices,
-        each tick's share of the time in ms). In a pipelined replay this runs in the tracking
-        process (see run_loop) and the result travels with the fronts."""
-        c = time.perf_counter()
-        results, refused = [(None, None)] * len(fronts), set()
-        if self.predictors is not None:
-            results, refused = self._forecast_many([f.tracks for f in fronts])
-        return results, refused, round((time.perf_counter() - c) * 1e3 / max(1, len(fronts)), 4)
-
-    def back_fronts(self, fronts, forecasts) -> list[Tick]:
-        """Allocate, publish and record each front with its forecast from `forecast_fronts`."""
-        results, refused, share = forecasts
-        out = []
-        for i, (f, (forecast, label)) in enumerate(zip(fronts, results)):
-            f.lat["predict_ms"] = share
-            self.counters["predict_errors"] += i in refused  # counted tick by tick, as `tick` does
-            out.append(self._back(f, forecast, label, batched=len(fronts)))
-            if out[-1].stop is not None:  # the run stops after this tick: nothing later is allocated or published
-                break
-        return out
-
-    def _front(self, t_ns: int, datagrams, truth) -> _Front:
+    def track(self, t_ns: int, datagrams, truth=()) -> Tracked:
         """Decode, radar model, tracker step; with the stages' counters as they are after it."""
         lat: dict[str, float] = {}
         t_start = c = time.perf_counter()
 
-        def lap(name):
+        def lap(name: str) -> None:
             nonlocal c
             now = time.perf_counter()
             lat[name] = round((now - c) * 1e3, 4)
             c = now
 
-        reports = []
+        reports: list[PositionReport] = []
         for d in datagrams:
             reports.extend(self.decoder.feed(d.data, d.t_ns, d.sender))
         lap("decode_ms")
-        observed = reports
-        if self.radar is not None:
-            observed = self.radar.observe(t_ns, reports)
+        observed = self.radar.observe(t_ns, reports) if self.radar is not None else reports
         lap("radar_ms")
-        tracks = self.tracker.step(t_ns, observed) if self.tracker is not None else None
+        tracks = self.tracker.step(t_ns, observed)
         lap("track_ms")
-        dec = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
+        counters = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
         for prefix, stage in (("radar", self.radar), ("tracker", self.tracker)):
             st = getattr(stage, "stats", None)
             if isinstance(st, dict):
-                dec.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
-        return _Front(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
-                      dec, time.perf_counter() - t_start)
+                counters.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
+        return Tracked(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
+                       counters, time.perf_counter() - t_start)
 
-    def _back(self, f: _Front, forecast, label, batched: int = 1) -> Tick:
-        """Allocate, publish, count, and make the tick record."""
-        lat = f.lat
+    def forecast_batch(self, tracked: list[Tracked]) -> Forecasts:
+        """The forecasts of these ticks, in order. Each predictor's history is taken tick by tick
+        (`window`), then one model call per (predictor, L) group (`forecast_windows`). A model that
+        refuses a group is asked again window by window, and the fallback serves exactly the
+        ticks it refuses, as `tick` would have. In a pipelined replay this runs in the tracking
+        process (see run_loop) and the result travels with the Tracked ticks."""
+        c = time.perf_counter()
+        n = len(tracked)
+        if self.predictors is None:
+            return Forecasts([(None, None)] * n)
+        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
+        sel = self.predictors
+        results: list[tuple[Forecast | None, str | None]] = [(None, None)] * n
+        refused: set[int] = set()
+        groups: dict[int, tuple] = {}  # id(predictor) -> (predictor, label, [(index, window)])
+        for i, tr in enumerate(tracked):
+            L = len(tr.tracks.tracks)
+            pred, label = sel.get(L)
+            try:
+                w = pred.window(tr.tracks, horizon_steps=H, dt_s=dt)
+            except ValueError:
+                if label == sel.fallback:
+                    raise
+                refused.add(i)
+                continue
+            if w is None:  # no UAV tracked: an empty forecast, no model call
+                results[i] = (empty_forecast(tr.tracks.t_ns, label, dt, H), label)
+                continue
+            groups.setdefault(id(pred), (pred, label, []))[2].append((i, w))
+        for pred, label, members in groups.values():
+            for i, fc in self._forecast_group(pred, label, members):
+                if fc is None:
+                    refused.add(i)
+                else:
+                    results[i] = (fc, label)
+        for i in sorted(refused):  # in tick order: the fallback's own history advances as in `tick`
+            results[i] = self._fallback(tracked[i].tracks)
+        served = frozenset(i for i, (_, label) in enumerate(results) if label == sel.fallback)
+        return Forecasts(results, frozenset(refused), round((time.perf_counter() - c) * 1e3 / max(1, n), 4), served)
+
+    def allocate_and_publish(self, tracked: list[Tracked], forecasts: Forecasts) -> Iterator[Tick]:
+        """Allocate, publish, count and make the Tick of each tracked tick with its forecast from
+        `forecast_batch`, one at a time. A generator: when a publish fails with publish_on_error
+        "stop", it yields that tick (so the caller records it) and then raises RunStopped on the
+        next step; nothing later is allocated or published."""
+        for i, (tr, (forecast, label)) in enumerate(zip(tracked, forecasts.results)):
+            tr.lat["predict_ms"] = forecasts.share_ms
+            self.counters["predict_errors"] += i in forecasts.refused  # counted tick by tick, as `tick` does
+            self.counters["fallbacks"] += i in forecasts.fallback
+            tick, stop = self._allocate_publish_one(tr, forecast, label, batched=len(tracked))
+            yield tick
+            if stop is not None:
+                raise RunStopped(stop, tick)
+
+    # -- helpers ----------------------------------------------------------------------------------
+
+    def _forecast_group(self, pred, label: str, members: list[tuple[int, Window]]):
+        """(index, Forecast | None if refused) for windows of one predictor."""
+        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
+        try:
+            return list(zip([i for i, _ in members], pred.forecast_windows([w for _, w in members], H, dt)))
+        except ValueError:
+            if self.predictors is None or label == self.predictors.fallback:
+                raise
+        if len(members) == 1:
+            return [(members[0][0], None)]
+        out = []
+        for i, w in members:  # the batch was refused: which ticks does the model refuse on their own?
+            try:
+                out.append((i, pred.forecast_windows([w], H, dt)[0]))
+            except ValueError:
+                out.append((i, None))
+        return out
+
+    def _fallback(self, tracks: TrackSet) -> tuple[Forecast, str]:
+        """The fallback's forecast for a tick the model refused."""
+        assert self.predictors is not None
+        pred, label = self.predictors.fallback_for(len(tracks.tracks))
+        fc = pred.forecast(tracks, horizon_steps=self.cfg.horizon_steps, dt_s=self.cfg.dt_s)
+        if fc.predictor != label:
+            fc = replace(fc, predictor=label)
+        return fc, label
+
+    def _allocate(self, tr: Tracked, forecast: Forecast | None) -> PowerPlan | None:
+        a = self.allocator
+        if a is None or self.nodes is None:
+            return None
+        observe = getattr(a, "observe", None)
+        if observe is not None:
+            observe(tr.t_ns, tr.tracks)
+        allocate_tick = getattr(a, "allocate_tick", None)
+        if allocate_tick is not None:
+            return allocate_tick(tr.t_ns, tr.tracks, forecast, self.nodes)
+        return a.allocate(forecast, self.nodes) if forecast is not None else None
+
+    def _allocate_publish_one(self, tr: Tracked, forecast: Forecast | None, label: str | None,
+                              batched: int = 1) -> tuple[Tick, str | None]:
+        lat = tr.lat
         t_start = c = time.perf_counter()
-        plan = None
-        if forecast is not None and self.allocator is not None and self.nodes is not None:
-            plan = self.allocator.allocate(forecast, self.nodes)
+        plan = self._allocate(tr, forecast)
         now = time.perf_counter()
         lat["allocate_ms"] = round((now - c) * 1e3, 4)
         c = now
-        out = ()
+        out: tuple[bytes, ...] = ()
         stop = None
         if plan is not None and self.publisher is not None:
             try:
                 out = tuple(self.publisher.publish(plan))
             except PublishError as e:  # publish_on_error "stop": this tick is still recorded, then the run stops
-                stop = str(e)
+                stop = f"stopped: {e} (--on-publish-error stop)"
             self.counters["publish_errors"] = int(self.publisher.stats.get("send_errors", 0))
         lat["publish_ms"] = round((time.perf_counter() - c) * 1e3, 4)
-        lat["total_ms"] = round((f.front_s + time.perf_counter() - t_start) * 1e3 + lat["predict_ms"], 4)
+        lat["total_ms"] = round((tr.track_s + time.perf_counter() - t_start) * 1e3 + lat["predict_ms"], 4)
 
         k = self._k
         self._k += 1
         cn = self.counters
         cn["ticks"] += 1
-        cn["datagrams"] += len(f.datagrams)
-        cn["positions"] += len(f.reports)
-        cn["observed"] += len(f.observed)
+        cn["datagrams"] += len(tr.datagrams)
+        cn["positions"] += len(tr.reports)
+        cn["observed"] += len(tr.observed)
         cn["forecasts"] += forecast is not None
         cn["plans"] += plan is not None
         cn["out_frames"] += len(out)
         if label is not None:
             self.predictor_ticks[label] += 1
-        tracks = f.tracks
         stats = {
-            "t_ns": f.t_ns, "tick": k, "datagrams_tick": len(f.datagrams), "positions_tick": len(f.reports),
-            "tracks": 0 if tracks is None else len(tracks.tracks), "predictor": label,
-            "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **f.stage_counters},
+            "t_ns": tr.t_ns, "tick": k, "datagrams_tick": len(tr.datagrams), "positions_tick": len(tr.reports),
+            "tracks": len(tr.tracks.tracks), "predictor": label,
+            "latency_ms": lat, "counters": {**{k_: int(v) for k_, v in cn.items()}, **tr.stage_counters},
         }
         if batched > 1:
             stats["batched"] = int(batched)
-        return Tick(f.t_ns, k, f.datagrams, f.reports, f.observed, f.truth, tracks, forecast,
-                    plan, out, stats, label, stop)
-
-    def _fallback(self, tracks):
-        """The fallback's forecast for a tick the model refused (counted by back_fronts)."""
-        pred, label = self.predictors.fallback_for(len(tracks.tracks))
-        fc = pred.forecast(tracks, horizon_steps=self.cfg.horizon_steps, dt_s=self.cfg.dt_s)
-        return self._labelled(fc, label)
-
-    @staticmethod
-    def _labelled(fc, label):
-        if fc.predictor != label and not fc.predictor.startswith(label + ":"):
-            fc = dataclasses.replace(fc, predictor=label)
-        return fc, fc.predictor  # e.g. "gkae", "ct", or the model's own "gkae:cv_fallback"
-
-    def _forecast_many(self, tracks_list) -> tuple[list, set]:
-        """(forecast, label) per TrackSet (None, None where there are no tracks), and the indices
-        where the model refused and the fallback served (not yet counted in predict_errors): each
-        predictor's history is taken tick by tick, then one model call per (predictor, L) group."""
-        H, dt = self.cfg.horizon_steps, self.cfg.dt_s
-        results: list = [(None, None)] * len(tracks_list)
-        refused: set = set()
-        groups: dict[int, tuple] = {}  # id(predictor) -> (predictor, label, [(index, window)])
-        for i, tracks in enumerate(tracks_list):
-            if tracks is None:
-                continue
-            pred, label = self.predictors.get(len(tracks.tracks))
-            try:
-                if not hasattr(pred, "forecast_windows"):  # a predictor with only the one-tick verb
-                    results[i] = self._labelled(pred.forecast(tracks, horizon_steps=H, dt_s=dt), label)
-                    continue
-                w = pred.window(tracks, horizon_steps=H, dt_s=dt)
-            except ValueError:
-                if label == self.predictors.fallback:
-                    raise
-                results[i] = self._fallback(tracks)
-                refused.add(i)
-                continue
-            if not isinstance(w, tuple):  # no UAV tracked: an empty forecast, no model call
-                results[i] = self._labelled(w, label)
-                continue
-            groups.setdefault(id(pred), (pred, label, []))[2].append((i, w))
-        for pred, label, members in groups.values():
-            try:
-                fcs = pred.forecast_windows([w for _, w in members], horizon_steps=H, dt_s=dt)
-            except ValueError:
-                if label == self.predictors.fallback:
-                    raise
-                for i, _ in members:  # as `tick` would have: the fallback serves each of them, in order
-                    results[i] = self._fallback(tracks_list[i])
-                    refused.add(i)
-                continue
-            for (i, _), fc in zip(members, fcs):
-                results[i] = self._labelled(fc, label)
-        return results, refused
+        tick = Tick(tr.t_ns, k, tr.datagrams, tr.reports, tr.observed, tr.truth, tr.tracks, forecast, plan, out,
+                    stats, label)
+        return tick, stop
 
     def close(self) -> None:
         if self.publisher is not None:
             self.publisher.close()
 
 
-class RunStopped(Exception):
-    """A tick asked the run to stop (`Tick.stop`); raised by run_loop after the sinks took that tick."""
-
-
-def run_loop(source, cu: CentralUnit, sinks=(), progress=None, batch: int = 1, pipeline: bool = False) -> int:
-    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
+def run_loop(source, cu: CentralUnit, sinks: Iterable[Sink] = (), progress=None, batch: int = 1,
+             pipeline: bool = False) -> int:
+    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order, and
+    the CU's ground nodes (`/nodes`) go to every sink just before the first tick.
     progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run.
-    Raises RunStopped after a tick whose `stop` is set (that tick is in every sink).
+    RunStopped (a failed publish or log write configured to stop) propagates to the caller; the
+    tick whose publish stopped the run went to the sinks first.
 
     For a replay only (each tick's output waits for up to `batch` ticks): batch > 1 hands the
-    ticks to `CentralUnit.tick_many` `batch` at a time, so the forecast model is called once per
+    ticks to `track` / `forecast_batch` `batch` at a time, so the forecast model is called once per
     batch; pipeline=True (with batch > 1, where the OS can fork) also moves the source, decoder,
     radar model, tracker and forecasts to a forked child process (as torch's DataLoader workers
     are) that sends their results over a pipe while this process allocates, publishes and feeds
     the sinks: two cores work on one replay. The results are those of `tick_many` either way."""
+    sinks = list(sinks)
     n = 0
 
-    def emit(tick) -> None:
+    def emit(tick: Tick) -> None:
         nonlocal n
+        if n == 0 and cu.nodes is not None:
+            rec = nodes_record(cu.nodes, tick.t_ns - 1)
+            for s in sinks:
+                s.put(rec)
         for s in sinks:
             s.write(tick)
         if progress is not None:
             progress(tick)
         n += 1
-        if tick.stop is not None:
-            raise RunStopped(tick.stop)
+
+    def run_batch(tracked: list[Tracked], forecasts: Forecasts | None = None) -> None:
+        if forecasts is None:
+            forecasts = cu.forecast_batch(tracked)
+        for tick in cu.allocate_and_publish(tracked, forecasts):
+            emit(tick)
 
     if batch <= 1:
         for st in source.ticks():
-            emit(cu.tick(st.t_ns, st.datagrams, st.truth))
+            run_batch([cu.track(st.t_ns, st.datagrams, st.truth)])
         return n
     if pipeline and "fork" in multiprocessing.get_all_start_methods():
-        _run_pipelined(source, cu, emit, batch)
+        _run_pipelined(source, cu, run_batch, batch)
         return n
-    buf: list = []
+    buf: list[Tracked] = []
     for st in source.ticks():
-        buf.append((st.t_ns, st.datagrams, st.truth))
+        buf.append(cu.track(st.t_ns, st.datagrams, st.truth))
         if len(buf) >= batch:
-            for tick in cu.tick_many(buf):
-                emit(tick)
+            run_batch(buf)
             buf = []
-    for tick in cu.tick_many(buf) if buf else ():
-        emit(tick)
+    if buf:
+        run_batch(buf)
     return n
 
 
 def _front_worker(source, cu: CentralUnit, batch: int, conn) -> None:
-    """The child of a pipelined replay: iterate the source, run each tick's first half (decode,
-    radar, tracker) and, `batch` ticks at a time, their forecasts; send ("fronts", fronts,
-    forecasts) per batch, then ("end", source stats); ("error", exception) if anything fails."""
+    """The child of a pipelined replay: iterate the source, `track` each tick and, `batch` ticks at
+    a time, `forecast_batch` them; send ("tracked", tracked, forecasts) per batch, then ("end",
+    source stats); ("error", exception) if anything fails."""
     import os
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it finishes the log and stops us
     try:
         buf = []
         for st in source.ticks():
-            buf.append(cu._front(st.t_ns, st.datagrams, st.truth))
+            buf.append(cu.track(st.t_ns, st.datagrams, st.truth))
             if len(buf) >= batch:
-                conn.send(("fronts", buf, cu.forecast_fronts(buf)))
+                conn.send(("tracked", buf, cu.forecast_batch(buf)))
                 buf = []
         if buf:
-            conn.send(("fronts", buf, cu.forecast_fronts(buf)))
+            conn.send(("tracked", buf, cu.forecast_batch(buf)))
         conn.send(("end", {k: int(v) for k, v in (getattr(source, "stats", None) or {}).items()}))
-    except BaseException as e:  # noqa: BLE001 -- every failure goes to the parent, which raises it
+    except BaseException as e:  # every failure goes to the parent, which raises it
         try:
             conn.send(("error", e))
-        except Exception:  # noqa: BLE001 -- an exception that does not pickle: its text
+        except Exception:  # an exception that does not pickle: its text
             conn.send(("error", RuntimeError(f"{type(e).__name__}: {e}")))
     finally:
         conn.close()
@@ -476,7 +480,7 @@ def _front_worker(source, cu: CentralUnit, batch: int, conn) -> None:
         os._exit(0)
 
 
-def _run_pipelined(source, cu: CentralUnit, emit, batch: int) -> None:
+def _run_pipelined(source, cu: CentralUnit, run_batch, batch: int) -> None:
     ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_front_worker, args=(source, cu, batch, send), daemon=True, name="covert-replay-front")
@@ -485,14 +489,13 @@ def _run_pipelined(source, cu: CentralUnit, emit, batch: int) -> None:
     try:
         while True:
             try:
-                kind, payload, *forecasts = recv.recv()
+                kind, payload, *rest = recv.recv()
             except EOFError:
                 proc.join(timeout=5)
                 raise RuntimeError(f"the replay's tracking process ended without a result (exit code "
                                    f"{proc.exitcode})") from None
-            if kind == "fronts":
-                for tick in cu.back_fronts(payload, forecasts[0]):
-                    emit(tick)
+            if kind == "tracked":
+                run_batch(payload, rest[0])
             elif kind == "end":
                 st = getattr(source, "stats", None)
                 if st is not None:

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from covert.cu.commands import RunStopped
 from link.foxglove import location_fix
 
 TRUTH_SCHEMA = {
@@ -105,8 +106,13 @@ def summary_record(summary: dict, t_ns: int) -> LogRec:
     return LogRec("/cu/summary", int(t_ns), summary, "covert.CuSummary", SUMMARY_SCHEMA)
 
 
-class SinkFailed(Exception):
-    """A sink failed and the configuration says stop (`CUConfig.on_sink_error = "stop"`); one line."""
+class Sink(Protocol):
+    """What consumes the run: `write(tick)` takes every record of a tick (`tick.records`), `put(rec)`
+    one record outside a tick (`/nodes` before the first, `/cu/summary` after the last)."""
+
+    def write(self, tick) -> None: ...
+
+    def put(self, rec: LogRec) -> None: ...
 
 
 def _stderr_warning(msg: str) -> None:
@@ -117,7 +123,7 @@ class McapSink:
     """Writes every record of every tick to a `link.mcap_io.McapRecorder` (which it does not own).
 
     A write that fails (OSError: disk full, file too large, I/O error) is handled per `on_error`:
-    "stop" raises SinkFailed (the session then finishes cleanly and exits 2); "continue" warns
+    "stop" raises covert.cu.commands.RunStopped (the session then finishes cleanly and exits 2); "continue" warns
     once, loudly, through `warn` (default: stderr), drops this sink (later records are not
     written) and carries on. Either way `on_failure(message)` is called once (the CU counts it in
     /cu/stats `sink_errors`) and `error` holds the message.
@@ -154,7 +160,7 @@ class McapSink:
         if self.on_failure is not None:
             self.on_failure(self.error)
         if self.on_error == "stop":
-            raise SinkFailed(f"stopped: {self.error} (--on-log-error stop); what was flushed before can be "
+            raise RunStopped(f"stopped: {self.error} (--on-log-error stop); what was flushed before can be "
                              f"salvaged with `covert recover {path} OUT.mcap`")
         self.warn(f"WARNING: THE LOG IS NO LONGER BEING WRITTEN: {self.error}. The CU CARRIES ON WITHOUT IT "
                   f"(--on-log-error continue); salvage what was flushed with `covert recover {path} OUT.mcap`")
@@ -200,7 +206,7 @@ class FoxgloveSink:
         except Exception as e:  # noqa: BLE001 -- the SDK raises its own error types for a busy port
             raise ValueError(f"cannot serve Foxglove WebSocket on {host}:{port}: {e}") from None
         self.port = self.server.port
-        self._channels: dict[str, object] = {}
+        self._channels: dict[str, Any] = {}
 
     def put(self, rec: LogRec) -> None:
         if rec.schema_name is None:

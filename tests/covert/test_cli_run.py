@@ -69,13 +69,13 @@ def test_live_run_with_truth_and_publishing(tmp_path):
         while cu.poll() is None:
             try:
                 got.append(nodes_rx.recv(4096))
-            except socket.timeout:
+            except TimeoutError:
                 pass
         out, _ = cu.communicate(timeout=30)
         while True:
             try:
                 got.append(nodes_rx.recv(4096))
-            except socket.timeout:
+            except TimeoutError:
                 break
     finally:
         for p in (cu, sim):
@@ -195,7 +195,7 @@ def test_a_spoofed_uav_shows_in_the_printed_summary_as_a_sysid_collision(tmp_pat
 
     import numpy as np
 
-    from covert.cu.commands.run import run_session
+    from covert.cu.session import run_session
     from covert.cu.sources import UdpMavlinkSource
     from link.codec import encode_global_position_int
     from link.geodesy import Origin

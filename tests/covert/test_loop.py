@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from covert.cu.config import CUConfig
-from covert.cu.loop import CentralUnit, PredictorSelector, run_loop
-from covert.cu.sinks import McapSink, SummarySink, nodes_record
+from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.sinks import McapSink, SummarySink
 from covert.cu.sources import McapReplaySource, SourceTick
 from covert.cu.summary import SummaryAccumulator
 from covert.types import Nodes
@@ -17,6 +17,7 @@ from link.geodesy import Origin
 from link.mcap_io import McapRecorder, read_log
 from link.swarm import Swarm, SwarmConfig
 from predict import registry
+from predict.selector import PredictorSelector
 
 T0 = 1_700_000_000_000_000_000
 DT_NS = 100_000_000
@@ -65,7 +66,6 @@ def _cu(**kw):
 
 def test_every_tick_has_tracks_forecast_and_plan_and_counts_bad_bytes():
     cu, cfg = _cu()
-    assert cu.missing == []
     ticks = [cu.tick(st.t_ns, st.datagrams, st.truth) for st in _scene(40, lambda k: [1, 2, 3, 4], garbage_every=7)]
     for t in ticks:
         assert t.tracks is not None and t.forecast is not None and t.plan is not None
@@ -140,10 +140,7 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
         acc = SummaryAccumulator(cfg.to_dict())
         path = tmp_path / f"{name}.mcap"
         with McapRecorder(path, metadata={"cu": cfg.to_dict()}) as rec:
-            sinks = [McapSink(rec), SummarySink(acc)]
-            nr = nodes_record(cu.nodes, T0 - 1)
-            for s in sinks:
-                s.put(nr)
+            sinks = [McapSink(rec), SummarySink(acc)]  # run_loop writes /nodes before the first tick
             assert run_loop(source, cu, sinks) == 60
         logs[name], sums[name] = path, acc.result()
     for topic in ("/tracks", "/forecast", "/power"):
@@ -281,7 +278,7 @@ def _closed_udp_port():
 
 @pytest.mark.parametrize("policy", ["continue", "stop"])
 def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(policy, tmp_path, capsys):
-    from covert.cu.commands.run import SessionStopped, run_session
+    from covert.cu.session import RunStopped, run_session
     cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
                    key="test-passphrase", publish_on_error=policy)
     log, lines = tmp_path / "pub.mcap", []
@@ -291,7 +288,7 @@ def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(p
         assert s["ticks"] == 30 and s["publish_errors"] >= 1  # carried on to the end, counted
         assert capsys.readouterr().err.count("WARNING: publish to udpout:127.0.0.1:") == 1  # loud, once
     else:
-        with pytest.raises(SessionStopped, match="^stopped: publish to udpout:127.0.0.1:.*refused.*stop"):
+        with pytest.raises(RunStopped, match="^stopped: publish to udpout:127.0.0.1:.*refused.*stop"):
             run_session(cfg, src, log, plot=False, quiet=True, out=lines.append)
     (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]  # the log was finished
     stats = [m.data for m in read_log(log, topics=["/cu/stats"])]

@@ -56,7 +56,7 @@ def test_forecast_from_tracksets_and_fallback(tiny_ckpt):
     f = g.forecast(ts, horizon_steps=20)
     assert f.p_enu_m.shape == (4, 20, 3) and f.spread_m.shape == (4, 20) and f.predictor == "gkae"
     three = TrackSet(1, ts.tracks[:3])
-    f3 = g.forecast(three, horizon_steps=20)
-    assert f3.predictor == "gkae:cv_fallback" and g.fallbacks == 1 and f3.p_enu_m.shape == (3, 20, 3)
+    with pytest.raises(ValueError, match="trained for L=4 UAVs, got 3"):  # the CU's one fallback serves it
+        g.forecast(three, horizon_steps=20)
     with pytest.raises(ValueError, match="horizon_steps"):
         g.predict_batch(np.zeros((1, 8, 4, 3)), np.zeros((1, 8, 4, 3)), 50)

@@ -12,15 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from covert.cu.commands.run import (
-    add_cu_arguments,
-    config_from_args,
-    default_log,
-    foxglove_address,
-    make_nodes,
-    run_session,
-    sigterm_as_interrupt,
-)
+from covert.cu.commands.run import add_cu_arguments, config_from_args, foxglove_address
+from covert.cu.session import default_log, make_nodes, run_session, sigterm_as_interrupt
 from link.mcap_io import check_log_path
 
 NAME = "demo"
@@ -55,7 +48,7 @@ def run(args) -> int:
     nodes = make_nodes(cfg)
     log = check_log_path(Path(args.log) if args.log else default_log("demo"))  # before anything runs
     wall_bound = args.duration / args.speedup + 60.0
-    sim = {}  # the swarm process, started by make_source once the CU is ready
+    sim: dict[str, subprocess.Popen] = {}  # the swarm process, started by make_source once the CU is ready
 
     def sim_exited() -> bool:
         return "proc" in sim and sim["proc"].poll() is not None

@@ -10,8 +10,8 @@ import argparse
 import time
 from pathlib import Path
 
-from covert.cu.commands.run import default_log, run_session
 from covert.cu.config import CUConfig
+from covert.cu.session import default_log, run_session
 from covert.cu.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
 

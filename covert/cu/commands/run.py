@@ -1,23 +1,17 @@
 """`covert run`: the central unit against any MAVLink stream (the swarm, SITL, a router).
 
-Also home of what `demo` and `replay` share: the CU options (`add_cu_arguments`), the
-configuration from defaults < TOML < flags (`config_from_args`), and `run_session`, which runs a
-CU over a source into a log and prints the summary table and the PNG.
+Also home of the CU options that `demo` shares (`add_cu_arguments`) and the configuration from
+defaults < TOML < flags (`config_from_args`). The session itself (a CU over a source into a
+log, the summary, the PNG) is covert.cu.session.run_session.
 """
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import sys
-import time
 from pathlib import Path
 
-from covert.cu.cli import CliError
 from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
-from covert.cu.loop import CentralUnit, RunStopped, run_loop
-from covert.cu.sinks import McapSink, SinkFailed, SummarySink, nodes_record, summary_record
-from covert.cu.summary import SummaryAccumulator, format_table
-from link.mcap_io import McapRecorder, check_log_path
+from covert.cu.session import default_log, make_nodes, run_session, sigterm_as_interrupt
+from link.mcap_io import check_log_path
 
 NAME = "run"
 HELP = "the central unit against any MAVLink stream: track, forecast, allocate, publish, record to MCAP"
@@ -95,36 +89,6 @@ def config_from_args(args, **override) -> CUConfig:
     return CUConfig.from_dict(values)
 
 
-def make_nodes(cfg: CUConfig):
-    from covert.types import Nodes
-    if cfg.nodes_file:
-        return Nodes.from_csv(cfg.nodes_file)
-    return Nodes.uniform(cfg.nodes_n, cfg.area_m, cfg.nodes_seed)
-
-
-def default_log(command: str) -> Path:
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
-    return Path("logs") / f"{command}-{stamp}.mcap"
-
-
-class _Progress:
-    def __init__(self, total_ticks: int | None, desc: str, enabled: bool):
-        self.bar = None
-        if enabled and sys.stderr.isatty():  # a bar in a log file is only noise
-            from tqdm import tqdm
-            self.bar = tqdm(total=total_ticks, unit="tick", desc=desc, leave=False, file=sys.stderr)
-
-    def __call__(self, tick) -> None:
-        if self.bar is not None:
-            self.bar.update(1)
-            if tick.index % 10 == 0:
-                self.bar.set_postfix(tracks=tick.stats["tracks"], pred=tick.predictor or "-")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 def foxglove_address(text: str | None):
     """'[HOST:]PORT' -> (host, port), or None."""
     if not text:
@@ -133,161 +97,6 @@ def foxglove_address(text: str | None):
     if not port.isdigit() or not 0 <= int(port) < 65536:
         raise ValueError(f"--foxglove {text!r}: expected [HOST:]PORT such as 8765 or 0.0.0.0:8765")
     return host or "127.0.0.1", int(port)
-
-
-class SessionStopped(CliError, ValueError):  # ValueError too: `python -m covert.cu.cli` has its own CliError
-    """The run stopped early as configured (a failed log write with on_sink_error "stop", a failed
-    publish with publish_on_error "stop"): the message is one line; `summary` is what was printed."""
-
-    def __init__(self, message: str, summary: dict | None = None):
-        super().__init__(message)
-        self.summary = summary or {}
-
-
-def run_session(cfg: CUConfig, source, log_path, *, nodes=None, run_meta: dict | None = None, plot: bool = True,
-                progress_total: int | None = None, quiet: bool = False, title: str = "covert central unit",
-                out=print, foxglove=None, warn=None, batch: int = 1,
-                pipeline: bool = False) -> dict:
-    """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
-
-    source: a Source, or a callable that makes one; it is called once the CU is built (models
-    loaded and warmed up), so that no datagram waits in a socket buffer, to be stamped late, while
-    the CU starts. Returns the summary dict (with "log", "png", "wall_s", "speed_x" and "missing_stages" added).
-    Ctrl-C ends the run cleanly: the log is finished and the summary printed.
-    foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
-    batch, pipeline: replay only, see covert.cu.loop.run_loop (batched forecasts; tracking in a child
-    process).
-
-    Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log
-    write that fails mid-run is handled per `cfg.on_sink_error` (covert.cu.sinks.McapSink), a failed
-    publish per `cfg.publish_on_error`; "stop" closes everything that can be closed, prints the
-    summary and raises SessionStopped (one line; `covert` exits 2). `warn`: where the loud
-    warnings go (default stderr).
-    """
-    log_path = check_log_path(log_path)
-    nodes = nodes if nodes is not None else make_nodes(cfg)
-    # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
-    # built from the log allocates from the same positions as the live run.
-    nodes = type(nodes).from_json(nodes.to_json())
-    cu = CentralUnit.from_config(cfg, nodes)
-    for m in cu.missing:
-        out(f"covert: stage not built in this checkout, skipped: {m}")
-    acc = SummaryAccumulator(cfg.to_dict())
-    interrupted = False
-    stopped: str | None = None
-    fox = None
-    try:
-        if foxglove is not None:
-            from covert.cu.sinks import FoxgloveSink
-            fox = FoxgloveSink(*foxglove)
-            out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (Foxglove's Map panel: /uav/*/fix)")
-        if callable(source):
-            source = source()
-    except BaseException:
-        if fox is not None:
-            fox.close()
-        if not callable(source):
-            source.close()
-        cu.close()
-        raise
-    progress = _Progress(progress_total, title, not quiet)
-    wall0 = time.perf_counter()
-    meta = {"cu": cfg.to_dict(), "run": dict(run_meta or {}), "missing_stages": cu.missing}
-    try:
-        rec = McapRecorder(log_path, metadata=meta)
-    except BaseException:
-        for c in (progress, source, cu) + ((fox,) if fox is not None else ()):
-            c.close()
-        raise
-
-    def sink_failed(msg: str) -> None:
-        cu.counters["sink_errors"] += 1
-
-    mcap = McapSink(rec, cfg.on_sink_error, on_failure=sink_failed, warn=warn)
-    summary: dict = {}
-    try:
-        sinks = [mcap, SummarySink(acc)] + ([fox] if fox is not None else [])
-        started = {"done": False}
-
-        class _NodesFirst:  # /nodes once, just before the first tick's records
-            def write(self, tick):
-                if not started["done"]:
-                    started["done"] = True
-                    r = nodes_record(nodes, tick.t_ns - 1)
-                    for s in sinks:
-                        s.put(r)
-
-        try:
-            run_loop(source, cu, [_NodesFirst(), *sinks], progress=progress, batch=batch,
-                     pipeline=pipeline)
-        except KeyboardInterrupt:
-            interrupted = True
-        except SinkFailed as e:
-            stopped = str(e)
-        except RunStopped as e:
-            stopped = f"stopped: {e} (--on-publish-error stop)"
-        summary = acc.result()
-        summary["sim_sent"] = getattr(source, "sim_sent", None)
-        summary["source_stats"] = {k: int(v) for k, v in getattr(source, "stats", {}).items()}
-        summary["interrupted"] = interrupted
-        summary["publish_errors"] = int(cu.counters["publish_errors"])
-        summary["sink_errors"] = int(cu.counters["sink_errors"])
-        summary["stopped"] = stopped
-        if acc.t_last is not None:
-            sr = summary_record(summary, acc.t_last)
-            try:
-                for s in sinks:
-                    s.put(sr)
-            except SinkFailed as e:
-                stopped = stopped or str(e)
-    finally:
-        progress.close()
-        try:
-            rec.close()  # never raises for a recorder that already failed; at most once otherwise
-        except OSError as e:
-            try:
-                mcap.failed(e)
-            except SinkFailed as e2:
-                stopped = stopped or str(e2)
-        if fox is not None:
-            fox.close()
-        source.close()
-        cu.close()
-    wall = time.perf_counter() - wall0
-    summary["stopped"] = stopped
-    summary["sink_errors"] = int(cu.counters["sink_errors"])
-    summary["sinks_dropped"] = [f"mcap log: {mcap.error}"] if mcap.error else []
-    summary["log"] = str(log_path)
-    summary["wall_s"] = round(wall, 3)
-    summary["speed_x"] = round(summary["duration_s"] / wall, 2) if summary.get("duration_s") else None
-    summary["missing_stages"] = cu.missing
-    png = None
-    if plot and acc.t_first is not None and stopped is None:
-        from covert.cu.plots import plot_run  # matplotlib only when a plot is made
-        try:
-            png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
-        except OSError as e:  # the disk that failed the log may fail the picture too: say so, carry on
-            out(f"covert: WARNING: could not write the plot: {e.strerror or e}")
-    summary["png"] = None if png is None else str(png)
-    out(format_table(summary, title=f"{title}: summary"))
-    out(f"log: {log_path}" + (f" (INCOMPLETE: {mcap.error}; salvage it with `covert recover`)" if mcap.error else "")
-        + (f"   plot: {png}" if png else ""))
-    if stopped is not None:
-        raise SessionStopped(stopped, summary)
-    return summary
-
-
-def sigterm_as_interrupt() -> None:
-    """Let SIGTERM end a run like Ctrl-C: the log is finished and the summary printed."""
-    import signal
-
-    def _raise(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        signal.signal(signal.SIGTERM, _raise)
-    except ValueError:  # not the main thread (e.g. under a test runner's thread): leave it
-        pass
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

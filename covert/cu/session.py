@@ -1,0 +1,168 @@
+"""One session: a CU over a source into an MCAP log, the summary table and the PNG (what `covert
+run`, `demo` and `replay` share).
+
+Everything the session opens (the CU and its publisher, the Foxglove server, the source, the
+progress bar, the log) is closed by one `contextlib.ExitStack`, in reverse order of opening, on
+every way out. One early stop: covert.cu.commands.RunStopped, raised where the failure happens
+(a publish or a log write configured to stop), is caught once here; the log is finished, the
+summary printed, then it is raised again with `summary` set (`covert` exits 2 with its line).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import sys
+import time
+from contextlib import ExitStack, closing
+from pathlib import Path
+
+from covert.cu.commands import RunStopped
+from covert.cu.config import CUConfig
+from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.sinks import FoxgloveSink, McapSink, Sink, SummarySink, summary_record
+from covert.cu.summary import SummaryAccumulator, format_table
+from covert.types import Nodes
+from link.mcap_io import McapRecorder, check_log_path
+
+__all__ = ["RunStopped", "default_log", "make_nodes", "run_session", "sigterm_as_interrupt"]
+
+
+def make_nodes(cfg: CUConfig) -> Nodes:
+    if cfg.nodes_file:
+        return Nodes.from_csv(cfg.nodes_file)
+    return Nodes.uniform(cfg.nodes_n, cfg.area_m, cfg.nodes_seed)
+
+
+def default_log(command: str) -> Path:
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return Path("logs") / f"{command}-{stamp}.mcap"
+
+
+def sigterm_as_interrupt() -> None:
+    """Let SIGTERM end a run like Ctrl-C: the log is finished and the summary printed."""
+    import signal
+
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, _raise)
+    except ValueError:  # not the main thread (e.g. under a test runner's thread): leave it
+        pass
+
+
+class _Progress:
+    def __init__(self, total_ticks: int | None, desc: str, enabled: bool):
+        self.bar = None
+        if enabled and sys.stderr.isatty():  # a bar in a log file is only noise
+            from tqdm import tqdm
+            self.bar = tqdm(total=total_ticks, unit="tick", desc=desc, leave=False, file=sys.stderr)
+
+    def __call__(self, tick) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            if tick.index % 10 == 0:
+                self.bar.set_postfix(tracks=tick.stats["tracks"], pred=tick.predictor or "-")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, run_meta: dict | None = None,
+                plot: bool = True, progress_total: int | None = None, quiet: bool = False,
+                title: str = "covert central unit", out=print, foxglove=None, warn=None, batch: int = 1,
+                pipeline: bool = False) -> dict:
+    """Run a CU over `source` into an MCAP log at `log_path`; print the summary; write the PNG.
+
+    source: a Source, or a callable that makes one; it is called once the CU is built (models
+    loaded and warmed up), so that no datagram waits in a socket buffer, to be stamped late, while
+    the CU starts. Returns the summary dict (with "log", "png", "wall_s" and "speed_x" added).
+    Ctrl-C ends the run cleanly: the log is finished and the summary printed.
+    foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
+    batch, pipeline: replay only, see covert.cu.loop.run_loop (batched forecasts; tracking in a child
+    process).
+
+    Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log
+    write that fails mid-run is handled per `cfg.on_sink_error` (covert.cu.sinks.McapSink), a failed
+    publish per `cfg.publish_on_error`; "stop" finishes the log, prints the summary and raises
+    RunStopped (one line; `covert` exits 2). `warn`: where the loud warnings go (default stderr).
+    """
+    log_path = check_log_path(log_path)
+    nodes = nodes if nodes is not None else make_nodes(cfg)
+    # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
+    # built from the log allocates from the same positions as the live run.
+    nodes = type(nodes).from_json(nodes.to_json())
+    acc = SummaryAccumulator(cfg.to_dict())
+    interrupted = False
+    stopped: RunStopped | None = None
+    summary: dict = {}
+    with ExitStack() as stack:
+        if not callable(source):
+            stack.callback(source.close)
+        cu = CentralUnit.from_config(cfg, nodes)
+        stack.callback(cu.close)
+        sinks: list[Sink] = []
+        if foxglove is not None:
+            fox = FoxgloveSink(*foxglove)
+            stack.callback(fox.close)
+            sinks.append(fox)
+            out(f"covert: Foxglove WebSocket on ws://{foxglove[0]}:{fox.port} (Foxglove's Map panel: /uav/*/fix)")
+        if callable(source):
+            source = source()
+            stack.callback(source.close)
+        progress = stack.enter_context(closing(_Progress(progress_total, title, not quiet)))
+        wall0 = time.perf_counter()
+        rec = stack.enter_context(McapRecorder(log_path, metadata={"cu": cfg.to_dict(), "run": dict(run_meta or {})}))
+
+        def sink_failed(msg: str) -> None:
+            cu.counters["sink_errors"] += 1
+
+        mcap = McapSink(rec, cfg.on_sink_error, on_failure=sink_failed, warn=warn)
+        sinks[:0] = [mcap, SummarySink(acc)]
+        try:
+            run_loop(source, cu, sinks, progress=progress, batch=batch, pipeline=pipeline)
+        except KeyboardInterrupt:
+            interrupted = True
+        except RunStopped as e:
+            stopped = e
+        summary = acc.result()
+        summary["sim_sent"] = getattr(source, "sim_sent", None)
+        summary["source_stats"] = {k: int(v) for k, v in getattr(source, "stats", {}).items()}
+        summary["interrupted"] = interrupted
+        summary["publish_errors"] = int(cu.counters["publish_errors"])
+        summary["sink_errors"] = int(cu.counters["sink_errors"])
+        summary["stopped"] = None if stopped is None else stopped.reason
+        try:
+            if acc.t_last is not None:
+                sr = summary_record(summary, acc.t_last)
+                for s in sinks:
+                    s.put(sr)
+            try:
+                rec.close()  # now, before the table is printed; never raises for a recorder that already failed
+            except OSError as e:
+                mcap.failed(e)
+        except RunStopped as e:
+            stopped = stopped or e
+    wall = time.perf_counter() - wall0
+    summary["stopped"] = None if stopped is None else stopped.reason
+    summary["sink_errors"] = int(cu.counters["sink_errors"])
+    summary["sinks_dropped"] = [f"mcap log: {mcap.error}"] if mcap.error else []
+    summary["log"] = str(log_path)
+    summary["wall_s"] = round(wall, 3)
+    summary["speed_x"] = round(summary["duration_s"] / wall, 2) if summary.get("duration_s") else None
+    png = None
+    if plot and acc.t_first is not None and stopped is None:
+        from covert.cu.plots import plot_run  # matplotlib only when a plot is made
+        try:
+            png = plot_run(acc, log_path.with_suffix(".png"), title=f"{title}: {log_path.name}", area_m=cfg.area_m)
+        except OSError as e:  # the disk that failed the log may fail the picture too: say so, carry on
+            out(f"covert: WARNING: could not write the plot: {e.strerror or e}")
+    summary["png"] = None if png is None else str(png)
+    out(format_table(summary, title=f"{title}: summary"))
+    out(f"log: {log_path}" + (f" (INCOMPLETE: {mcap.error}; salvage it with `covert recover`)" if mcap.error else "")
+        + (f"   plot: {png}" if png else ""))
+    if stopped is not None:
+        stopped.summary = summary
+        raise stopped
+    return summary
+
