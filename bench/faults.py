@@ -117,7 +117,7 @@ def fuzz_cu(n: int, seed: int, every: int, per_tick: int = 200) -> dict:
     fixes = counts.get(f"/uav/{MARKER_SYSID}/fix", 0)
     os.remove(path)
     return {"datagrams": n_dg, "recorded_in": counts.get("/mavlink/in", 0), "markers": sent_markers,
-            "marker_fixes": fixes, "escaped": escaped, "s": dt, "missing": cu.missing}
+            "marker_fixes": fixes, "escaped": escaped, "s": dt}
 
 
 def node_attack(seed: int, n_plans: int = 200, mutants_per_frame: int = 10) -> dict:
@@ -271,7 +271,6 @@ def main(argv=None) -> int:
             ("markers decoded and recorded as fixes", c["marker_fixes"]),
             ("valid frames lost", c["markers"] - c["marker_fixes"]),
             ("exceptions escaped", c["escaped"]),
-            ("stages not built in this checkout", ", ".join(c["missing"]) or "none"),
             ("throughput", f"{c['datagrams'] / c['s']:.0f} datagrams/s"),
         ])
     if not args.skip_node:
