@@ -74,6 +74,22 @@ def load_key_file(path: str | os.PathLike) -> bytes:
     )
 
 
+#: The environment variable a passphrase may come from, keeping it out of the process list.
+PASSPHRASE_ENV = "COVERT_PASSPHRASE"
+
+
+def key_file_warning(path: str | os.PathLike) -> str | None:
+    """A one-line warning if the key file can be read or written by group or others (POSIX), else None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if os.name == "posix" and mode & 0o077:
+        return (f"signing key file {str(path)!r} is accessible by others (mode {mode & 0o777:o}); "
+                f"chmod 600 {str(path)!r}")
+    return None
+
+
 def load_key(path_or_passphrase: str | os.PathLike | bytes) -> bytes:
     """A signing key from a key file (if the argument names an existing file, or is a Path), from
     32 raw bytes (returned as is), or else from a passphrase (sha256, as MAVProxy).

@@ -231,13 +231,13 @@ class GroundNode:
         # accepted: only now does any state move
         self.verifier.commit(token)
         new_session = sess is None
-        if new_session:
+        if sess is None:
             self.stats["sessions"] += 1
             sess = _Session(lim.seq, lim.issue_us)
         else:
             del self._sessions[lim.session]  # re-inserted last: the most recently accepted
-        if lim.seq >= sess.newest_seq or lim.issue_us > sess.newest_issue_us:
-            sess.newest_seq, sess.newest_issue_us = lim.seq, lim.issue_us
+            if lim.seq >= sess.newest_seq or lim.issue_us > sess.newest_issue_us:
+                sess.newest_seq, sess.newest_issue_us = lim.seq, lim.issue_us
         self._sessions[lim.session] = sess
         while len(self._sessions) > self.cfg.max_sessions:
             old = next(iter(self._sessions))

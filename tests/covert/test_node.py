@@ -190,7 +190,7 @@ def test_covert_node_subprocess(tmp_path):
         pub = PowerPublisher(f"udpout:127.0.0.1:{port}", KEY)
         forger = PowerPublisher(f"udpout:127.0.0.1:{port}", WRONG, clock=lambda: time.time() + 3600)
         replay = None
-        for i in range(10):
+        for _ in range(10):
             frames = pub.publish(plan(time.time_ns()))
             replay = replay or frames[0]
             forger.publish(plan(time.time_ns(), level_w=20.0))
@@ -231,3 +231,191 @@ def test_sigterm_stops_the_node_cleanly(tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "summary" in out and json.loads(log.read_text().splitlines()[-1])["event"] == "summary"
+
+
+# --- issue 13: a node nobody can lock out ------------------------------------------------------
+
+def run_node(tmp_path, port, *extra, duration=3.0):
+    log = tmp_path / "node.jsonl"
+    cmd = [sys.executable, "-m", "covert.cu.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
+           "--passphrase", "node-test", "--log", str(log), "--duration", str(duration), *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert "listening on" in proc.stdout.readline()
+    return proc, log
+
+
+def finish(proc, log):
+    try:
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+def test_an_authentic_frame_signed_an_hour_ahead_then_a_restart_does_not_lock_out_the_cu(tmp_path):
+    """A CU whose clock jumped an hour ahead signs one plan; it is rejected as from_future and
+    moves nothing, so the restarted CU's 150 frames are all accepted (before: 150 `replayed`)."""
+    port = free_udp_port()
+    proc, log = run_node(tmp_path, port, "--quiet-s", "5", duration=2.5)
+    try:
+        dest = f"udpout:127.0.0.1:{port}"
+        first = PowerPublisher(dest, KEY, session=1_000)
+        for _ in range(5):
+            first.publish(plan(time.time_ns()))
+            time.sleep(0.02)
+        jumped = PowerPublisher(dest, KEY, session=1_000, clock=lambda: time.time() + 3600)
+        jumped.publish(plan(time.time_ns() + 3600 * S, level_w=20.0))
+        time.sleep(0.05)
+        restarted = PowerPublisher(dest, KEY, session=1_001)  # the CU restarts, its clock right again
+        for _ in range(50):
+            restarted.publish(plan(time.time_ns()))
+            time.sleep(0.02)
+    finally:
+        events = finish(proc, log)
+    accepted = [e for e in events if e["event"] == "accept"]
+    stats = events[-1]["stats"]
+    assert len([e for e in accepted if e["session"] == 1_001]) == 150
+    assert stats["from_future"] == 3 and stats.get("replayed", 0) == 0 and stats["accepted"] == 165
+
+
+def test_a_node_clock_behind_the_cu_stays_active_and_clamps_to_max_w(tmp_path):
+    """The node's clock 0.45 s behind the CU's (the CU's ahead, as the node sees it): every plan
+    starts in the node's future, so it needs the plans of the last 0.45 s (before: it kept 4,
+    0% active, said `expired`). The levels are 1e30 W (code 65535): applied as --max-w."""
+    port = free_udp_port()
+    proc, log = run_node(tmp_path, port, "--max-w", "0.5", "--quiet-s", "0.5", duration=3.0)
+    ahead = 0.45
+    try:
+        pub = PowerPublisher(f"udpout:127.0.0.1:{port}", KEY, clock=lambda: time.time() + ahead)
+        t_stop = time.monotonic() + 2.0
+        while time.monotonic() < t_stop:
+            pub.publish(plan(time.time_ns() + int(ahead * S), level_w=1e30))
+            time.sleep(0.1)
+        t_quiet = time.time_ns()
+    finally:
+        events = finish(proc, log)
+    first_accept = next(e["t_ns"] for e in events if e["event"] == "accept")
+    modes = [e for e in events if e["event"] in ("active", "fallback") and e["t_ns"] >= first_accept]
+    assert [m["event"] for m in modes] == ["fallback", "active", "fallback"]
+    assert modes[0]["reason"] == "not_started"  # truthful: the plans begin in its future
+    assert ahead <= (modes[1]["t_ns"] - first_accept) / S < ahead + 0.25  # active once the first plan starts
+    assert modes[1]["power_w"] == 0.5  # clamped: never 3.4e47 W
+    assert modes[2]["reason"] == "cu_quiet" and modes[2]["t_ns"] > t_quiet
+    assert events[-1]["stats"]["clamped"] == events[-1]["stats"]["accepted"] > 50
+
+
+@pytest.mark.parametrize("behind_s", [1.0, 1.9])
+def test_plans_held_cover_max_age(behind_s):
+    """In process, node clock up to max_age_s behind: active from the moment the first plan starts."""
+    t0 = time.time_ns()
+    node = fresh_node(max_age_s=2.0)
+    pub = PowerPublisher(None, KEY, clock=lambda: t0 / 1e9)
+    active, n = 0, 0
+    for i in range(60):  # 6 s at 10 Hz
+        t_rx = t0 + i * S // 10
+        for f in frames_for(pub, t_rx + int(behind_s * S)):
+            assert node.feed(f, t_rx)[0].event == "accept"
+        if t_rx >= t0 + int(behind_s * S):
+            n += 1
+            active += node.state(t_rx + S // 20).mode == ACTIVE
+    assert active == n > 0
+    assert node.plans_held <= 2.0 * 10 + 2
+
+
+def test_a_restart_after_the_clock_stepped_back_is_accepted_within_one_plan_and_replays_stay_rejected():
+    now = [time.time()]
+
+    def clock():  # both the CU's and the node's clock: one time source, stepped back below
+        return now[0]
+
+    node = GroundNode(NodeConfig(node_id=1, key=KEY, max_age_s=2.0), clock=clock)
+    cu1 = PowerPublisher(None, KEY, clock=clock)
+    recorded = []
+    for _ in range(20):
+        for f in frames_for(cu1, int(now[0] * S)):
+            recorded.append(f)
+            assert node.feed(f, int(now[0] * S))[0].event == "accept"
+        now[0] += 0.1
+    now[0] -= 10.0  # the clock steps back; the CU restarts
+    cu2 = PowerPublisher(None, KEY, clock=clock)
+    assert cu2.session < cu1.session  # its session number stepped back too
+    first = frames_for(cu2, int(now[0] * S), level_w=3e-4)
+    assert [node.feed(f, int(now[0] * S))[0].event for f in first] == ["accept"] * 3  # the first plan
+    assert node.power_w(int(now[0] * S) + S // 2) == pytest.approx(3e-4, rel=3e-3)
+    t = int(now[0] * S)
+    assert node.feed(first[0], t)[0].detail["reason"] == "replayed"  # the new session's own frame again
+    assert node.feed(recorded[-1], t)[0].detail["reason"] == "replayed"  # the old session's, still held
+    # a node tolerating 15 s of skew: the old session's frames pass freshness, and stay replays
+    wide = GroundNode(NodeConfig(node_id=1, key=KEY, max_age_s=15.0), clock=clock)
+    now[0] += 10.0
+    for f in recorded[-30:]:
+        wide.feed(f, int(now[0] * S))
+    now[0] -= 10.0
+    for f in first:
+        assert wide.feed(f, int(now[0] * S))[0].event == "accept"
+    assert {wide.feed(f, int(now[0] * S))[0].detail["reason"] for f in recorded[-30:]} == {"replayed"}
+    assert wide.power_w(int(now[0] * S) + S // 2) == pytest.approx(3e-4, rel=3e-3)
+
+
+def test_a_signed_level_code_65535_is_clamped_to_max_w():
+    t = time.time_ns()
+    mav = signed_mav(KEY, 255, 190)
+    (lim,) = split_levels(1, 1, 0, t // 1000, 100, [0xFFFF] * 10, 10_000)
+    frame = lim.to_tunnel(101).pack(mav)
+    for max_w, want in ((None, 20.0), (0.5, 0.5)):
+        node = fresh_node() if max_w is None else fresh_node(max_w=max_w)
+        (ev,) = node.feed(frame, t)
+        assert ev.event == "accept" and ev.detail["clamped_levels"] == 10 and node.stats["clamped"] == 1
+        assert node.power_w(t + S // 2) == want  # never 3.4e47 W
+        mav = signed_mav(KEY, 255, 190)
+        frame = lim.to_tunnel(101).pack(mav)
+
+
+def test_a_lost_part_and_an_unstarted_plan_are_named_as_such():
+    t = time.time_ns()
+    node = fresh_node(quiet_s=30.0)
+    frames = frames_for(PowerPublisher(None, KEY), t)  # 3 parts: steps 0-47, 48-95, 96-99
+    for f in (frames[0], frames[2]):
+        node.feed(f, t)
+    assert node.state(t + 2 * S).mode == ACTIVE
+    assert node.state(t + 6 * S).reason == "missing_part"  # step 60 was in the frame that never came
+    assert node.state(t + 11 * S).reason == "expired"
+    early = fresh_node(quiet_s=30.0)
+    for f in frames_for(PowerPublisher(None, KEY), t + S):
+        early.feed(f, t)
+    assert early.state(t).reason == "not_started" and early.state(t + S + 1).mode == ACTIVE
+
+
+@pytest.mark.parametrize("bad,what", [
+    (["--id", "-5"], "--id"), (["--id", "155"], "sysid 255"), (["--id", "1", "--safe-min-w", "inf"], "--safe-min-w"),
+    (["--id", "1", "--status-every", "0"], "--status-every"), (["--id", "1", "--duration", "-1"], "--duration"),
+    (["--id", "1", "--quiet-s", "nan"], "--quiet-s"), (["--id", "1", "--max-age-s", "-2"], "--max-age-s"),
+    (["--id", "1", "--max-w", "0"], "--max-w"), (["--id", "1", "--sysid", "255"], "--sysid"),
+    (["--id", "1", "--safe-min-w", "25"], "above max_w"), (["--id", "one"], "--id"),
+])
+def test_bad_node_options_are_one_line_and_exit_2(bad, what, capsys):
+    try:
+        rc = cli_main(["node", "--listen", "udpin:127.0.0.1:0", "--passphrase", "p", "--duration", "0.1", *bad])
+    except SystemExit as e:  # argparse's own refusals exit from inside the parser
+        rc = e.code
+    assert rc == 2
+    cap = capsys.readouterr()
+    assert what in cap.err and cap.err.count("\n") == 1 and "listening" not in cap.out
+
+
+def test_node_key_from_the_environment_and_a_world_readable_key_file_warns(tmp_path, monkeypatch, capsys):
+    argv = ["node", "--listen", "udpin:127.0.0.1:0", "--id", "1", "--duration", "0.05"]
+    assert cli_main(argv) == 2 and "a signing key is needed" in capsys.readouterr().err
+    monkeypatch.setenv("COVERT_PASSPHRASE", "node-test")
+    assert cli_main(argv) == 0 and "listening" in capsys.readouterr().out
+    monkeypatch.delenv("COVERT_PASSPHRASE")
+    key = tmp_path / "cu.key"
+    key.write_bytes(KEY)
+    key.chmod(0o644)
+    assert cli_main(argv + ["--key", str(key)]) == 0
+    assert "accessible by others (mode 644)" in capsys.readouterr().err
+    key.chmod(0o600)
+    assert cli_main(argv + ["--key", str(key)]) == 0 and "WARNING" not in capsys.readouterr().err

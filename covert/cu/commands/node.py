@@ -10,49 +10,103 @@ protecting its radio.
 """
 from __future__ import annotations
 
+import argparse
 import json
+import math
+import os
 import signal
 import sys
 import time
+from typing import TextIO
 
 from covert.cu.cli import CliError
 from covert.cu.node import GroundNode, NodeConfig, NodeEvent
-from link.connection import MavlinkReceiver
-from link.signing import key_from_passphrase, load_key_file
+from covert.power import P_MAX_W
+from link.connection import MavlinkReceiver, check_connection_string
+from link.signing import PASSPHRASE_ENV, key_file_warning, key_from_passphrase, load_key_file
 
 NAME = "node"
 HELP = "a reference ground node: receives, verifies and applies its power limits"
 REJECT_LINES_PER_S = 5
 
 
+def _number(lo: float, lo_ok: bool, unit: str):
+    """An argparse type: a finite float >= lo (lo_ok) or > lo, else one line naming what is expected."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v) or not (v >= lo if lo_ok else v > lo):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number {'>=' if lo_ok else '>'} {lo:g} {unit}")
+        return v
+    return parse
+
+
+def _integer(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            v = lo - 1
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected an integer in {lo}..{hi}")
+        return v
+    return parse
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--listen", required=True, metavar="CONN",
                         help="connection string to receive on, e.g. udpin:0.0.0.0:14601")
-    parser.add_argument("--id", type=int, required=True, metavar="N", help="this node's id")
-    k = parser.add_mutually_exclusive_group(required=True)
+    parser.add_argument("--id", type=_integer(0, 0xFFFF), required=True, metavar="N",
+                        help="this node's id (0..65535; with the default sysid 0..154)")
+    k = parser.add_mutually_exclusive_group()
     k.add_argument("--key", metavar="FILE", help="signing key file (32 raw bytes or 64 hex digits)")
-    k.add_argument("--passphrase", metavar="P", help="signing passphrase (key = sha256(P), as MAVProxy)")
-    parser.add_argument("--sysid", type=int, default=None, help="this node's MAVLink sysid (default 100 + id)")
-    parser.add_argument("--safe-min-w", type=float, default=0.0, metavar="W",
+    k.add_argument("--passphrase", metavar="P",
+                   help=f"signing passphrase (key = sha256(P), as MAVProxy); or set {PASSPHRASE_ENV}, "
+                        "which keeps it out of the process list")
+    parser.add_argument("--sysid", type=_integer(1, 254), default=None,
+                        help="this node's MAVLink sysid (default 100 + id)")
+    parser.add_argument("--safe-min-w", type=_number(0, True, "W"), default=0.0, metavar="W",
                         help="power used when no valid limit applies, W (default 0: silent)")
-    parser.add_argument("--quiet-s", type=float, default=1.0, metavar="S",
+    parser.add_argument("--max-w", type=_number(0, False, "W"), default=P_MAX_W, metavar="W",
+                        help=f"the most this node transmits: higher limits are clamped to it, W (default {P_MAX_W:g}, the paper's P_max)")
+    parser.add_argument("--quiet-s", type=_number(0, False, "s"), default=1.0, metavar="S",
                         help="fall back when no limit was accepted for this long, s (default 1)")
-    parser.add_argument("--max-age-s", type=float, default=2.0, metavar="S",
+    parser.add_argument("--max-age-s", type=_number(0, False, "s"), default=2.0, metavar="S",
                         help="reject limits issued more than this before/after arrival, s (default 2)")
     parser.add_argument("--log", metavar="PATH", help="also write every event to PATH as JSON lines")
-    parser.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0: run until interrupted)")
-    parser.add_argument("--status-every", type=float, default=5.0, metavar="S", help="status line period, s")
+    parser.add_argument("--duration", type=_number(0, True, "s"), default=0.0, metavar="S",
+                        help="stop after S seconds (0: run until interrupted)")
+    parser.add_argument("--status-every", type=_number(0, False, "s"), default=5.0, metavar="S",
+                        help="status line period, s (default 5)")
+
+
+def node_key(args, env=os.environ) -> bytes:
+    """The signing key from --key FILE, --passphrase P or $COVERT_PASSPHRASE; CliError if none.
+    A key file that others can read is used, with a warning on stderr."""
+    if args.key:
+        key = load_key_file(args.key)
+        warning = key_file_warning(args.key)
+        if warning:
+            print(f"covert node: WARNING: {warning}", file=sys.stderr, flush=True)
+        return key
+    passphrase = args.passphrase if args.passphrase is not None else env.get(PASSPHRASE_ENV)
+    if not passphrase:
+        raise CliError(f"a signing key is needed: --key FILE, --passphrase P or {PASSPHRASE_ENV} in the environment")
+    return key_from_passphrase(passphrase)
 
 
 class NodeLog:
     """Event lines to stdout and (optionally) JSON lines to a file; see the module doc."""
 
-    def __init__(self, node_id: int, path: str | None, out=sys.stdout, err=sys.stderr):
+    def __init__(self, node_id: int, path: str | None, out=None, err=None):
         self.node_id = node_id
-        self.out, self.err = out, err
-        self.file = None
+        self.out = sys.stdout if out is None else out  # looked up now: a redirected stdout is honoured
+        self.err = sys.stderr if err is None else err
+        self.file: TextIO | None = None
         self.path = path
-        self.failed = None
+        self.failed: str | None = None
         self._second = 0
         self._printed = 0
         if path:
@@ -112,26 +166,24 @@ def _stats_line(node: GroundNode, t_ns: int) -> dict:
 
 
 def run(args) -> int:
-    if args.key:
-        key = load_key_file(args.key)
-    else:
-        key = key_from_passphrase(args.passphrase)
+    check_connection_string(args.listen)  # a bad string is one line before anything opens
+    key = node_key(args)
     cfg = NodeConfig(node_id=args.id, key=key, sysid=args.sysid, safe_min_w=args.safe_min_w,
-                     quiet_s=args.quiet_s, max_age_s=args.max_age_s)
+                     max_w=args.max_w, quiet_s=args.quiet_s, max_age_s=args.max_age_s)
     node = GroundNode(cfg)
     log = NodeLog(args.id, args.log)
     try:
         rx = MavlinkReceiver(args.listen)
-    except OSError as e:
+    except (OSError, ValueError) as e:
         log.close()
-        raise CliError(f"cannot listen on {args.listen!r}: {e.strerror or e}") from None
+        raise CliError(f"cannot listen on {args.listen!r}: {getattr(e, 'strerror', None) or e}") from None
     stop: list = []
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.append(1))  # SIGTERM: stop cleanly
     t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
     next_status = time.monotonic() + args.status_every
     try:
         log.line(f"listening on {args.listen} as sysid {cfg.sysid}; safe minimum {cfg.safe_min_w} W, "
-                 f"falls back {cfg.quiet_s} s after the last accepted limit")
+                 f"at most {cfg.max_w} W, falls back {cfg.quiet_s} s after the last accepted limit")
         for ev in node.poll(time.time_ns()):
             log.event(ev)
         while not stop and time.monotonic() < t_end:
