@@ -85,19 +85,31 @@ def read_ulog(path) -> UlogFrames:
     from pyulog import ULog
     try:
         ulog = ULog(path, [*POSITION_TOPICS, "home_position"], parse_header_only=False)
-    except Exception as e:  # noqa: BLE001 -- pyulog fails in many ways on a damaged file
+    except Exception as e:  # pyulog fails in many ways on a damaged file
         raise UlogError(f"{path!r} is not a readable ULog ({type(e).__name__}: {e})") from None
     sysid = int(ulog.initial_parameters.get("MAV_SYS_ID", 1) or 1)
+    topics = {name: d for name in (*POSITION_TOPICS, "home_position") if (d := _topic(ulog, name)) is not None}
+    try:
+        return ulog_frames(topics, sysid)
+    except UlogError as e:
+        raise UlogError(f"{path!r} {e}") from None
+
+
+def ulog_frames(topics: dict, sysid: int = 1) -> UlogFrames:
+    """The conversion itself: `topics` maps a ULog topic name to its fields (name -> array, as
+    pyulog gives them; `timestamp` in µs since boot). Raises UlogError when no position topic
+    has samples."""
     if not 1 <= sysid <= 255:
         sysid = 1
-    topic, data = next(((t, d) for t in POSITION_TOPICS if (d := _topic(ulog, t)) is not None), (None, None))
-    if data is None:
-        raise UlogError(f"{path!r} has no position topic: expected one of {', '.join(POSITION_TOPICS)}")
+    topic = next((t for t in POSITION_TOPICS if t in topics and len(topics[t].get("timestamp", ()))), None)
+    if topic is None:
+        raise UlogError(f"has no position topic: expected one of {', '.join(POSITION_TOPICS)}")
+    data = topics[topic]
     offset_us, clock = 0, "boot"
     for gname in ("vehicle_gps_position", "sensor_gps"):
-        g = _topic(ulog, gname)
+        g = topics.get(gname)
         if g is not None and "time_utc_usec" in g:
-            ok = np.nonzero(g["time_utc_usec"] > 0)[0]
+            ok = np.nonzero(np.asarray(g["time_utc_usec"]) > 0)[0]
             if len(ok):
                 k = int(ok[0])
                 offset_us, clock = int(g["time_utc_usec"][k]) - int(g["timestamp"][k]), "utc"
@@ -105,7 +117,7 @@ def read_ulog(path) -> UlogFrames:
     out: list[tuple[int, bytes]] = []
     dropped: dict[str, int] = {}
     home = None
-    hp = _topic(ulog, "home_position")
+    hp = topics.get("home_position")
     if hp is not None:
         for k in range(len(hp["timestamp"])):
             valid = bool(hp["valid_hpos"][k]) if "valid_hpos" in hp else True

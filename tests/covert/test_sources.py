@@ -281,3 +281,32 @@ def test_live_source_drops_oversize_and_floods_counted(tmp_path):
     senders = {d.sender for d in got}
     assert len(senders) == 2 and sum(1 for d in got if len(d.data) == len(frame)) >= 1
     assert st["datagrams"] == len(got) and math.isfinite(st["input_passed"])
+
+
+def test_ulog_global_position_with_home_and_invalid_samples():
+    from link.ulog import ulog_frames
+    n = 50
+    t = np.arange(n, dtype=np.uint64) * 100_000 + 5_000_000  # 10 Hz from 5 s after boot
+    fr = EnuFrame(Origin(LAT, LON, ALT))
+    geo = np.array([fr.to_geodetic(2.0 * k, 0.0, 20.0) for k in range(n)])
+    valid = np.ones(n, dtype=np.uint8)
+    valid[:5] = 0  # the estimator has no position yet
+    topics = {
+        "vehicle_global_position": {"timestamp": t, "lat": geo[:, 0], "lon": geo[:, 1], "alt": geo[:, 2].astype(np.float32),
+                                    "vel_n": np.zeros(n), "vel_e": np.full(n, 20.0), "vel_d": np.zeros(n),
+                                    "lat_lon_valid": valid},
+        "vehicle_gps_position": {"timestamp": t, "time_utc_usec": np.zeros(n, dtype=np.uint64)},  # no UTC: boot time
+        "home_position": {"timestamp": t[:1], "lat": np.array([LAT]), "lon": np.array([LON]),
+                          "alt": np.array([ALT], dtype=np.float32), "valid_hpos": np.array([1], dtype=np.int8)},
+    }
+    u = ulog_frames(topics, sysid=7)
+    assert u.topic == "vehicle_global_position" and u.clock == "boot" and u.dropped == {"lat_lon_invalid": 5}
+    assert u.home == pytest.approx((LAT, LON, ALT))
+    dec = Decoder(None)
+    assert dec.propose_origin(*u.home, "home_position")
+    reps = [r for t_ns, f in u.frames for r in dec.feed(f, t_ns, "x.ulg")]
+    assert len(reps) == 45 and {r.sysid for r in reps} == {7} and dec.stats["home_positions"] == 1
+    assert reps[0].t_ns == 5_500_000_000 and reps[0].time_boot_ms == 5500
+    assert reps[0].p_enu_m == pytest.approx([250.0 + 10.0, 250.0, 20.0], abs=0.05)
+    assert reps[0].relative_alt_m == pytest.approx(20.0, abs=0.01)
+    assert reps[0].v_enu_m_s == pytest.approx([20.0, 0.0, 0.0])
