@@ -182,6 +182,16 @@ class McapRecorder:
         if metadata:
             self._writer.add_metadata(CONFIG_METADATA, {str(k): json.dumps(v, default=str) for k, v in metadata.items()})
 
+    def add_metadata(self, name: str, metadata: dict) -> None:
+        """Another metadata record, values JSON-encoded (e.g. the configuration once what it depends
+        on, the discovered origin, is known mid-run). Raises LogWriteError as the writes do."""
+        if self.error is not None:
+            raise LogWriteError(5, self.error)
+        try:
+            self._writer.add_metadata(name, {str(k): json.dumps(v, default=str) for k, v in metadata.items()})
+        except OSError as e:
+            raise self._fail(e) from None
+
     @property
     def broken(self) -> bool:
         """True once a write to the file failed (see LogWriteError)."""
