@@ -400,6 +400,18 @@ class Decoder:
         self.frame = enu_frame(self.origin)
         return True
 
+    def first_fix_distance_m(self) -> float | None:
+        """Great-circle distance (m) from the origin to the first valid fix; None until both are known.
+        For a configured origin this is what says the origin is not where the vehicles fly
+        (warn past ~50 km); for a discovered one it is ~354 m (the 250 m, 250 m convention) or,
+        for a home found before the first fix, the fix's distance from home plus that."""
+        if self.origin is None or self.first_fix is None:
+            return None
+        la0, lo0 = math.radians(self.origin.lat_deg), math.radians(self.origin.lon_deg)
+        la1, lo1 = math.radians(self.first_fix[0]), math.radians(self.first_fix[1])
+        h = math.sin((la1 - la0) / 2) ** 2 + math.cos(la0) * math.cos(la1) * math.sin((lo1 - lo0) / 2) ** 2
+        return 2.0 * 6_371_008.8 * math.asin(min(1.0, math.sqrt(h)))
+
     def _say(self, text: str) -> None:
         self.warnings.append(text)
         self.warn(text)

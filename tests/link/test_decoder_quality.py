@@ -77,9 +77,9 @@ def test_absurd_reports_are_rejected_with_a_reason(kw, reason):
 
 def test_origin_from_the_first_fix_puts_the_vehicle_at_250_250():
     dec = Decoder(None)
-    assert (dec.origin, dec.origin_source) == (None, None)
+    assert (dec.origin, dec.origin_source, dec.first_fix_distance_m()) == (None, None, None)
     (r,) = dec.feed(fix(alt=ALT + 30.0, rel=30.0), 0, A)
-    assert dec.origin_source == "first_fix"
+    assert dec.origin_source == "first_fix" and dec.first_fix_distance_m() == pytest.approx(250 * 2**0.5, abs=2.0)
     assert dec.origin.alt_m == pytest.approx(ALT)  # the fix's home altitude (alt - relative_alt)
     assert r.p_enu_m == pytest.approx([250.0, 250.0, 30.0], abs=0.05)
     assert EnuFrame(dec.origin).to_enu(LAT, LON, ALT) == pytest.approx((250.0, 250.0, 0.0), abs=0.05)
@@ -108,6 +108,7 @@ def test_configured_origin_is_kept_and_discovery_only_records():
     dec.feed(encode_home_position(1, round(LAT * 1e7), round(LON * 1e7), 0), 0, A)
     dec.feed(fix(), 1, A)
     assert dec.origin == o and dec.origin_source == "configured"
+    assert dec.first_fix_distance_m() == pytest.approx(16_400e3, rel=0.02)  # Canberra to Zurich: far
     assert dec.first_fix == pytest.approx((LAT, LON, ALT + 30.0)) and dec.home[1][0] == pytest.approx(LAT)
 
 
