@@ -298,6 +298,7 @@ class SummaryAccumulator:
             "publish_errors": c.get("publish_errors"),
             "sink_errors": c.get("sink_errors"),
             "frames_out": self.counts["/mavlink/out"],
+            "publishing": None if "publish" not in self.cfg else bool(self.cfg.get("publish")),
             "sim_sent": self.sim_sent,
             "uavs_tracked": self.uavs_last,
             "uavs_tracked_max": self.uavs_max,
@@ -325,13 +326,13 @@ def _frame_rows(s: dict) -> list[tuple[str, str]]:
              f"MAVLink frames / {_fmt(s.get('rejected'))} junk regions ({_fmt(s.get('rejected_bytes'))} bytes), "
              f"{_fmt(s.get('unknown_messages'))} unknown message ids")]
     if s.get("other_messages") is not None:
-        rows.append(("  frames = positions + heartbeats + GPS_RAW_INT + HOME + other types + wrong sender",
-                     f"{s['frames_decoded']} = {s['positions']} + {_fmt(s.get('heartbeats'))} + {s.get('gps_raw')} + "
-                     f"{s.get('home_positions')} + {s['other_messages']} + {_fmt(s.get('wrong_sender_frames'))}"))
+        rows.append(("  frames by type", f"{s['frames_decoded']} = {s['positions']} positions + "
+                     f"{_fmt(s.get('heartbeats'))} heartbeats + {s.get('gps_raw')} GPS_RAW_INT + "
+                     f"{s.get('home_positions')} HOME_POSITION + {s['other_messages']} other types + "
+                     f"{_fmt(s.get('wrong_sender_frames'))} from a second sender"))
     if s.get("positions_not_placed") is not None:
-        rows.append(("  positions = reports used + no fix + implausible + before the origin",
-                     f"{s['positions']} = {s['reports_used']} + {s['positions_no_fix']} + "
-                     f"{s['positions_implausible']} + {s['positions_not_placed']}"))
+        rows.append(("  positions by use", f"{s['positions']} = {s['reports_used']} used + {s['positions_no_fix']} "
+                     f"no fix + {s['positions_implausible']} implausible + {s['positions_not_placed']} before the origin"))
     return rows
 
 
@@ -348,7 +349,8 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
              "   <- SYSID COLLISION: a second sender used a UAV's sysid (spoofed or misconfigured UAV)"
              if s.get("sysid_collisions") else "")),
         ("frames sent by the swarm", _fmt(s.get("sim_sent"))),
-        ("frames out (power plans)", _fmt(s.get("frames_out"))),
+        ("frames out (power plans)", _fmt(s.get("frames_out")) + (
+            " (this run does not publish: no --publish given)" if s.get("publishing") is False else "")),
         ("publish errors / sink errors", f"{_fmt(s.get('publish_errors'))} / {_fmt(s.get('sink_errors'))}"
          + (f"   <- dropped: {'; '.join(s['sinks_dropped'])}" if s.get("sinks_dropped") else "")),
         ("UAVs tracked (end / max / ids)", f"{s.get('uavs_tracked')} / {s.get('uavs_tracked_max')} / {s.get('uav_ids')}"),

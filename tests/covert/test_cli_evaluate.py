@@ -74,3 +74,54 @@ def test_cli_writes_json_and_plots(tmp_path, capsys):
 def test_bad_input(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path / "none.mcap")]) == 2
     assert "no log at" in capsys.readouterr().err
+
+
+def _write_stream_log(path, **kw):
+    """A CU-like log of the stream in test_summary (real MAVLink frames, fixes from the real
+    decoder): tracks 7 m off the vehicles, plans safe only at the tracks."""
+    from tests.covert.test_summary import CFG, NODES, stream
+    with McapRecorder(path, metadata={"cu": CFG}) as rec:
+        rec.write_json(NODES[0], "covert.Nodes", NODES_SCHEMA, NODES[2], NODES[1])
+        for recs in stream(80, **kw):
+            for topic, t, payload in recs:
+                if topic == "/mavlink/in":
+                    rec.write_raw(topic, payload, t)
+                else:
+                    rec.write_json(topic, "x", {"type": "object"}, payload, t)
+    return path
+
+
+@pytest.mark.parametrize("fixes", [True, False], ids=["fix-records", "raw-only"])
+def test_without_truth_it_scores_against_the_raw_fixes_and_says_so(tmp_path, capsys, fixes):
+    path = _write_stream_log(tmp_path / "notruth.mcap", truth=False, fixes=fixes)
+    assert main(["evaluate", str(path), "--json", str(tmp_path / "e.json")]) == 0
+    out = capsys.readouterr().out
+    assert "scored against the vehicles' own reports (raw fixes)" in out
+    assert ("/uav/<sysid>/fix" if fixes else "/mavlink/in, re-decoded") in out
+    s = json.loads((tmp_path / "e.json").read_text())["summary"]
+    assert s["reference"] == "reports" and s["pdet"] == 1.0  # the tracks would have said 0.0
+    assert s["tracking_rmse_m"] == pytest.approx(7.0, abs=0.05)
+    path = _write_stream_log(tmp_path / "truth.mcap", truth=True)
+    assert main(["evaluate", str(path)]) == 0
+    assert "scored against simulated truth" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args,what", [
+    (["--plots", "/dev/null"], "--plots '/dev/null'"),
+    (["--plots", "FILE"], "--plots"),
+    (["--json", "DIR"], "--json"),
+    (["--json", "/dev/full"], "--json '/dev/full'"),
+    (["--json", "FILE/x.json"], "--json"),
+    (["--warmup", "-1"], "--warmup"),
+])
+def test_bad_outputs_are_one_line_before_any_work(tmp_path, capsys, args, what):
+    path = tmp_path / "known.mcap"
+    _write_log(path, offset_m=3.0, tx_w=150e-6)
+    (tmp_path / "FILE").write_text("keep")
+    (tmp_path / "DIR").mkdir()
+    args = [a.replace("FILE", str(tmp_path / "FILE")).replace("DIR", str(tmp_path / "DIR")) for a in args]
+    assert main(["evaluate", str(path), *args]) == 2
+    cap = capsys.readouterr()
+    assert what in cap.err and len(cap.err.strip().splitlines()) == 1, cap.err
+    assert "covert evaluate:" not in cap.out  # nothing was evaluated
+    assert (tmp_path / "FILE").read_text() == "keep"

@@ -5,6 +5,7 @@ The records are what a CU writes: real MAVLink frames (link.codec) decoded by th
 `/uav/<sysid>/fix` records made from its reports (link.foxglove.location_fix)."""
 from __future__ import annotations
 
+import re
 import struct
 
 import numpy as np
@@ -130,6 +131,9 @@ def test_without_truth_the_raw_fixes_not_the_tracks():
     assert res["eps_mean_m2"] == pytest.approx(EPS_EXPECTED, abs=0.5)  # fixes are rounded to 1e-7 deg, 1 mm
     assert res["tracking_rmse_m"] == pytest.approx(TRACK_OFFSET_M, abs=0.05)
     assert "P_det vs reports" in format_table(res)
+    assert res["publishing"] is None and "does not publish" not in format_table(res)  # not said: cfg has no publish
+    res_np = run(SummaryAccumulator({**CFG, "publish": None}), 30, truth=False)
+    assert res_np["publishing"] is False and "does not publish" in format_table(res_np)
     # a log of only the CU's own tracks: scored against them, and flagged
     res = run(SummaryAccumulator(CFG), 80, truth=False, fixes=False, raw=False)
     assert res["reference"] == "tracks" and "understates" in res["reference_note"]
@@ -173,10 +177,9 @@ def test_frame_counts_add_up():
     assert res["reports_used"] == 60 * len(UAVS) and res["positions_no_fix"] == 6
     assert res["positions_not_placed"] == 0 and res["rejected"] == 6 and res["rejected_bytes"] == 30
     table = format_table(res).splitlines()
-    for label in ("frames = positions + heartbeats", "positions = reports used"):
+    for label in ("frames by type", "positions by use"):
         line = next(row for row in table if label in row)
-        lhs, rhs = line.rsplit("  ", 1)[1].split("=")
-        total, parts = int(lhs), [int(x) for x in rhs.split("+")]
+        total, *parts = (int(x) for x in re.findall(r"(?<![A-Z_])\d+", line.split(label, 1)[1]))
         assert total == sum(parts) and len(parts) >= 4, line
 
 
