@@ -110,3 +110,58 @@ def test_node_fuzz_accepts_every_genuine_frame_and_nothing_else():
     assert accepted == [True] * len(sent) and node.stats["accepted"] == len(sent)
     rejected = sum(node.stats[k] for k in ("bad_signature", "replayed", "unsigned", "bad_data", "not_for_me"))
     assert rejected > 1000
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.lists(st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(-2**31, 2**31 - 1),
+                          st.integers(-2**31, 2**31 - 1), st.integers(-2**31, 2**31 - 1)), min_size=1, max_size=20),
+       st.booleans())
+def test_any_position_fields_give_finite_plausible_reports_or_a_counted_rejection(fields, discover):
+    """Whatever integers a position frame carries, nothing non-finite or absurd comes out, and what
+    does not come out is counted under a reason."""
+    from link.codec import QUALITY_KEYS, encode_global_position_int_fields
+    from link.geodesy import Origin
+    dec = Decoder(None if discover else Origin())
+    out = 0
+    for k, (lat, lon, alt, rel) in enumerate(fields):
+        for r in dec.feed(encode_global_position_int_fields(3, k, lat, lon, alt, rel), T0 + k, SENDER):
+            out += 1
+            assert np.all(np.isfinite(r.p_enu_m)) and np.all(np.isfinite(r.v_enu_m_s))
+            assert abs(r.lat_deg) <= 90 and abs(r.lon_deg) <= 180 and -1000 <= r.alt_m <= 15000
+    assert out + sum(dec.stats[k] for k in QUALITY_KEYS) == len(fields) == dec.stats["positions"]
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.floats(0.0, 1.0), st.binary(min_size=1, max_size=64)), min_size=1, max_size=4),
+       st.booleans())
+def test_recover_survives_any_damage(tmp_path, hits, cut):
+    """Overwrite bytes anywhere (or cut the file): recover never raises, its output always reads back,
+    and readers of the damaged file either read it or say so in one line."""
+    from link.mcap_io import LogReadError, McapRecorder, read_log, recover
+    src = tmp_path / "src.mcap"
+    if not src.exists():
+        with McapRecorder(src, chunk_size=2048) as rec:
+            for k in range(400):
+                rec.write_raw("/mavlink/in", MARKERS[k % 64], T0 + k * 10**7, SENDER)
+    data = bytearray(src.read_bytes())
+    for frac, junk in hits:
+        at = int(frac * (len(data) - 1))
+        data[at:at + len(junk)] = junk
+    if cut:
+        data = data[: int(hits[0][0] * len(data))]
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    try:
+        n = sum(1 for _ in read_log(bad))
+    except LogReadError as e:
+        assert "\n" not in str(e)
+        n = None
+    try:
+        c = recover(bad, tmp_path / "rec.mcap")
+    except LogReadError as e:  # the magic itself was hit
+        assert "not an MCAP log" in str(e) and data[:8] != b"\x89MCAP0\r\n"
+        return
+    got = list(read_log(tmp_path / "rec.mcap"))
+    assert len(got) == c["messages"] <= 400
+    if n is not None and not c["truncated"]:
+        assert c["messages"] >= n - 1  # nothing the reader read is lost (one may be a mangled message index)
