@@ -23,7 +23,9 @@ import socket
 import struct
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 from link.codec import MAGIC_V1, MAGIC_V2, complete_prefix, encode_heartbeat
 from link.mav import GCS_COMPID, GCS_SYSID, mavlink
@@ -131,8 +133,8 @@ class _Stream:
 class _Handles:
     """What a receiver and a sender share: one socket or one file, closed once; a context manager."""
 
-    _sock = None
-    _file = None
+    _sock: Any = None  # a socket.socket once opened (typed loosely: each kind opens one)
+    _file: Any = None
 
     def _close_handles(self) -> None:
         if self._sock is not None:
@@ -165,7 +167,7 @@ class MavlinkReceiver(_Handles):
         self.endpoint = parse_connection_string(conn)
         self.max_batch = max_batch
         self.eof = False
-        self._sock: socket.socket | None = None
+        self._sock = None
         self._clients: dict[socket.socket, tuple[tuple, _Stream]] = {}
         self._file = None
         self._hb_at = 0.0
@@ -309,17 +311,80 @@ class MavlinkReceiver(_Handles):
         self._close_handles()
 
 
+class _Subscriber:
+    """One TCP peer of a non-blocking sender: whole frames queued, at most `max_bytes` of them;
+    past that the oldest are dropped (never the frame being written, so the stream stays framed)."""
+
+    def __init__(self, sock: socket.socket, addr, max_bytes: int, sndbuf: int | None):
+        sock.setblocking(False)
+        if sndbuf:  # a small kernel buffer too: a slow reader gets recent frames, not a backlog
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
+        self.sock, self.addr, self.max_bytes = sock, addr, max_bytes
+        self.queue: deque[bytes] = deque()
+        self.queued_bytes = 0
+        self.head = memoryview(b"")  # what is left of the frame being written
+        self.sent_bytes = 0
+        self.dropped = 0
+
+    def push(self, data: bytes) -> int:
+        """Queue one frame; returns how many old frames were dropped to make room."""
+        self.queue.append(data)
+        self.queued_bytes += len(data)
+        dropped = 0
+        while self.queued_bytes > self.max_bytes and len(self.queue) > 1:
+            self.queued_bytes -= len(self.queue.popleft())
+            dropped += 1
+        self.dropped += dropped
+        return dropped
+
+    def flush(self) -> bool:
+        """Write what the socket takes now without blocking; False if the peer is gone."""
+        while True:
+            if not self.head:
+                if not self.queue:
+                    return True
+                frame = self.queue.popleft()
+                self.queued_bytes -= len(frame)
+                self.head = memoryview(frame)
+            try:
+                n = self.sock.send(self.head)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                return False
+            self.sent_bytes += n
+            self.head = self.head[n:]
+
+    def info(self) -> dict:
+        return {"peer": self.addr, "queued_frames": len(self.queue) + bool(self.head),
+                "queued_bytes": self.queued_bytes + len(self.head), "sent_bytes": self.sent_bytes,
+                "dropped": self.dropped}
+
+
 class MavlinkSender(_Handles):
     """Send MAVLink bytes to any connection string. `stats`: sent, bytes, dropped (frames that had
-    no one to go to: udpin before any peer was heard, tcpin before a client connected)."""
+    no one to go to: udpin before any peer was heard, tcpin before a client connected).
 
-    def __init__(self, conn: str, connect_timeout_s: float = 5.0):
+    `queue_bytes=None` (the default) blocks until each peer took the frame: back-pressure, right
+    for a simulator feeding a CU. `queue_bytes=N` never blocks, for a CU publishing to
+    subscribers it does not control: each TCP peer gets its own queue of at most N bytes of whole
+    frames, oldest dropped first (`queue_dropped`), and a UDP send the socket cannot take now is
+    dropped (`would_block`); a peer that hung up is closed (`disconnected`). `subscribers()` gives
+    each TCP peer's queue and drops. A stuck subscriber costs that subscriber, not the sender.
+    """
+
+    def __init__(self, conn: str, connect_timeout_s: float = 5.0, queue_bytes: int | None = None):
         self.endpoint = ep = parse_connection_string(conn)
-        self.stats = {"sent": 0, "bytes": 0, "dropped": 0}
-        self._sock: socket.socket | None = None
+        if queue_bytes is not None and not (isinstance(queue_bytes, int) and queue_bytes >= 1):
+            raise ValueError(f"queue_bytes must be an integer >= 1 or None, got {queue_bytes!r}")
+        self.queue_bytes = queue_bytes
+        self.stats = {"sent": 0, "bytes": 0, "dropped": 0, "queue_dropped": 0, "would_block": 0,
+                      "disconnected": 0}
+        self._sock = None
         self._file = None
         self._peers: list[tuple] = []
         self._clients: list[socket.socket] = []
+        self._subs: list[_Subscriber] = []
         try:
             self._open(ep, connect_timeout_s)
         except OSError as e:
@@ -338,7 +403,7 @@ class MavlinkSender(_Handles):
             self._sock.bind((ep.host, ep.port))
         elif ep.kind == "tcp":
             self._sock = socket.create_connection((ep.host, ep.port), timeout=connect_timeout_s)
-            self._clients = [self._sock]
+            self._add_client(self._sock, (ep.host, ep.port))
         elif ep.kind == "tcpin":
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -346,44 +411,85 @@ class MavlinkSender(_Handles):
             self._sock.listen(8)
         else:
             self._file = open(ep.path, "wb")
+        if self.queue_bytes is not None and self._sock is not None and ep.kind != "tcpin":
+            self._sock.setblocking(False)
+
+    def _add_client(self, c: socket.socket, addr) -> None:
+        if self.queue_bytes is None:
+            self._clients.append(c)
+        else:
+            self._subs.append(_Subscriber(c, addr, self.queue_bytes, min(self.queue_bytes, RCVBUF_BYTES)))
 
     def _poll(self) -> None:
         """udpin: learn peers from what they send us; tcpin: accept new clients. Never blocks."""
         if self.endpoint.kind not in ("udpin", "tcpin"):
             return
+        assert self._sock is not None
         while select.select([self._sock], [], [], 0)[0]:
             if self.endpoint.kind == "udpin":
-                _, addr = self._sock.recvfrom(65535)
+                try:
+                    _, addr = self._sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # an ICMP error from an earlier send surfacing here
+                    continue
                 if addr not in self._peers:
                     self._peers.append(addr)
             else:
-                c, _ = self._sock.accept()
+                try:
+                    c, addr = self._sock.accept()
+                except (BlockingIOError, InterruptedError, ConnectionAbortedError):
+                    break
                 c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                self._clients.append(c)
+                self._add_client(c, addr)
+
+    def subscribers(self) -> list[dict]:
+        """Each TCP peer's queue (frames, bytes), bytes sent and frames dropped (queue_bytes mode)."""
+        return [sub.info() for sub in self._subs]
 
     def send(self, data: bytes) -> None:
         """Send one datagram (UDP), write to every client (TCP) or append one tlog record."""
         if self._file is not None:
             self._file.write(_TLOG_TS.pack(time.time_ns() // 1000) + data)
         else:
+            assert self._sock is not None
             self._poll()
-            if not self._peers and not self._clients:
+            if not self._peers and not self._clients and not self._subs:
                 self.stats["dropped"] += 1
                 return
             for addr in self._peers:
-                self._sock.sendto(data, addr)
+                try:
+                    self._sock.sendto(data, addr)
+                except (BlockingIOError, InterruptedError):  # only with queue_bytes: never wait
+                    self.stats["would_block"] += 1
             for c in list(self._clients):
                 try:
                     c.sendall(data)
                 except OSError:
                     self._clients.remove(c)
                     c.close()
+                    self.stats["disconnected"] += 1
+            for sub in list(self._subs):
+                self.stats["queue_dropped"] += sub.push(data)
+                if not sub.flush():
+                    self._drop_sub(sub)
         self.stats["sent"] += 1
         self.stats["bytes"] += len(data)
+
+    def _drop_sub(self, sub: _Subscriber) -> None:
+        self._subs.remove(sub)
+        self.stats["disconnected"] += 1
+        self.stats["queue_dropped"] += len(sub.queue) + bool(sub.head)
+        if sub.sock is not self._sock:
+            sub.sock.close()
 
     def close(self) -> None:
         for c in self._clients:
             if c is not self._sock:
                 c.close()
+        for sub in self._subs:
+            if sub.sock is not self._sock:
+                sub.sock.close()
         self._clients = []
+        self._subs = []
         self._close_handles()

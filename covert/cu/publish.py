@@ -24,6 +24,9 @@ from link.power_msg import MAX_LEVELS, NODE_SYSID_BASE, encode_power_w, node_sys
 from link.signing import bump_timestamp, check_key, signed_mav
 
 ON_ERROR = ("continue", "raise")
+#: Per subscriber (TCP peer) queue of frames not yet taken, bytes: about 1.5 s of plans for 25
+#: nodes at 10 Hz; older plans are dropped first (they are stale for a node by then anyway).
+QUEUE_BYTES = 192 * 1024
 
 
 class PublishError(ValueError):
@@ -37,6 +40,7 @@ class UdpDestination:
 
     def __init__(self, conn: str):
         self.conn = conn
+        self.would_block = 0
         ep = parse_connection_string(conn)
         try:
             infos = socket.getaddrinfo(ep.host, ep.port, type=socket.SOCK_DGRAM)
@@ -49,38 +53,56 @@ class UdpDestination:
         except OSError as e:
             self._sock.close()
             raise PublishError(f"publish destination {conn!r} is unreachable: {e}") from None
+        self._sock.setblocking(False)  # never wait: a datagram the socket cannot take now is dropped
 
     def send(self, data: bytes) -> None:
-        self._sock.send(data)
+        try:
+            self._sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            self.would_block += 1
+
+    def drops(self) -> dict:
+        return {"would_block": self.would_block}
+
+    def subscribers(self) -> list[dict]:
+        return []
 
     def close(self) -> None:
         self._sock.close()
 
 
 class _LinkDestination:
-    """Any other connection string (tcp:, tcpin:, udpin:, PATH.tlog) through link.connection."""
+    """Any other connection string (tcp:, tcpin:, udpin:, PATH.tlog) through link.connection,
+    non-blocking: each TCP subscriber has its own bounded queue (`QUEUE_BYTES`, oldest dropped)."""
 
-    def __init__(self, conn: str):
+    def __init__(self, conn: str, queue_bytes: int = QUEUE_BYTES):
         self.conn = conn
         try:
-            self._sender = MavlinkSender(conn)
+            self._sender = MavlinkSender(conn, queue_bytes=queue_bytes)
         except OSError as e:
             raise PublishError(f"publish destination {conn!r} cannot be opened: {e}") from None
 
     def send(self, data: bytes) -> None:
         self._sender.send(data)
 
+    def drops(self) -> dict:
+        st = self._sender.stats
+        return {k: st[k] for k in ("queue_dropped", "would_block", "disconnected")} | {"no_subscriber": st["dropped"]}
+
+    def subscribers(self) -> list[dict]:
+        return [{"conn": self.conn, **d} for d in self._sender.subscribers()]
+
     def close(self) -> None:
         self._sender.close()
 
 
-def open_destination(conn: str):
-    """A sender for `conn` (see link.connection for the forms). ValueError for a malformed string,
-    PublishError for one that cannot be resolved or opened."""
+def open_destination(conn: str, queue_bytes: int = QUEUE_BYTES):
+    """A non-blocking sender for `conn` (see link.connection for the forms). ValueError for a
+    malformed string, PublishError for one that cannot be resolved or opened."""
     ep = parse_connection_string(conn)
     if ep.kind in ("udpout", "udp"):
         return UdpDestination(conn)
-    return _LinkDestination(conn)
+    return _LinkDestination(conn, queue_bytes)
 
 
 class PowerPublisher:
@@ -92,6 +114,13 @@ class PowerPublisher:
     without sending them. routes: optional {node id: conn} for nodes reached elsewhere.
     on_error: "continue" (count the failure, warn loudly on stderr via `warn`, carry on) or
     "raise" (raise PublishError). `publish` returns the frames sent, for `/mavlink/out`.
+
+    Sends never block: a TCP subscriber that reads slowly or not at all (`--publish tcpin:`)
+    has its own queue of at most `queue_bytes`, oldest frames dropped first, and costs only
+    itself. `stats` counts them: `queue_dropped` (frames dropped from a slow subscriber's queue,
+    or left in it when it hung up), `would_block` (UDP datagrams the socket could not take
+    now), `no_subscriber` (frames for a tcpin:/udpin: destination nobody had connected to),
+    `disconnected` (subscribers that hung up); `subscribers()` lists each TCP subscriber's queue.
     """
 
     def __init__(self, conn: str | None, key: bytes | None, *, routes: dict[int, str] | None = None,
@@ -99,7 +128,7 @@ class PowerPublisher:
                  sysid_base: int = NODE_SYSID_BASE, stride: int = 1, max_age_s: float | None = None,
                  session: int | None = None, on_error: str = "continue",
                  warn: Callable[[str], None] | None = None, warn_interval_s: float = 10.0,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, queue_bytes: int = QUEUE_BYTES):
         if on_error not in ON_ERROR:
             raise ValueError(f"on_error {on_error!r}: expected one of {ON_ERROR}")
         if not isinstance(stride, int) or stride < 1:
@@ -118,10 +147,11 @@ class PowerPublisher:
         self._last_warn = -float("inf")
         self.session = int(clock()) & 0xFFFFFFFF if session is None else int(session)
         self.seq = 0
-        self.stats: Counter = Counter(plans=0, frames=0, bytes=0, sent=0, send_errors=0)
+        self.stats: Counter = Counter(plans=0, frames=0, bytes=0, sent=0, send_errors=0, queue_dropped=0,
+                                      would_block=0, no_subscriber=0, disconnected=0)
         self.last_error: str | None = None
-        self._dest = open_destination(conn) if conn is not None else None
-        self._routes = {int(n): open_destination(c) for n, c in (routes or {}).items()}
+        self._dest = open_destination(conn, queue_bytes) if conn is not None else None
+        self._routes = {int(n): open_destination(c, queue_bytes) for n, c in (routes or {}).items()}
         if self._key is None and (self._dest is not None or self._routes):
             self._warn("WARNING: publishing power limits UNSIGNED (no key given); ground nodes that "
                        "verify signatures, as `covert node` does, will reject every one")
@@ -169,7 +199,22 @@ class PowerPublisher:
                 self.stats["sent"] += 1
             except OSError as e:
                 self._failed(dest.conn, e)
+        self._count_drops()
         return [d for _, d in frames]
+
+    def _destinations(self) -> list:
+        return [d for d in [self._dest, *self._routes.values()] if d is not None]
+
+    def _count_drops(self) -> None:
+        total: Counter = Counter()
+        for d in self._destinations():
+            total.update(d.drops())
+        for k in ("queue_dropped", "would_block", "no_subscriber", "disconnected"):
+            self.stats[k] = total[k]
+
+    def subscribers(self) -> list[dict]:
+        """Each TCP subscriber now: conn, peer, queued_frames, queued_bytes, sent_bytes, dropped."""
+        return [s for d in self._destinations() for s in d.subscribers()]
 
     def _failed(self, conn: str, e: OSError) -> None:
         self.stats["send_errors"] += 1

@@ -135,3 +135,73 @@ def test_publishing_unsigned_is_said_loudly(udp_sink):
     assert len(warnings) == 1 and "UNSIGNED" in warnings[0]
     PowerPublisher(None, None, warn=warnings.append)  # building frames only: nothing goes out
     assert len(warnings) == 1
+
+
+def test_a_subscriber_that_never_reads_costs_itself_not_the_cu():
+    """`--publish tcpin:` with one client that connects and never reads (before: the CU blocked in
+    sendall after 16.6 s) and one that reads: publish never waits, the stuck one loses its
+    oldest frames (counted), the reading one gets every frame, whole and authentic."""
+    import threading
+
+    from link.signing import SigningVerifier
+    from tests.conftest import free_tcp_port
+
+    port = free_tcp_port()
+    pub = PowerPublisher(f"tcpin:127.0.0.1:{port}", KEY, queue_bytes=64 * 1024)
+    stuck = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # fills at once
+    stuck.connect(("127.0.0.1", port))
+    reader = socket.create_connection(("127.0.0.1", port))
+    reader.setblocking(False)
+    nodes = tuple(range(1, 26))
+    got, sent, took = bytearray(), [], []
+
+    def cu():
+        for i in range(300):
+            t = time.perf_counter()
+            sent.extend(pub.publish(plan(nodes=nodes, seed=i)))
+            took.append(time.perf_counter() - t)
+            try:
+                while True:
+                    chunk = reader.recv(1 << 20)
+                    if not chunk:
+                        break
+                    got.extend(chunk)
+            except BlockingIOError:
+                pass
+
+    th = threading.Thread(target=cu, daemon=True)
+    th.start()
+    th.join(60)
+    assert not th.is_alive(), "publish blocked on a subscriber that does not read"
+    reader.setblocking(True)
+    reader.settimeout(0.5)
+    try:
+        while len(got) < sum(map(len, sent)):
+            chunk = reader.recv(1 << 20)
+            if not chunk:
+                break
+            got.extend(chunk)
+    except TimeoutError:
+        pass
+    subs = {s["peer"][1]: s for s in pub.subscribers()}
+    assert subs[stuck.getsockname()[1]]["dropped"] > 1000 and subs[reader.getsockname()[1]]["dropped"] == 0
+    assert pub.stats["queue_dropped"] == subs[stuck.getsockname()[1]]["dropped"] and pub.stats["plans"] == 300
+    assert bytes(got) == b"".join(sent)  # the reading subscriber: every frame, in order
+    assert max(took) < 0.5 and sorted(took)[-len(took) // 100] < 0.1  # never waited on the stuck one
+    # what the stuck one does get, late, is whole frames: dropping never tears one
+    pub.close()
+    stuck.settimeout(1.0)
+    late = bytearray()
+    try:
+        while chunk := stuck.recv(1 << 16):
+            late.extend(chunk)
+    except TimeoutError:
+        pass
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    msgs = rx.parse_buffer(bytes(late)) or []
+    v = SigningVerifier(KEY)
+    assert msgs and all(m.get_type() == "TUNNEL" and v.verify(m.get_msgbuf()) == OK for m in msgs)
+    stuck.close()
+    reader.close()

@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 from link.codec import Decoder, encode_global_position_int, encode_heartbeat
-from link.connection import (ACCEPTED_FORMS, Datagram, MavlinkReceiver, MavlinkSender, check_connection_string,
-                             parse_connection_string)
+from link.connection import (
+    ACCEPTED_FORMS,
+    Datagram,
+    MavlinkReceiver,
+    MavlinkSender,
+    check_connection_string,
+    parse_connection_string,
+)
 from link.mav import mavutil
 from tests.conftest import free_tcp_port
 
@@ -209,3 +215,32 @@ def test_udp_datagrams_carry_the_kernels_arrival_time_not_the_read_time():
     # machine's soft interrupts), however long the test was descheduled around it ...
     assert t_send <= d.t_ns <= t_sent + 20_000_000
     assert t_read - d.t_ns >= 190_000_000  # ... not when the CU got round to reading it
+
+
+def test_queued_sender_never_blocks_on_a_peer_that_does_not_read_and_counts_what_it_dropped(origin, rng):
+    """tcp: to a server that accepts and never reads; queue_bytes mode drops the oldest frames
+    (counted) instead of blocking, and a peer that hangs up is counted and closed."""
+    frame = _frames(origin, 1, rng)[0]
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        tx = MavlinkSender(f"tcp:127.0.0.1:{srv.getsockname()[1]}", queue_bytes=8192)
+        peer, _ = srv.accept()
+        peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        t0, n = time.perf_counter(), 40_000  # ~2 MB: far more than the socket buffers hold
+        for _ in range(n):
+            tx.send(frame)
+        took = time.perf_counter() - t0
+        (sub,) = tx.subscribers()
+        assert took < 10 and tx.stats["sent"] == n
+        assert tx.stats["queue_dropped"] == sub["dropped"] > n // 2 and sub["queued_bytes"] <= 8192
+        peer.close()
+        for _ in range(50):  # the reset comes back on a later send
+            tx.send(frame)
+            if tx.stats["disconnected"]:
+                break
+            time.sleep(0.01)
+        assert tx.stats["disconnected"] == 1 and tx.subscribers() == []
+        tx.close()
+    with pytest.raises(ValueError, match="queue_bytes"):
+        MavlinkSender("udpout:127.0.0.1:9", queue_bytes=0)
