@@ -41,7 +41,8 @@ MARGIN_SCHEMA = {
     "properties": {"t_ns": {"type": "integer"}, "alpha": {"type": "number"}, "target": {"type": "number"},
                    "radius_h_m": {"type": "array"}, "radius_z_m": {"type": "array"},
                    "scored": {"type": "integer"}, "missed": {"type": "integer"},
-                   "miss_rate": {"type": ["number", "null"]}, "pending": {"type": "integer"}},
+                   "miss_rate": {"type": ["number", "null"]}, "pending": {"type": "integer"},
+                   "skipped": {"type": "integer"}},
     "required": ["t_ns", "alpha", "radius_h_m"],
 }
 
@@ -102,6 +103,8 @@ class OnlineMargin:
         self.pending: list[_Pending] = []
         self.scored = 0
         self.missed = 0
+        self.skipped = 0  # plans not learned from: made from tracks not yet confirmed, or coasting
+        self._trusted: set[int] = set()
 
     @property
     def alpha(self) -> float:
@@ -118,9 +121,14 @@ class OnlineMargin:
                       self.q, b.n_runs, b.predictor, b.v_max_m_s, b.vz_max_m_s)
 
     def remember(self, forecast, nodes: Nodes) -> None:
-        """Keep a plan's forecast for scoring (call when the plan is made with `margin()`)."""
+        """Keep a plan's forecast for scoring (call when the plan is made with `margin()`). A plan
+        made from a track that was not fresh and confirmed at the last `observe` (a start-up or
+        coasting track: covert.failsafe covers those with reachable sets) is not learned from."""
         pred = np.asarray(forecast.p_enu_m, float)
         if pred.shape[0] == 0:
+            return
+        if not set(int(u) for u in forecast.uav) <= self._trusted:
+            self.skipped += 1
             return
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
                                      np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy()))
@@ -173,6 +181,7 @@ class OnlineMargin:
         """Score every pending plan's step that falls on t_ns against this tick's fresh tracks."""
         t_ns = int(t_ns)
         truth = _fresh_positions(tracks, t_ns, self.stale_after_s)
+        self._trusted = set(truth)
         dt_ns = self.base.dt_s * 1e9
         groups: dict[tuple, list] = {}
         for p in self.pending:
@@ -204,7 +213,7 @@ class OnlineMargin:
         return {"t_ns": int(t_ns), "alpha": self.alpha, "target": self.target,
                 "radius_h_m": np.round(m.radius_h_m, 3).tolist(), "radius_z_m": np.round(m.radius_z_m, 3).tolist(),
                 "scored": self.scored, "missed": self.missed, "miss_rate": self.miss_rate,
-                "pending": len(self.pending)}
+                "pending": len(self.pending), "skipped": self.skipped}
 
 
 @dataclass(frozen=True, eq=False)

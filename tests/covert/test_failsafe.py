@@ -164,7 +164,8 @@ def test_telemetry_stall_no_plan_issued_while_blind_is_a_detection(inner):
     if inner == "fixed":  # the bare allocator tells every node the sky is clear once tracks are deleted
         assert sum(r[2] for r in after) > 0.5 * len(after)
     modes = [r[4]["mode"] for r in safe]
-    assert set(modes[:20]) == {"startup"} and modes[20] != "startup"  # 4 UAVs expected
+    assert set(modes[:20]) == {"startup"}  # 4 UAVs expected, UAV 4 not heard before 2 s
+    assert "startup" not in modes[30:]  # the picture is established once UAV 4 is tracked
     assert "blind" in modes and "reach" in modes
     # issued while blind, at start-up, or with every UAV allocated by its reachable set
     during = [r for r in safe if r[4]["mode"] in ("blind", "startup")

@@ -34,6 +34,7 @@ def test_a_plans_score_is_the_exact_calibration_score(v_max):
     base = Margin.linear(H, DT)
     ol = OnlineMargin(base, lr_shape=0.0, alpha_range=(0.05, 50.0))
     ol.log_alpha = np.log(49.0)  # too wide to be exceeded: the plan stays pending to the end
+    ol.observe(T0_NS, _tracks(T0_NS, pred[:, 0]))  # the UAVs are confirmed and fresh when it is made
     ol.remember(Forecast(T0_NS, "x", DT, tuple(range(1, L + 1)), pred), NODES)
     if v_max is not None:
         ol.base = Margin(DT, base.radius_h_m, base.radius_z_m, v_max_m_s=v_max)
@@ -44,6 +45,17 @@ def test_a_plans_score_is_the_exact_calibration_score(v_max):
     ol.observe(T0_NS + H * 10**8, _tracks(T0_NS + H * 10**8, true[:, H - 1]))
     assert want > 0 and p.score == pytest.approx(want, rel=1e-9)
     assert ol.scored == 1 and ol.missed == 0 and ol.pending == []
+
+
+def test_plans_from_untrusted_tracks_are_not_learned_from():
+    ol = OnlineMargin(Margin.linear(H, DT))
+    fc = Forecast(T0_NS, "x", DT, (1, 2), np.full((2, H, 3), 100.0))
+    ol.observe(T0_NS, _tracks(T0_NS, [[0, 0, 100]]))  # only UAV 1 confirmed and fresh
+    ol.remember(fc, NODES)
+    assert ol.pending == [] and ol.skipped == 1
+    ol.observe(T0_NS, _tracks(T0_NS, [[0, 0, 100], [50, 0, 100]]))
+    ol.remember(fc, NODES)
+    assert len(ol.pending) == 1
 
 
 def test_bad_parameters_are_refused():

@@ -1,0 +1,211 @@
+"""Covertness where the model was not trained: P_det against the *true* paths and used power.
+
+    python bench/covert_offswarm.py [--runs 3] [--seconds 90] [--predictor gkae] [--val-runs 600]
+                                    [--margin JSON] [--save-margin JSON] [--plot PNG]
+
+The CU's per-tick chain without the network: simulated truth -> radar model (σ = 5 m) ->
+KalmanTracker -> predictor (the per-tick `forecast` the live loop uses) -> allocator, every plan
+scored against the vehicles' true positions over its 10 s horizon on the 0.1 s grid
+(covert.detection). Cases, L = 4 UAVs, 25 uniform nodes per run (drawn from the run's seed):
+- swarm: held-out test seeds of the training swarm (predict.data.split_seeds("test"));
+- circles, figure_eights: link.families on its held-out seeds (20000+);
+- stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
+  45 s at --seconds 90) while the UAVs fly on.
+Allocators, each inside covert.failsafe.FailSafeAllocator (as the CU runs them; expect_uavs = 4,
+vmax 30 m/s): fixed λ = 0.6; adaptive with the offline margin (calibrated here on validation
+swarm runs, target 1%, unless --margin); adaptive-online warm-started from the same margin
+(covert.online, target 1%). The stall case also runs the bare adaptive allocator (no fail-safe).
+Columns: plans scored, P_det (Wilson 95%), used power fraction (mean min(P_tx, P_true)/P_true,
+start-up and blind ticks included, where the nodes are told 0 W), plans issued while blind and
+how many of them are detections, and the online α at the end.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from covert.adaptive import AdaptiveAllocator, Margin  # noqa: E402
+from covert.detection import detected_run, pdet, power_fraction  # noqa: E402
+from covert.failsafe import FailSafeAllocator  # noqa: E402
+from covert.online import OnlineAdaptiveAllocator  # noqa: E402
+from covert.power import FixedLambdaAllocator, safe_power_w  # noqa: E402
+from covert.types import Nodes, uniform_nodes_p  # noqa: E402
+
+DT, H, L = 0.1, 100, 4
+T0_NS = 1_700_000_000 * 10**9
+STALL_S = 15.0  # from a third of the run on
+
+
+def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Margin:
+    """The offline margin as `covert reproduce covert` makes it: validation swarm runs only."""
+    from covert.calibration import Calibrator
+    from covert.reproduce import forecasts, make_scene
+    from link.swarm import SwarmConfig
+
+    cfg = SwarmConfig(n_uavs=L)
+    val = make_scene(cfg, "val", val_runs, 0, 5.0, n_max=25)
+    preds, missing = forecasts([predictor], [val], L, 3, cfg)
+    if predictor in missing:
+        raise SystemExit(f"predictor {predictor}: {missing[predictor]}")
+    cal = Calibrator(preds[predictor][0], val.true_p, val.nodes_p, predictor=predictor, v_max_m_s=cfg.v_max_m_s)
+    return cal.margin(target, 0.95)
+
+
+def truth(case: str, i: int, seconds: float):
+    n = int(round(seconds / DT)) + H
+    if case in ("swarm", "stall"):
+        from link.swarm import SwarmConfig, init_state, rollout
+        from predict.data import split_seeds
+
+        seed = int(split_seeds("test", 500, 0)[100 + i])
+        cfg = SwarmConfig(n_uavs=L)
+        p, v = rollout(cfg, init_state(cfg, [seed]), n)
+        return seed, p[0], v[0]
+    from link.families import HELD_OUT_SEEDS, family_runs
+
+    seed = HELD_OUT_SEEDS[0] + 10 + i
+    _, p, v = family_runs(case, n_uavs=L, duration_s=n * DT, dt_s=DT, seed=seed, dims=3)
+    return seed, p, v
+
+
+def simulate(p, v, heard, predictor: str, seed: int):
+    """Per tick (t_ns, tracks, forecast, true safe power (N, H)) and the nodes, for one run."""
+    from predict.registry import get_predictor
+    from tracking.radar import RadarConfig, RadarModel, truth_reports
+    from tracking.tracker import KalmanTracker, TrackerConfig
+
+    nodes = Nodes(tuple(range(1, 26)), uniform_nodes_p(25, 500.0, np.random.default_rng([seed, 0xC0FE])))
+    radar, tracker = RadarModel(RadarConfig(sigma_m=5.0, seed=seed)), KalmanTracker(TrackerConfig(sigma_m=5.0))
+    pred = get_predictor(predictor, n_uavs=L, dims=3)
+    out = []
+    for i in range(p.shape[0] - H):
+        t_ns = T0_NS + i * 10**8
+        reps = truth_reports(t_ns, p[i], v[i]) if heard[i] else []
+        tracks = tracker.step(t_ns, radar.observe(t_ns, reps))
+        fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)
+        true_w = safe_power_w(nodes.p_enu_m, np.swapaxes(p[i + 1:i + 1 + H], 0, 1))
+        out.append((t_ns, tracks, fc, true_w))
+    return out, nodes
+
+
+def score(ticks, nodes, allocator):
+    """Per tick: detected (bool), used fraction, blind (bool), online α and learner's miss rate."""
+    rows = []
+    for t_ns, tracks, fc, true_w in ticks:
+        if hasattr(allocator, "observe"):
+            allocator.observe(t_ns, tracks)
+        if hasattr(allocator, "allocate_tick"):
+            plan = allocator.allocate_tick(t_ns, tracks, fc, nodes)
+        else:
+            plan = allocator.allocate(fc, nodes)
+        det = bool(detected_run(true_w, plan.power_w, DT, 0.1))
+        frac = float(power_fraction(plan.power_w, true_w).mean())
+        blind = bool(getattr(allocator, "tick_stats", {}).get("blind", False))
+        rec = allocator.margin_record(t_ns) if hasattr(allocator, "margin_record") else None
+        rows.append((det, frac, blind, None if rec is None else rec["alpha"], None if rec is None else rec["miss_rate"]))
+    return rows
+
+
+def allocators(margin: Margin, case: str):
+    wrap = lambda a: FailSafeAllocator(a, expect_uavs=L)  # noqa: E731
+    out = {"fixed λ=0.6": lambda: wrap(FixedLambdaAllocator(0.6)),
+           "adaptive": lambda: wrap(AdaptiveAllocator(margin)),
+           "adaptive-online": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01))}
+    if case == "stall":
+        out["adaptive, no fail-safe"] = lambda: AdaptiveAllocator(margin)
+    return out
+
+
+def plot(path: Path, rows, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(len(rows)) * DT
+    alpha = np.array([r[3] for r in rows], float)
+    det = np.array([r[0] for r in rows], float)
+    own = np.array([np.nan if r[4] is None else r[4] for r in rows], float)
+    fig, ax = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    ax[0].plot(t, alpha)
+    ax[0].set_ylabel("online α (margin scale)")
+    ax[0].set_title(title)
+    ax[1].plot(t, np.cumsum(det) / np.arange(1, len(det) + 1), label="running P_det vs true paths")
+    ax[1].plot(t, own, label="learner's own miss rate (vs later tracks)")
+    ax[1].axhline(0.01, color="k", ls="--", lw=0.8, label="target 1%")
+    ax[1].set_ylim(0, 0.1)
+    ax[1].set_xlabel("time (s)")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=3, help="runs per case (default 3)")
+    ap.add_argument("--seconds", type=float, default=90.0, help="plans per run: this many seconds at 10 Hz")
+    ap.add_argument("--predictor", default="gkae")
+    ap.add_argument("--val-runs", type=int, default=600, help="validation swarm runs for the offline margin")
+    ap.add_argument("--margin", type=Path, default=None, help="use this offline margin (JSON) instead")
+    ap.add_argument("--save-margin", type=Path, default=None, help="write the calibrated margin here")
+    ap.add_argument("--cases", default="swarm,circles,figure_eights,stall")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of the online margin and running P_det "
+                                                             "over the first figure_eights run (or the first case's)")
+    args = ap.parse_args()
+    if args.runs < 1 or args.seconds < 20:
+        ap.error("--runs must be >= 1 and --seconds >= 20")
+    import torch
+    torch.set_num_threads(1)
+    c0 = time.perf_counter()
+    margin = Margin.load(args.margin) if args.margin else calibrated_margin(args.predictor, args.val_runs)
+    if args.save_margin:
+        margin.save(args.save_margin)
+    print(f"offline margin: α {margin.alpha:.3g}, q {margin.quantile}, {margin.n_runs} runs, "
+          f"v_max {margin.v_max_m_s}; r_h at 1/5/10 s {margin.radius_h_m[[9, 49, 99]].round(1).tolist()} m "
+          f"({time.perf_counter() - c0:.0f} s)", flush=True)
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    print(f"\n{args.predictor}, L = {L}, N = 25, {args.runs} runs x {args.seconds:g} s per case; P_det vs true paths, "
+          f"0.1 s grid\n")
+    print("| case | allocator | plans | P_det [95% CI] | used power | blind plans | blind detections | online α |")
+    print("|---|---|---|---|---|---|---|---|")
+    plot_rows = None
+    plot_case = "figure_eights" if "figure_eights" in cases else cases[0]
+    for case in cases:
+        res: dict[str, list] = {}
+        alphas: dict[str, list] = {}
+        for i in range(args.runs):
+            seed, p, v = truth(case, i, args.seconds)
+            heard = np.ones(p.shape[0], bool)
+            if case == "stall":
+                k0 = int(round(args.seconds / 3 / DT))
+                heard[k0:k0 + int(round(STALL_S / DT))] = False
+            ticks, nodes = simulate(p, v, heard, args.predictor, seed)
+            for name, make in allocators(margin, case).items():
+                rows = score(ticks, nodes, make())
+                res.setdefault(name, []).extend(rows)
+                alphas.setdefault(name, []).append(rows[-1][3])
+                if name == "adaptive-online" and case == plot_case and i == 0:
+                    plot_rows = (rows, f"{case} run {i} (seed {seed}), {args.predictor}, adaptive-online")
+        for name, rows in res.items():
+            r = pdet([x[0] for x in rows])
+            frac = np.mean([x[1] for x in rows])
+            blind = [x for x in rows if x[2]]
+            a = [x for x in alphas[name] if x is not None]
+            a_txt = f"{np.mean(a):.2f}" if a else "-"
+            print(f"| {case} | {name} | {r.n} | {r.p:.3f} [{r.lo:.3f}, {r.hi:.3f}] | {frac:.3f} | {len(blind)} | "
+                  f"{sum(x[0] for x in blind)} | {a_txt} |", flush=True)
+    if args.plot and plot_rows is not None:
+        plot(args.plot, *plot_rows)
+        print(f"\nwrote {args.plot}")
+    print(f"\n({time.perf_counter() - c0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
