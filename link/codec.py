@@ -373,6 +373,7 @@ class Decoder:
         self.restart_tolerance_ms = int(restart_tolerance_ms)
         self.quality = bool(quality)
         self.alt_band_m = (float(alt_band_m[0]), float(alt_band_m[1]))
+        self._alt_lo_mm, self._alt_hi_mm = self.alt_band_m[0] * 1e3, self.alt_band_m[1] * 1e3
         self.rebind_after_ns = None if rebind_after_s is None else int(rebind_after_s * 1e9)
         self.center_m = float(center_m)
         self.warn = warn if warn is not None else _warn_stderr
@@ -449,13 +450,9 @@ class Decoder:
             st["rejected_bytes"] += n - junk
         return out
 
-    def _bound(self, sysid: int, sender, t_ns: int, msgid: int) -> bool:
-        """Whether this frame comes from the sender `sysid` is bound to (binding it if new)."""
-        prev = self.owner.get(sysid, _NOBODY)
-        if prev is _NOBODY or prev == sender:
-            self.owner[sysid] = sender
-            self.owner_seen_ns[sysid] = t_ns
-            return True
+    def _other_sender(self, sysid: int, prev, sender, t_ns: int, msgid: int) -> bool:
+        """A frame for a bound sysid from another sender: True when it takes the sysid over (its
+        owner silent for rebind_after_s), else quarantined / counted (False)."""
         seen = self.owner_seen_ns.get(sysid, t_ns)
         if self.rebind_after_ns is not None and t_ns - seen >= self.rebind_after_ns:
             self.stats["rebinds"] += 1
@@ -477,54 +474,58 @@ class Decoder:
 
     def _message(self, data, i, flen, msgid, hlen, plen, version, t_ns, sender):
         sysid = data[i + 5] if version == 2 else data[i + 3]
-        compid = data[i + 6] if version == 2 else data[i + 4]
         st = self.stats
-        if not self._bound(sysid, sender, t_ns, msgid):
+        prev = self.owner.get(sysid, _NOBODY)
+        if prev is _NOBODY:
+            self.owner[sysid] = sender
+        elif prev != sender and not self._other_sender(sysid, prev, sender, t_ns, msgid):
             return None
+        self.owner_seen_ns[sysid] = t_ns
         p0 = i + hlen
+        if msgid == MSG_GLOBAL_POSITION_INT:
+            return self._position(data, i, flen, p0, plen, version, sysid, t_ns)
         if msgid == MSG_HEARTBEAT:
             st["heartbeats"] += 1
             hb = _HB.unpack(_payload(data, p0, plen, _HB.size))
             self.vehicles[sysid] = (hb[1], hb[2])
-            return None
-        if msgid == MSG_GPS_RAW_INT:
+        elif msgid == MSG_GPS_RAW_INT:
             st["gps_raw"] += 1
             self.gps_fix[sysid] = data[p0 + 28] if plen > 28 else 0
-            return None
-        if msgid in (MSG_HOME_POSITION, MSG_GPS_GLOBAL_ORIGIN):
+        elif msgid == MSG_HOME_POSITION or msgid == MSG_GPS_GLOBAL_ORIGIN:
             lat, lon, alt = _LLA.unpack(_payload(data, p0, plen, _LLA.size))
+            kind = "home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin"
             if msgid == MSG_HOME_POSITION:
                 st["home_positions"] += 1
                 self.home[sysid] = (lat * 1e-7, lon * 1e-7, alt * 1e-3)
             if (lat, lon) != (0, 0):
-                self.discovered.setdefault("home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin",
-                                           (lat * 1e-7, lon * 1e-7, alt * 1e-3))
-                self.propose_origin(lat * 1e-7, lon * 1e-7, alt * 1e-3,
-                                    "home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin")
-            return None
-        if msgid != MSG_GLOBAL_POSITION_INT:
+                self.discovered.setdefault(kind, (lat * 1e-7, lon * 1e-7, alt * 1e-3))
+                self.propose_origin(lat * 1e-7, lon * 1e-7, alt * 1e-3, kind)
+        else:
             st["other"] += 1
-            return None
+        return None
+
+    def _position(self, data, i, flen, p0, plen, version, sysid, t_ns):
+        st = self.stats
         st["positions"] += 1
-        tb, lat, lon, alt, rel, vx, vy, vz, hdg = _GPI.unpack(_payload(data, p0, plen, _GPI_LEN))
+        pl = data[p0:p0 + plen] + bytes(_GPI_LEN - plen) if plen < _GPI_LEN else data[p0:p0 + _GPI_LEN]
+        tb, lat, lon, alt, rel, vx, vy, vz, hdg = _GPI.unpack(pl)
         last = self.last_boot_ms.get(sysid)
         if last is not None and tb < last:
             st["restarts" if last - tb > self.restart_tolerance_ms else "out_of_order"] += 1
         self.last_boot_ms[sysid] = tb
-        lat_deg, lon_deg, alt_m = lat * 1e-7, lon * 1e-7, alt * 1e-3
-        if self.quality:
-            reason = None
+        if self.quality and ((lat == 0 and lon == 0) or self.gps_fix.get(sysid, _FIX_3D) < _FIX_3D
+                             or not (-900_000_000 <= lat <= 900_000_000 and -1_800_000_000 <= lon <= 1_800_000_000)
+                             or not self._alt_lo_mm <= alt <= self._alt_hi_mm):
             if lat == 0 and lon == 0:
-                reason = "no_fix_zero"
+                st["no_fix_zero"] += 1
             elif self.gps_fix.get(sysid, _FIX_3D) < _FIX_3D:
-                reason = "no_fix_gps"
-            elif not (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000):
-                reason = "bad_latlon"
-            elif not self.alt_band_m[0] <= alt_m <= self.alt_band_m[1]:
-                reason = "bad_alt"
-            if reason is not None:
-                st[reason] += 1
-                return None
+                st["no_fix_gps"] += 1
+            elif not (-900_000_000 <= lat <= 900_000_000 and -1_800_000_000 <= lon <= 1_800_000_000):
+                st["bad_latlon"] += 1
+            else:
+                st["bad_alt"] += 1
+            return None
+        lat_deg, lon_deg, alt_m = lat * 1e-7, lon * 1e-7, alt * 1e-3
         if self.first_fix is None:
             self.first_fix = (lat_deg, lon_deg, alt_m)
             self.discovered["first_fix"] = (lat_deg, lon_deg, alt_m - rel * 1e-3)
@@ -532,16 +533,16 @@ class Decoder:
             self.propose_origin(lat_deg, lon_deg, alt_m - rel * 1e-3, "first_fix")
             if self.frame is None:  # an implausible home altitude: the fix's own
                 self.propose_origin(lat_deg, lon_deg, alt_m, "first_fix")
-        if self.frame is None:
-            return None
-        p, v = gpi_to_enu(self.frame, lat, lon, alt, vx, vy, vz)
-        if not all(map(math.isfinite, p)):
+            if self.frame is None:
+                return None
+        p = self.frame.to_enu(lat_deg, lon_deg, alt_m)
+        if not math.isfinite(p[0] + p[1] + p[2]):  # a sum of finite numbers this size is finite
             st["non_finite"] += 1
             return None
         return PositionReport(
-            sysid=sysid, compid=compid, t_ns=t_ns, time_boot_ms=tb,
+            sysid=sysid, compid=data[i + 6] if version == 2 else data[i + 4], t_ns=t_ns, time_boot_ms=tb,
             lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m, relative_alt_m=rel * 1e-3,
-            p_enu_m=np.array(p), v_enu_m_s=np.array(v),
+            p_enu_m=np.array(p), v_enu_m_s=np.array((vy * 0.01, vx * 0.01, -vz * 0.01)),
             hdg_deg=None if hdg == HDG_UNKNOWN else hdg * 0.01,
             raw=data[i:i + flen], mavlink_version=version,
         )
