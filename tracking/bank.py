@@ -3,7 +3,8 @@
 `NumpyBank` holds every track's filter in slot arrays and steps all tracks that have a report
 in one vectorised call (tracking/filters.py); `FilterpyBank` keeps one filterpy-object filter
 per track (tracking/reference.py), the slow reference. Both offer the same four methods:
-  alloc(z (3,), t_s=0.0, swarm=False) -> slot;  free(slot);  update(slots (n,), z (n, 3), dt_s (n,));
+  alloc(z (3,), t_s=0.0, swarm=False, v=None) -> slot;  free(slot);
+  update(slots (n,), z (n, 3), dt_s (n,), v=None, gate_chi2=None) -> tracking.filters.StepResult;
   estimate(slots (n,), dt_s (n,)) -> ([p, v] (n, 6), cov (n, 6, 6)), the state predicted
   dt_s ahead of each slot's last update without changing the filter.
 Both keep each slot's latest estimate, its time t_s (s, on the caller's clock) and whether it
@@ -18,7 +19,6 @@ import copy
 import numpy as np
 
 from tracking import filters as fl
-from tracking import motion as mo
 from tracking import steering
 from tracking.config import TrackerConfig
 from tracking.reference import FilterpyTrackFilter
@@ -59,140 +59,64 @@ class _SwarmSlots:
 
 
 class NumpyBank(_SwarmSlots):
-    """Vectorised bank; grows its slot arrays by doubling."""
+    """Vectorised bank: one tracking.filters.FilterState for all slots, grown by doubling; every
+    update is one tracking.filters.step over the slots that have a report."""
 
     def __init__(self, cfg: TrackerConfig, capacity: int = 8):
         self.cfg = cfg
+        self.fs = fl.FilterState(cfg, 0)
         self._free: list[int] = []
         self._cap = 0
-        self.n_updates = np.zeros(0, int)
         self._init_swarm(0)
-        self._grow(capacity)
+        self._grow(max(1, int(capacity)))
+
+    @property
+    def n_updates(self) -> np.ndarray:
+        return self.fs.n_updates
 
     def _grow(self, cap: int) -> None:
         old = self._cap
-        M = fl.n_modes(self.cfg)
-
-        def ext(a, shape):
-            b = np.zeros((cap,) + shape)
-            b[:old] = a
-            return b
-
-        if old == 0:
-            self.xcv = np.zeros((cap, mo.NX_CV))
-            self.Pcv = np.zeros((cap, mo.NX_CV, mo.NX_CV))
-            self.x = np.zeros((cap, M, mo.NX))
-            self.P = np.zeros((cap, M, mo.NX, mo.NX))
-            self.mu = np.zeros((cap, M))
-            self.xv = np.zeros((cap, mo.NV))
-            self.Pv = np.zeros((cap, mo.NV, mo.NV))
-        else:
-            self.xcv, self.Pcv = ext(self.xcv, (mo.NX_CV,)), ext(self.Pcv, (mo.NX_CV, mo.NX_CV))
-            self.x, self.P = ext(self.x, (M, mo.NX)), ext(self.P, (M, mo.NX, mo.NX))
-            self.mu = ext(self.mu, (M,))
-            self.xv, self.Pv = ext(self.xv, (mo.NV,)), ext(self.Pv, (mo.NV, mo.NV))
-        n = np.zeros(cap, int)
-        n[:old] = self.n_updates
-        self.n_updates = n
+        self.fs.grow(cap)
         self._grow_swarm(cap)
         self._free.extend(range(cap - 1, old - 1, -1))
         self._cap = cap
 
-    def alloc(self, z, t_s: float = 0.0, swarm: bool = False) -> int:
+    def alloc(self, z, t_s: float = 0.0, swarm: bool = False, v=None) -> int:
         if not self._free:
             self._grow(2 * self._cap)
         s = self._free.pop()
-        xcv, Pcv = fl.cv_start(self.cfg, np.asarray(z, float)[None])
-        self.xcv[s], self.Pcv[s] = xcv[0], Pcv[0]
-        self.n_updates[s] = 1
+        xcv, Pcv = self.fs.start([s], np.asarray(z, float)[None], None if v is None else np.asarray(v, float)[None])
         self.post_pv[s], self.post_C[s], self.t_s[s], self.member[s] = xcv[0], Pcv[0], t_s, swarm
         return s
 
     def free(self, slot: int) -> None:
-        self.n_updates[slot] = 0
+        self.fs.n_updates[slot] = 0
         self.member[slot] = False
         self._free.append(slot)
 
-    def update(self, slots, z, dt_s) -> None:
-        cfg = self.cfg
-        slots, z, dt = np.asarray(slots, int), np.asarray(z, float), np.asarray(dt_s, float)
-        n = self.n_updates[slots]
-        imm = n >= cfg.init_reports
-        if slots.ndim == 1 and len(slots) and imm.all():
-            self._update_imm(slots, z, dt, n)
-            return
-        steer = self._steer(slots[imm]) if imm.any() else None
-        cv = ~imm
-        if cv.any():
-            s = slots[cv]
-            x, P = fl.cv_predict(cfg, self.xcv[s], self.Pcv[s], dt[cv])
-            self.xcv[s], self.Pcv[s] = fl.cv_update(cfg, x, P, z[cv])
-        switch = n == cfg.init_reports
-        if switch.any():
-            s = slots[switch]
-            self.x[s], self.P[s], self.mu[s], self.xv[s], self.Pv[s] = fl.imm_start(cfg, self.xcv[s], self.Pcv[s])
-        if imm.any():
-            s = slots[imm]
-            x, P, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt[imm], steer)
-            self.x[s], self.P[s], self.mu[s] = fl.imm_update(cfg, x, P, cbar, z[imm])
-            xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt[imm])
-            self.xv[s], self.Pv[s] = fl.vert_update(cfg, xv, Pv, z[imm])
-        self.n_updates[slots] += 1
-        self.t_s[slots] += dt
-        if cv.any():
-            self.post_pv[slots[cv]], self.post_C[slots[cv]] = self.xcv[slots[cv]], self.Pcv[slots[cv]]
-        if imm.any():
-            s = slots[imm]
-            xc, Pc = fl.imm_combine(self.x[s], self.P[s], self.mu[s])
-            self.post_pv[s], self.post_C[s] = mo.ct_to_pv(xc, Pc, self.xv[s], self.Pv[s])
-
-    def _update_imm(self, slots, z, dt, n) -> None:
-        """`update` where every slot runs the IMM (the steady state): the same steps, no masks."""
-        cfg = self.cfg
-        steer = self._steer(slots)
-        switch = n == cfg.init_reports
-        if switch.any():
-            s = slots[switch]
-            self.x[s], self.P[s], self.mu[s], self.xv[s], self.Pv[s] = fl.imm_start(cfg, self.xcv[s], self.Pcv[s])
-        s = _rows(slots)
-        x, P, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt, steer)
-        self.x[s], self.P[s], self.mu[s] = fl.imm_update(cfg, x, P, cbar, z)
-        xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt)
-        self.xv[s], self.Pv[s] = fl.vert_update(cfg, xv, Pv, z)
-        self.n_updates[s] += 1
-        self.t_s[s] += dt
-        xc, Pc = fl.imm_combine(self.x[s], self.P[s], self.mu[s])
-        self.post_pv[s], self.post_C[s] = mo.ct_to_pv(xc, Pc, self.xv[s], self.Pv[s])
+    def update(self, slots, z, dt_s, v=None, gate_chi2=None) -> fl.StepResult:
+        """One report per slot (z (n, 3), v (n, 3) or None, dt_s (n,) since each slot's last
+        update); slots over the gate are left as they were. Returns tracking.filters.StepResult."""
+        slots, dt = np.asarray(slots, int), np.asarray(dt_s, float)
+        r = fl.step(self.cfg, self.fs, slots, z, dt, self._steer(slots), v, gate_chi2)
+        ok = slots[r.accepted] if not r.accepted.all() else _rows(slots)
+        self.t_s[ok] += dt[r.accepted]
+        self.post_pv[ok], self.post_C[ok] = r.pv[r.accepted], r.C[r.accepted]
+        return r
 
     def estimate(self, slots, dt_s):
-        cfg = self.cfg
         slots, dt = np.asarray(slots, int), np.asarray(dt_s, float)
         moved = dt > 0
-        cv = moved & (self.n_updates[slots] <= cfg.init_reports)
-        imm = moved & ~cv
-        if slots.ndim == 1 and len(slots) and imm.all():   # every row an IMM predicted ahead
-            s = _rows(slots)
-            xp, Pp, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt, self._steer(slots))
-            xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt)
-            xc, Pc = fl.imm_combine(xp, Pp, cbar)
-            return mo.ct_to_pv(xc, Pc, xv, Pv)
-        pv, C = self.post_pv[slots].copy(), self.post_C[slots].copy()   # dt = 0: the posterior itself
-        if cv.any():
-            s = slots[cv]
-            pv[cv], C[cv] = fl.cv_predict(cfg, self.xcv[s], self.Pcv[s], dt[cv])
-        if imm.any():
-            s = slots[imm]
-            xp, Pp, cbar = fl.imm_predict(cfg, self.x[s], self.P[s], self.mu[s], dt[imm], self._steer(s))
-            xv, Pv = fl.vert_predict(cfg, self.xv[s], self.Pv[s], dt[imm])
-            xc, Pc = fl.imm_combine(xp, Pp, cbar)
-            pv[imm], C[imm] = mo.ct_to_pv(xc, Pc, xv, Pv)
-        return pv, C
+        if not moved.any():
+            return self.post_pv[slots].copy(), self.post_C[slots].copy()
+        steer = self._steer(slots) if (moved & (self.fs.n_updates[slots] > self.cfg.init_reports)).any() else None
+        return fl.predict(self.cfg, self.fs, slots, dt, steer)
 
     def mode_prob(self, slot: int) -> np.ndarray:
-        if self.n_updates[slot] <= self.cfg.init_reports:
+        if self.fs.n_updates[slot] <= self.cfg.init_reports:
             M = fl.n_modes(self.cfg)
             return np.full(M, 1.0 / M)
-        return self.mu[slot].copy()
+        return self.fs.mu[slot].copy()
 
 
 class FilterpyBank(_SwarmSlots):
@@ -204,12 +128,12 @@ class FilterpyBank(_SwarmSlots):
         self._next = 0
         self._init_swarm(8)
 
-    def alloc(self, z, t_s: float = 0.0, swarm: bool = False) -> int:
+    def alloc(self, z, t_s: float = 0.0, swarm: bool = False, v=None) -> int:
         s = self._next
         self._next += 1
         if s >= len(self.t_s):
             self._grow_swarm(2 * len(self.t_s))
-        f = self._f[s] = FilterpyTrackFilter(self.cfg, z)
+        f = self._f[s] = FilterpyTrackFilter(self.cfg, z, v)
         self.post_pv[s], self.post_C[s] = f.estimate()
         self.t_s[s], self.member[s] = t_s, swarm
         return s
@@ -225,14 +149,24 @@ class FilterpyBank(_SwarmSlots):
             return [None] * len(slots)
         return [(p, v) if m else None for p, v, m in zip(*st)]
 
-    def update(self, slots, z, dt_s) -> None:
+    def update(self, slots, z, dt_s, v=None, gate_chi2=None) -> fl.StepResult:
         slots = [int(s) for s in slots]
         steer = self._steer_of(slots)                 # from the estimates before this call
-        for s, zi, d, st in zip(slots, z, dt_s, steer):
+        n = len(slots)
+        pv, C, acc, d2 = np.zeros((n, 6)), np.zeros((n, 6, 6)), np.ones(n, bool), np.zeros(n)
+        vs = [None] * n if v is None else list(np.asarray(v, float))
+        for i, (s, zi, d, st, vi) in enumerate(zip(slots, z, dt_s, steer, vs)):
             f = self._f[s]
-            f.update(zi, float(d), st)
-            self.post_pv[s], self.post_C[s] = f.estimate()
-            self.t_s[s] += float(d)
+            if gate_chi2 is not None:
+                d2[i] = f.gate_d2(zi, float(d), st)
+            if gate_chi2 is None or d2[i] <= gate_chi2:
+                f.update(zi, float(d), st, vi)
+                self.post_pv[s], self.post_C[s] = f.estimate()
+                self.t_s[s] += float(d)
+            else:
+                acc[i] = False
+            pv[i], C[i] = self.post_pv[s], self.post_C[s]
+        return fl.StepResult(pv, C, acc, d2)
 
     def estimate(self, slots, dt_s):
         slots = [int(s) for s in slots]

@@ -1,7 +1,7 @@
 """Track many simulated runs at once (training and evaluation data for the predictors).
 
-Same motion model, tuning and start-up as the live `KalmanTracker` (both use
-tracking/filters.py), vectorised over every (run, UAV) filter: B runs x L UAVs filters step
+The same filter step as the live `KalmanTracker` (tracking.filters.step; the bank and this
+driver only gather the rows), vectorised over every (run, UAV) filter: B runs x L UAVs filters step
 together through T regular samples. With `TrackerConfig.swarm_aware` the L UAVs of a run are
 one swarm: each prediction steers by the Couzin rule on the run's estimates at the previous
 sample (tracking/steering.py), as the live tracker does with its identified tracks.
@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from tracking import filters as fl
-from tracking import motion as mo
 from tracking import steering
 from tracking.config import TrackerConfig
 
@@ -51,10 +50,14 @@ def _check(p_true, dt_s, sigma_m):
 
 
 def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfig | None = None,
-               return_cov: bool = False, progress: bool = False) -> TrackedRuns:
+               return_cov: bool = False, progress: bool = False, v_true=None,
+               sigma_v_m_s: float | None = None) -> TrackedRuns:
     """Add Gaussian noise of std sigma_m (m, per axis; seeded by `seed`) to the true
     positions p_true (B, T, L, 3) sampled every dt_s seconds, and track each (run, UAV) with
-    the tracker's filter (its R uses sigma_m; sigma_m = 0 is tracked with a 1 cm R).
+    the tracker's filter step (tracking.filters.step; its R uses sigma_m; sigma_m = 0 is
+    tracked with a 1 cm R). With v_true (B, T, L, 3) the reports also carry the vehicles'
+    velocities, noisy by sigma_v_m_s (default cfg.sigma_v_m_s), used as the live tracker uses
+    them (TrackerConfig.use_reported_velocity).
 
     Returns TrackedRuns; `cov` is filled only with return_cov=True (it needs B*T*L*288 bytes).
     """
@@ -64,45 +67,44 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
     N = B * L
     rng = np.random.default_rng(seed)
     z_all = p + sigma_m * rng.standard_normal(p.shape)
+    vz_all = None
+    if v_true is not None:
+        v = np.asarray(v_true, float)
+        if v.shape != p.shape or not np.all(np.isfinite(v)):
+            raise ValueError(f"v_true must be finite with the shape of p_true {p.shape}, got {v.shape}")
+        sv = cfg.sigma_v_m_s if sigma_v_m_s is None else float(sigma_v_m_s)
+        if not (np.isfinite(sv) and sv >= 0):
+            raise ValueError(f"sigma_v_m_s must be >= 0, got {sigma_v_m_s!r}")
+        cfg = cfg.with_(sigma_v_m_s=max(sv, 0.01))
+        vz_all = v + sv * np.random.default_rng([seed, 1]).standard_normal(v.shape)
     out_pv = np.empty((B, T, L, 6))
     M = fl.n_modes(cfg)
     out_mu = np.empty((B, T, L, M))
     out_cov = np.empty((B, T, L, 6, 6)) if return_cov else None
     dt = np.full(N, float(dt_s))
+    rows = np.arange(N)
+    state = fl.FilterState(cfg, N)
 
     steps = range(T)
     if progress:
         from tqdm import tqdm
         steps = tqdm(steps, desc="track_runs", unit="step")
-    x = P = mu = xv = Pv = pv = C = None
-    xcv, Pcv = None, None
+    pv, C = np.zeros((N, 6)), np.zeros((N, 6, 6))
     for k in steps:
         z = z_all[:, k].reshape(N, 3)
+        vk = None if vz_all is None else vz_all[:, k].reshape(N, 3)
         if k == 0:
-            xcv, Pcv = fl.cv_start(cfg, z)
-        elif k < cfg.init_reports:
-            xcv, Pcv = fl.cv_predict(cfg, xcv, Pcv, dt)
-            xcv, Pcv = fl.cv_update(cfg, xcv, Pcv, z)
+            pv, C = state.start(rows, z, vk)
         else:
-            if k == cfg.init_reports:
-                x, P, mu, xv, Pv = fl.imm_start(cfg, xcv, Pcv)
             steer = None
-            if cfg.swarm_aware:   # each run is one swarm: the rule on the estimates at the last sample
+            if cfg.swarm_aware and k >= cfg.init_reports:   # each run is one swarm: the rule on the estimates at the last sample
                 phi_des, var_des = steering.steer_inputs(cfg, pv.reshape(B, L, 6), C.reshape(B, L, 6, 6))
                 steer = (phi_des.reshape(N), var_des.reshape(N), np.ones(N, bool))
-            x, P, cbar = fl.imm_predict(cfg, x, P, mu, dt, steer)
-            x, P, mu = fl.imm_update(cfg, x, P, cbar, z)
-            xv, Pv = fl.vert_predict(cfg, xv, Pv, dt)
-            xv, Pv = fl.vert_update(cfg, xv, Pv, z)
-        if k < cfg.init_reports:
-            pv, C = xcv, Pcv
-            m = np.full((N, M), 1.0 / M)
-        else:
-            xc, Pc = fl.imm_combine(x, P, mu)
-            pv, C = mo.ct_to_pv(xc, Pc, xv, Pv)
-            m = mu
+            r = fl.step(cfg, state, rows, z, dt, steer, vk)
+            pv, C = r.pv, r.C
+        m = state.mu if k >= cfg.init_reports else np.full((N, M), 1.0 / M)
         out_pv[:, k] = pv.reshape(B, L, 6)
         out_mu[:, k] = m.reshape(B, L, M)
-        if return_cov:
+        if out_cov is not None:
             out_cov[:, k] = C.reshape(B, L, 6, 6)
     return TrackedRuns(out_pv[..., :3], out_pv[..., 3:], out_cov, z_all, out_mu)

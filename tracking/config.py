@@ -71,16 +71,37 @@ class TrackerConfig:
     sigma_steer_rad_s: float = 0.003      # steered mode: turn-rate spread added to the rule's own, rad/s
     tau_steer_s: float = 60.0             # steered mode: mean time in it, s
     p_to_steer: float = 0.95              # share of leaving another mode into the steered mode
+    maneuver_mode: bool = False           # a mode for speed changes and turn onsets (the last mode)
+    q_speed_maneuver_m2_s3: float = 4.0   # ... its speed random walk intensity, (m/s)^2/s
+    tau_omega_maneuver_s: float = 2.0     # ... its turn rate's Gauss-Markov time constant, s
+    sigma_omega_maneuver_rad_s: float = 0.3  # ... and stationary std, rad/s
+    tau_maneuver_s: float = 2.0           # ... mean time in it, s
+    p_to_maneuver: float = 0.3            # share of leaving another mode into the maneuver mode
+    q_vz_maneuver_m2_s3: float | None = None # vertical IMM's climbing mode, (m/s)^2/s (None: one vertical filter)
+    tau_vz_hold_s: float = 20.0           # mean time in the held-altitude vertical mode, s
+    tau_vz_maneuver_s: float = 3.0        # mean time in the climbing vertical mode, s
+    use_reported_velocity: bool = True    # reports with a finite velocity update position and velocity
+    gate_ident_chi2: float | None = 40.0  # identified reports: chi^2 (3 dof) innovation gate (None: off)
+    uav_max_speed_m_s: float = 100.0      # kinematic plausibility: the fastest a UAV flies, m/s ...
+    uav_max_accel_m_s2: float = 30.0      # ... and accelerates, m/s^2 (a report beyond either is rejected)
+    reacquire_reports: int = 5            # this many consecutive rejected reports that agree with each other ...
+    reacquire_min_s: float = 1.0          # ... spanning at least this long, with none accepted: restart the track there
+    confirm_reports: int = 3              # a new sysid is output only after this many accepted reports ...
+    confirm_within_s: float = 3.0         # ... within this long of its first (else it is dropped)
+    sigma_v_m_s: float = 0.5              # reported velocity noise std per axis, m/s
 
     def __post_init__(self) -> None:
         positive = ["sigma_m", "omega_max_rad_s", "tau_sat_s", "tau_free_s", "q_cv_m2_s3",
                     "init_speed_std_m_s", "speed_prior_std_m_s", "coast_after_s",
                     "delete_after_s", "gate_chi2", "max_speed_m_s", "sigma_omega_sat_rad_s",
-                    "tau_omega_free_s", "sigma_omega_free_rad_s", "sigma_steer_rad_s", "tau_steer_s"]
+                    "tau_omega_free_s", "sigma_omega_free_rad_s", "sigma_steer_rad_s", "tau_steer_s",
+                    "tau_omega_maneuver_s", "sigma_omega_maneuver_rad_s", "tau_maneuver_s", "tau_vz_hold_s",
+                    "tau_vz_maneuver_s", "sigma_v_m_s", "uav_max_speed_m_s", "uav_max_accel_m_s2",
+                    "reacquire_min_s", "confirm_within_s"]
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrackerConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        nonneg = ["q_speed_m2_s3", "q_heading_rad2_s", "q_pos_m2_s", "q_vz_m2_s3"]
+        nonneg = ["q_speed_m2_s3", "q_heading_rad2_s", "q_pos_m2_s", "q_vz_m2_s3", "q_speed_maneuver_m2_s3"]
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -91,6 +112,15 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.swarm_dims must be 2 or 3, got {self.swarm_dims!r}")
         if not 0.0 <= self.p_to_steer <= 1.0:
             raise ValueError(f"TrackerConfig.p_to_steer must be in [0, 1], got {self.p_to_steer!r}")
+        if self.gate_ident_chi2 is not None and not self.gate_ident_chi2 > 0:
+            raise ValueError(f"TrackerConfig.gate_ident_chi2 must be > 0 or None, got {self.gate_ident_chi2!r}")
+        if self.reacquire_reports < 2 or self.confirm_reports < 1:
+            raise ValueError("TrackerConfig needs reacquire_reports >= 2 and confirm_reports >= 1, got "
+                             f"{self.reacquire_reports} and {self.confirm_reports}")
+        if not 0.0 <= self.p_to_maneuver <= 1.0:
+            raise ValueError(f"TrackerConfig.p_to_maneuver must be in [0, 1], got {self.p_to_maneuver!r}")
+        if self.q_vz_maneuver_m2_s3 is not None and not self.q_vz_maneuver_m2_s3 >= 0:
+            raise ValueError(f"TrackerConfig.q_vz_maneuver_m2_s3 must be >= 0 or None, got {self.q_vz_maneuver_m2_s3!r}")
         if not 0.0 <= self.p_flip <= 1.0:
             raise ValueError(f"TrackerConfig.p_flip must be in [0, 1], got {self.p_flip!r}")
         if self.init_reports < 2:

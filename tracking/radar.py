@@ -116,9 +116,10 @@ def clutter_report(t_ns: int, p_enu_m) -> PositionReport:
 
 def truth_reports(t_ns: int, p_enu_m, v_enu_m_s=None, sysids=None) -> list[PositionReport]:
     """Reports straight from simulated truth (no MAVLink): p_enu_m (L, 3), v_enu_m_s (L, 3) or
-    None; sysids default 1..L. Geodetic fields are NaN (not needed by the tracker)."""
+    None (no velocity reported: NaN, so the tracker uses positions only); sysids default 1..L.
+    Geodetic fields are NaN (not needed by the tracker)."""
     p = np.asarray(p_enu_m, float).reshape(-1, 3)
-    v = np.zeros_like(p) if v_enu_m_s is None else np.asarray(v_enu_m_s, float).reshape(-1, 3)
+    v = np.full_like(p, np.nan) if v_enu_m_s is None else np.asarray(v_enu_m_s, float).reshape(-1, 3)
     ids = list(range(1, len(p) + 1)) if sysids is None else [int(s) for s in sysids]
     if len(ids) != len(p) or v.shape != p.shape:
         raise ValueError(f"truth_reports needs matching shapes: {len(ids)} sysids, p {p.shape}, v {v.shape}")

@@ -5,18 +5,30 @@ loop and by replay (the clock is whatever t_ns the caller passes: wall clock liv
 in replay). Per step:
   1. reports are checked (bad ones counted under `invalid`, never fatal) and sorted by their
      own t_ns (measurement time), so a radar latency or a reordered batch is applied in order;
-  2. identified reports (sysid >= 1) update their UAV's track at the report time; a UAV with
-     no track starts one; a report older than its track's last update is dropped and counted
-     (`out_of_order`); a track silent longer than `delete_after_s` is restarted;
+  2. identified reports (sysid >= 1): at most the newest plausible report per sysid reaches the
+     filter (the others are counted: `superseded`); a report older than its track's last update
+     is dropped (`out_of_order`); a report a UAV could not have made (beyond
+     `uav_max_speed_m_s` / `uav_max_accel_m_s2` from the track, or a reported speed beyond it)
+     or outside the chi^2 innovation gate `gate_ident_chi2` is rejected and counted by reason
+     (`rejected_speed`, `rejected_accel`, `rejected_velocity`, `rejected_chi2`): a jump is not a
+     teleport. `reacquire_reports` consecutive rejected reports that agree with each other over
+     at least `reacquire_min_s`, none accepted meanwhile, restart the track there
+     (`reacquired`), and a track silent longer than `delete_after_s` is restarted. A new
+     sysid is output only once `confirm_reports` reports were accepted within
+     `confirm_within_s` (`ident_confirmed`; else `ident_dropped`); a sysid confirmed once is
+     trusted again at once after a restart. Reports with a finite velocity update position and
+     velocity (TrackerConfig.use_reported_velocity);
   3. anonymous reports (sysid 0: radar clutter or an unidentified target) are gated against
      every track; inside an identified track's gate they are discarded (`clutter_gated`),
      otherwise they feed anonymous tracks (ids -1, -2, ...), reported only once confirmed by
      `confirm_hits` of their first `confirm_window` steps;
   4. every track is predicted to t_ns for the output; tracks silent longer than
      `delete_after_s` are deleted.
-With TrackerConfig.swarm_aware the identified tracks (sysid >= 1) are one swarm whose
-estimates steer each other's predictions by the Couzin rule (tracking/steering.py);
-anonymous tracks neither steer nor are steered.
+With TrackerConfig.swarm_aware the confirmed identified tracks are one swarm whose estimates
+steer each other's predictions by the Couzin rule (tracking/steering.py); anonymous tracks
+neither steer nor are steered. The filters live in a bank (tracking/bank.py) passed in as an
+object: NumpyBank (the default, every track in one vectorised step) or FilterpyBank (filterpy
+objects, the slow reference).
 Status: 'tentative' (start-up CV phase, or unconfirmed anonymous), 'confirmed', 'coasting'
 (silent longer than `coast_after_s`).
 """
@@ -28,14 +40,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tracking.bank import FilterpyBank, NumpyBank
+from tracking.bank import NumpyBank
 from tracking.config import TrackerConfig
 from tracking.types import Track, TrackSet
 
 __all__ = ["KalmanTracker", "TrackerConfig"]
 
 STAT_KEYS = ("reports", "updates", "started", "restarted", "deleted", "out_of_order", "reordered",
-             "invalid", "anonymous", "clutter_gated", "anon_started", "anon_confirmed", "anon_dropped")
+             "invalid", "anonymous", "clutter_gated", "anon_started", "anon_confirmed", "anon_dropped",
+             "superseded", "rejected", "rejected_speed", "rejected_accel", "rejected_velocity", "rejected_chi2",
+             "reacquired", "ident_confirmed", "ident_dropped")
+REJECT_REASONS = ("speed", "accel", "velocity", "chi2")
 
 
 @dataclass
@@ -47,29 +62,35 @@ class _TrackRec:
     n_reports: int = 1
     confirmed: bool = True
     steps_seen: list = field(default_factory=list)   # anonymous: hit (1) / miss (0) per step
+    rejected: list = field(default_factory=list)     # identified: consecutive rejected (t_ns, z) since the last accepted
 
 
 class KalmanTracker:
-    """Multi-UAV tracker. backend: 'numpy' (vectorised over tracks) or 'filterpy' (one
-    filterpy filter object per track; same numbers, slower). `.stats`: Counter of STAT_KEYS."""
+    """Multi-UAV tracker. bank: where the filters live: None (a NumpyBank, vectorised over
+    tracks), a bank object (tracking.bank.NumpyBank / FilterpyBank: same numbers, the latter
+    slower) or a callable cfg -> bank. `.stats`: Counter of STAT_KEYS."""
 
-    def __init__(self, cfg: TrackerConfig | None = None, backend: str = "numpy"):
+    def __init__(self, cfg: TrackerConfig | None = None, bank=None):
         self.cfg = cfg or TrackerConfig()
-        if backend == "numpy":
-            self.bank = NumpyBank(self.cfg)
-        elif backend == "filterpy":
-            self.bank = FilterpyBank(self.cfg)
-        else:
-            raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
-        self.backend = backend
+        if bank is None:
+            bank = NumpyBank(self.cfg)
+        elif isinstance(bank, type) or (callable(bank) and not hasattr(bank, "update")):
+            bank = bank(self.cfg)
+        if not all(callable(getattr(bank, m, None)) for m in ("alloc", "free", "update", "estimate")):
+            raise ValueError(f"bank must be a filter bank (tracking.bank.NumpyBank or FilterpyBank), got {bank!r}")
+        if getattr(bank, "cfg", self.cfg) != self.cfg:
+            raise ValueError("bank was built for another TrackerConfig than the tracker's")
+        self.bank = bank
         self.tracks: dict[int, _TrackRec] = {}
         self.stats: Counter = Counter({k: 0 for k in STAT_KEYS})
         self._next_anon = -1
         self._t0_ns: int | None = None
+        self._known: set[int] = set()                # sysids confirmed once
         self.t_ns: int | None = None
 
     # ---- helpers -------------------------------------------------------------------------
-    def _valid(self, r) -> np.ndarray | None:
+    def _valid(self, r):
+        """(z (3,), v (3,) or None) of a usable report, else None."""
         try:
             sysid, t = int(r.sysid), int(r.t_ns)
             z = np.asarray(r.p_enu_m, float).reshape(3)
@@ -77,57 +98,150 @@ class KalmanTracker:
             return None
         if sysid < 0 or t < 0 or not (math.isfinite(z[0]) and math.isfinite(z[1]) and math.isfinite(z[2])):
             return None
-        return z
+        v = None
+        if self.cfg.use_reported_velocity:
+            try:
+                v = np.asarray(r.v_enu_m_s, float).reshape(3)
+            except (AttributeError, TypeError, ValueError):
+                v = None
+            if v is not None and not np.all(np.isfinite(v)):
+                v = None
+        return z, v
 
-    def _start(self, uav: int, z, t_ns: int, confirmed: bool = True) -> _TrackRec:
+    def _start(self, uav: int, z, t_ns: int, confirmed: bool = True, v=None) -> _TrackRec:
         if self._t0_ns is None:
             self._t0_ns = t_ns                       # the banks' clock: s since the first track
-        slot = self.bank.alloc(z, (t_ns - self._t0_ns) * 1e-9, swarm=uav > 0)
+        slot = self.bank.alloc(z, (t_ns - self._t0_ns) * 1e-9, swarm=uav > 0 and confirmed, v=v)
         rec = _TrackRec(uav, slot, t_ns, t_ns, confirmed=confirmed)
         self.tracks[uav] = rec
         return rec
 
+    def _start_ident(self, uav: int, z, t_ns: int, v) -> None:
+        known = uav in self._known or self.cfg.confirm_reports <= 1
+        self._start(uav, z, t_ns, confirmed=known, v=v)
+        if known:
+            self._known.add(uav)
+
     def _delete(self, uav: int) -> None:
         self.bank.free(self.tracks.pop(uav).slot)
 
-    def _update(self, recs, zs, ts) -> None:
+    def _update(self, recs, zs, ts, vs=None, gate=None):
+        """One report per track; returns the accepted mask."""
         dt = np.array([(t - r.last_ns) * 1e-9 for r, t in zip(recs, ts)])
-        self.bank.update([r.slot for r in recs], np.array(zs), dt)
-        for r, t in zip(recs, ts):
-            r.last_ns, r.n_reports = t, r.n_reports + 1
-        self.stats["updates"] += len(recs)
+        v = None
+        if vs is not None and any(x is not None for x in vs):
+            v = np.array([np.full(3, np.nan) if x is None else x for x in vs])
+        res = self.bank.update([r.slot for r in recs], np.array(zs), dt, v, gate)
+        for r, t, ok in zip(recs, ts, res.accepted):
+            if ok:
+                r.last_ns, r.n_reports = t, r.n_reports + 1
+                r.rejected.clear()
+        self.stats["updates"] += int(res.accepted.sum())
+        return res.accepted
 
     # ---- identified reports --------------------------------------------------------------
+    def _plausible(self, rec: _TrackRec, t: int, z, v, pv, C) -> str | None:
+        """None if a UAV could have made report (t, z, v) given its track's last estimate pv, C
+        (at rec.last_ns), else the reason."""
+        cfg = self.cfg
+        if v is not None and float(np.linalg.norm(v)) > cfg.uav_max_speed_m_s:
+            return "velocity"
+        dt = (t - rec.last_ns) * 1e-9
+        slack = 4.0 * (math.sqrt(3.0) * cfg.sigma_m + math.sqrt(max(float(np.trace(C[:3, :3])), 0.0)))
+        if float(np.linalg.norm(z - pv[:3])) > cfg.uav_max_speed_m_s * dt + slack:
+            return "speed"
+        sv = math.sqrt(max(float(np.trace(C[3:, 3:])), 0.0))
+        miss = float(np.linalg.norm(z - pv[:3] - pv[3:] * dt))
+        if miss > 0.5 * cfg.uav_max_accel_m_s2 * dt * dt + 4.0 * sv * dt + slack:
+            return "accel"
+        return None
+
+    def _reject(self, rec: _TrackRec, t: int, z, reason: str) -> None:
+        self.stats["rejected"] += 1
+        self.stats["rejected_" + reason] += 1
+        rec.rejected.append((t, z))
+        del rec.rejected[:-self.cfg.reacquire_reports]
+
+    def _reacquire(self, uav: int, rec: _TrackRec, v) -> bool:
+        """Restart the track at its rejected reports when they agree with each other."""
+        cfg, rej = self.cfg, rec.rejected
+        if len(rej) < cfg.reacquire_reports or (rej[-1][0] - rej[0][0]) * 1e-9 < cfg.reacquire_min_s:
+            return False
+        slack = 4.0 * math.sqrt(6.0) * cfg.sigma_m
+        for (t0, z0), (t1, z1) in zip(rej[:-1], rej[1:]):
+            if float(np.linalg.norm(z1 - z0)) > cfg.uav_max_speed_m_s * (t1 - t0) * 1e-9 + slack:
+                return False
+        t, z = rej[-1]
+        self._delete(uav)
+        self._start_ident(uav, z, t, v)
+        self.stats["reacquired"] += 1
+        return True
+
     def _apply_identified(self, items) -> None:
-        """items: list of (t_ns, sysid, z) sorted by t_ns; applied in rounds so each track
-        takes its reports in time order while tracks are batched together."""
+        """items: list of (t_ns, sysid, z, v) sorted by t_ns. Per sysid, the newest plausible
+        report updates its track (one vectorised bank update for all tracks)."""
         per: dict[int, list] = {}
-        for t, uav, z in items:
-            per.setdefault(uav, []).append((t, z))
-        rounds = max((len(v) for v in per.values()), default=0)
-        for k in range(rounds):
-            recs, zs, ts = [], [], []
-            for uav, lst in per.items():
-                if k >= len(lst):
+        for t, uav, z, v in items:
+            per.setdefault(uav, []).append((t, z, v))
+        recs, zs, ts, vs, uavs = [], [], [], [], []
+        for uav, lst in per.items():
+            rec = self.tracks.get(uav)
+            if rec is not None and (lst[-1][0] - rec.last_ns) * 1e-9 > self.cfg.delete_after_s:
+                self._delete(uav)
+                self.stats["restarted"] += 1
+                rec = None
+            if rec is None:
+                t, z, v = lst[-1]
+                self._start_ident(uav, z, t, v)
+                self.stats["started"] += 1
+                self.stats["superseded"] += len(lst) - 1
+                continue
+            fresh = [it for it in lst if it[0] >= rec.last_ns]
+            self.stats["out_of_order"] += len(lst) - len(fresh)
+            if not fresh:
+                continue
+            pv, C = self.bank.post_pv[rec.slot], self.bank.post_C[rec.slot]
+            chosen = None
+            for t, z, v in reversed(fresh):              # newest first
+                if chosen is not None:
+                    self.stats["superseded"] += 1
                     continue
-                t, z = lst[k]
-                rec = self.tracks.get(uav)
-                if rec is not None and t < rec.last_ns:
-                    self.stats["out_of_order"] += 1
-                    continue
-                if rec is not None and (t - rec.last_ns) * 1e-9 > self.cfg.delete_after_s:
-                    self._delete(uav)
-                    self.stats["restarted"] += 1
-                    rec = None
-                if rec is None:
-                    self._start(uav, z, t)
-                    self.stats["started"] += 1
-                    continue
-                recs.append(rec)
-                zs.append(z)
-                ts.append(t)
-            if recs:
-                self._update(recs, zs, ts)
+                reason = self._plausible(rec, t, z, v, pv, C)
+                if reason is None:
+                    chosen = (t, z, v)
+                else:
+                    self._reject(rec, t, z, reason)
+            rec.rejected.sort(key=lambda it: it[0])
+            if chosen is None:
+                self._reacquire(uav, rec, fresh[-1][2])
+                continue
+            recs.append(rec)
+            ts.append(chosen[0])
+            zs.append(chosen[1])
+            vs.append(chosen[2])
+            uavs.append(uav)
+        if not recs:
+            return
+        ok = self._update(recs, zs, ts, vs, self.cfg.gate_ident_chi2)
+        for uav, rec, t, z, v, good in zip(uavs, recs, ts, zs, vs, ok):
+            if not good:
+                self._reject(rec, t, z, "chi2")
+                self._reacquire(uav, rec, v)
+            elif not rec.confirmed:
+                self._confirm_ident(uav, rec)
+
+    def _confirm_ident(self, uav: int, rec: _TrackRec) -> None:
+        cfg = self.cfg
+        if rec.n_reports < cfg.confirm_reports:
+            return
+        if (rec.last_ns - rec.start_ns) * 1e-9 <= cfg.confirm_within_s:
+            rec.confirmed = True
+            self.bank.member[rec.slot] = True
+            self._known.add(uav)
+            self.stats["ident_confirmed"] += 1
+        else:
+            self._delete(uav)
+            self.stats["ident_dropped"] += 1
 
     # ---- anonymous reports ---------------------------------------------------------------
     def _apply_anonymous(self, items) -> set:
@@ -135,7 +249,7 @@ class KalmanTracker:
         track ids that got a report this step."""
         hit: set = set()
         R = self.cfg.sigma_m ** 2 * np.eye(3)
-        for t, _, z in items:
+        for t, _, z, _v in items:
             uavs = [u for u, r in self.tracks.items() if r.last_ns <= t and u not in hit]
             if uavs:
                 recs = [self.tracks[u] for u in uavs]
@@ -195,19 +309,20 @@ class KalmanTracker:
         """Take the reports that arrived since the last step (any order) and return the
         tracks predicted to t_ns (integer ns, the caller's clock)."""
         t_ns = int(t_ns)
-        ident, anon = [], []
+        ident: list = []
+        anon: list = []
         prev_t = None
         for r in reports:
             self.stats["reports"] += 1
-            z = self._valid(r)
-            if z is None:
+            zv = self._valid(r)
+            if zv is None:
                 self.stats["invalid"] += 1
                 continue
             t = int(r.t_ns)
             if prev_t is not None and t < prev_t:
                 self.stats["reordered"] += 1
             prev_t = t
-            (ident if int(r.sysid) > 0 else anon).append((t, int(r.sysid), z))
+            (ident if int(r.sysid) > 0 else anon).append((t, int(r.sysid), zv[0], zv[1]))
         ident.sort(key=lambda it: it[0])
         anon.sort(key=lambda it: it[0])
         self.stats["anonymous"] += len(anon)

@@ -36,21 +36,21 @@ def test_parity_with_filterpy_reference(scene_small, swarm_aware):
     r = track_runs(p[:, :120], 0.1, 5.0, seed=3, cfg=cfg, return_cov=True)
     worst = 0.0
     for b in range(p.shape[0]):
-        for l in range(p.shape[2]):
+        for u in range(p.shape[2]):
             f = None
             for k in range(120):
-                z = r.z_enu_m[b, k, l]
+                z = r.z_enu_m[b, k, u]
                 if f is None:
                     f = FilterpyTrackFilter(cfg, z)
                 else:
                     pv = np.concatenate([r.p_enu_m[b, k - 1], r.v_enu_m_s[b, k - 1]], axis=-1)
                     phi, var = steering.steer_inputs(cfg, pv[None], r.cov[b, k - 1][None])
-                    f.update(z, 0.1, (phi[0, l], var[0, l]) if swarm_aware else None)
+                    f.update(z, 0.1, (phi[0, u], var[0, u]) if swarm_aware else None)
                 pv, C = f.estimate()
-                worst = max(worst, np.abs(pv[:3] - r.p_enu_m[b, k, l]).max(),
-                            np.abs(pv[3:] - r.v_enu_m_s[b, k, l]).max(),
-                            np.abs(C - r.cov[b, k, l]).max(),
-                            np.abs(f.mode_prob - r.mode_prob[b, k, l]).max())
+                worst = max(worst, np.abs(pv[:3] - r.p_enu_m[b, k, u]).max(),
+                            np.abs(pv[3:] - r.v_enu_m_s[b, k, u]).max(),
+                            np.abs(C - r.cov[b, k, u]).max(),
+                            np.abs(f.mode_prob - r.mode_prob[b, k, u]).max())
     assert worst < 1e-8
 
 

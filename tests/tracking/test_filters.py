@@ -107,9 +107,10 @@ def test_cv_step_matches_filterpy_procedural():
         np.testing.assert_allclose(Pu[i], Pr, atol=1e-9)
 
 
-@pytest.mark.parametrize("swarm_aware, M", [(False, 3), (True, 4)])
-def test_mode_transition_rows_sum_to_one_and_identity_at_zero(swarm_aware, M):
-    cfg = TrackerConfig(swarm_aware=swarm_aware)
+@pytest.mark.parametrize("swarm_aware, maneuver, M", [(False, False, 3), (True, False, 4), (False, True, 4),
+                                                     (True, True, 5)])
+def test_mode_transition_rows_sum_to_one_and_identity_at_zero(swarm_aware, maneuver, M):
+    cfg = TrackerConfig(swarm_aware=swarm_aware, maneuver_mode=maneuver)
     assert fl.n_modes(cfg) == M
     T = fl.mode_transition(cfg, np.array([0.0, 0.1, 5.0]))
     assert T.shape == (3, M, M)

@@ -9,6 +9,7 @@ import jsonschema
 import numpy as np
 import pytest
 
+from tracking.bank import FilterpyBank, NumpyBank
 from tracking.batch import track_runs
 from tracking.config import TrackerConfig
 from tracking.radar import RadarConfig, RadarModel, truth_reports
@@ -21,7 +22,7 @@ DT_NS = 100_000_000
 def test_tracker_equals_batch_tracker(scene_small):
     p, _ = scene_small
     r = track_runs(p[:1, :150], 0.1, 5.0, seed=4)
-    tr = KalmanTracker()
+    tr = KalmanTracker(TrackerConfig(confirm_reports=1))      # new sysids output from their first report
     for k in range(150):
         ts = tr.step(k * DT_NS, truth_reports(k * DT_NS, r.z_enu_m[0, k]))
         assert ts.uavs == [1, 2, 3, 4]
@@ -35,7 +36,7 @@ def test_numpy_and_filterpy_backends_agree_with_gaps(scene_small):
     """Missed reports (irregular intervals) and outputs predicted past the last report."""
     p, _ = scene_small
     radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=0.7, seed=5))
-    a, b = KalmanTracker(), KalmanTracker(backend="filterpy")
+    a, b = KalmanTracker(), KalmanTracker(bank=FilterpyBank)
     for k in range(70):
         reps = radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[0, k, :2]))
         ta, tb = a.step(k * DT_NS, reps), b.step(k * DT_NS, reps)
@@ -49,7 +50,7 @@ def test_numpy_and_filterpy_backends_agree_with_gaps(scene_small):
 
 def test_silence_coasts_deletes_and_restarts(scene_small):
     p, _ = scene_small
-    cfg = TrackerConfig(delete_after_s=2.0, coast_after_s=0.25)
+    cfg = TrackerConfig(delete_after_s=2.0, coast_after_s=0.25, confirm_reports=1)
     tr = KalmanTracker(cfg)
     statuses, present = [], []
     for k in range(200):
@@ -115,7 +116,7 @@ def test_irregular_intervals_use_timestamps(scene_small):
 
 def test_bad_reports_are_counted_not_fatal(scene_small):
     p, _ = scene_small
-    tr = KalmanTracker()
+    tr = KalmanTracker(TrackerConfig(confirm_reports=1))
     reps = truth_reports(0, p[0, 0])
     bad = [replace(reps[0], p_enu_m=np.array([np.nan, 0, 0])), replace(reps[1], sysid=-3), object()]
     ts = tr.step(0, reps[2:] + bad)
@@ -136,8 +137,10 @@ def test_trackset_json_round_trip(scene_small):
 
 
 def test_config_and_backend_validation():
-    with pytest.raises(ValueError, match="backend"):
-        KalmanTracker(backend="torch")
+    with pytest.raises(ValueError, match="bank"):
+        KalmanTracker(bank="torch")
+    with pytest.raises(ValueError, match="another TrackerConfig"):
+        KalmanTracker(TrackerConfig(sigma_m=2.0), bank=NumpyBank(TrackerConfig()))
     with pytest.raises(ValueError, match="sigma_m"):
         TrackerConfig(sigma_m=0.0)
     with pytest.raises(ValueError, match="init_reports"):
