@@ -1,6 +1,7 @@
 """Fault and bad-input campaign: prints the figures of issue 7.
 
     python bench/faults.py [--datagrams 100000] [--seed 2026] [--trials 5] [--skip-cu] [--skip-node]
+                           [--skip-scenarios] [--skip-hostile] [--only-hostile]
 
 Sections (each prints a table):
 1. Decoder fuzz: mutated and random datagrams (link.faults) with a valid marker frame after every
@@ -10,6 +11,16 @@ Sections (each prints a table):
 3. Ground node: forged (wrong key, future timestamps, mutated genuine frames), replayed and
    out-of-order limits fed to `covert.cu.node.GroundNode`; how many it accepted (must be 0).
 4. Fall-back latency of a real `covert node` subprocess after the CU goes quiet (median, max).
+5. The CU under network faults (loss, duplicates, reordering, restarts, a vanished UAV, spoofing).
+6. An unreachable publish destination.
+7. Issue 13, the node and the publisher under attack: a `--publish tcpin:` subscriber that
+   never reads (the CU's tick times and what each subscriber got), an authentic frame signed an
+   hour ahead then a CU restart, a node clock behind the CU's, a restart after the clock stepped
+   back 10 s, a signed level code 65 535, and bad `covert node` options; against a real
+   `covert node` subprocess over UDP where the node's clock need not move, in process
+   (GroundNode) where it must. `--only-hostile` runs just this section.
+
+Longer than ~400 lines on purpose: a campaign read top to bottom, one function per row.
 """
 from __future__ import annotations
 
@@ -201,6 +212,241 @@ def fallback_latency(trials: int, quiet_s: float = 1.0) -> dict:
             "since_last_accept_median_s": float(np.median([fb["since_last_accept_s"] for fb in fbs]))}
 
 
+
+# --- 7. issue 13: the node and the publisher under attack ------------------------------------
+
+def _plan(t_ns: int, nodes=(1,), level_w: float = 1e-4, h: int = 100) -> PowerPlan:
+    return PowerPlan(t_ns=t_ns, lambda_=0.5, node=tuple(nodes), power_w=np.full((len(nodes), h), level_w), dt_s=0.1)
+
+
+def _node_proc(port: int, *extra: str, duration_s: float):
+    log = os.path.join(tempfile.mkdtemp(prefix="faults-node-"), "node.jsonl")
+    cmd = [sys.executable, "-m", "covert.cu.cli", "node", "--listen", f"udpin:127.0.0.1:{port}", "--id", "1",
+           "--passphrase", "bench-cu", "--log", log, "--duration", str(duration_s), *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc.stdout.readline()  # "listening on ..."
+    return proc, log
+
+
+def _node_events(proc, log: str) -> list[dict]:
+    try:
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return [json.loads(x) for x in open(log)]
+
+
+def stuck_subscriber(duration_s: float = 30.0, n_nodes: int = 25) -> dict:
+    """The CU (cv predictor, 25 nodes, real UDP input through run_scenario) publishing to
+    `tcpin:` with one subscriber that connects and never reads and one that reads."""
+    import threading
+
+    from covert.cu.config import CUConfig
+    from covert.cu.loop import CentralUnit
+    from covert.types import Nodes
+    from link.faults import Scenario, run_scenario
+
+    key = key_from_passphrase("bench-cu")
+    port = free_udp_port()
+    pub = PowerPublisher(f"tcpin:127.0.0.1:{port}", key)
+    stuck = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stuck.connect(("127.0.0.1", port))
+    reader = socket.create_connection(("127.0.0.1", port))
+    got = [0]
+
+    def read():
+        while chunk := reader.recv(1 << 20):
+            got[0] += len(chunk)
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=n_nodes),
+                                 Nodes.uniform(n_nodes, 500.0, 0), publisher=pub)
+    took: list[float] = []
+
+    def tick(t_ns, dgs):
+        t = time.perf_counter()
+        out = cu.tick(t_ns, dgs)
+        took.append(time.perf_counter() - t)
+        return out
+
+    t0 = time.perf_counter()
+    run_scenario(Scenario(name="stuck subscriber", duration_s=duration_s), tick)
+    wall = time.perf_counter() - t0
+    subs = {s["peer"][1]: s for s in pub.subscribers()}
+    stuck_sub, reader_sub = subs[stuck.getsockname()[1]], subs[reader.getsockname()[1]]
+    time.sleep(0.5)
+    cu.close()
+    th.join(5)
+    stuck.close()
+    reader.close()
+    ms = np.array(took) * 1e3
+    return {"ticks": len(took), "wall_s": wall, "plans": pub.stats["plans"], "bytes": pub.stats["bytes"],
+            "tick_p99_ms": float(np.percentile(ms, 99)), "tick_max_ms": float(ms.max()),
+            "stuck_dropped": stuck_sub["dropped"], "reader_dropped": reader_sub["dropped"], "reader_bytes": got[0],
+            "queue_dropped": pub.stats["queue_dropped"]}
+
+
+def future_signed_then_restart(n_after: int = 50) -> dict:
+    """One authentic plan from a CU whose clock jumped an hour ahead, then the CU restarts."""
+    key = key_from_passphrase("bench-cu")
+    port = free_udp_port()
+    proc, log = _node_proc(port, "--quiet-s", "5", duration_s=1.0 + n_after * 0.02 + 1.0)
+    dest = f"udpout:127.0.0.1:{port}"
+    session = int(time.time()) - 100
+    before = PowerPublisher(dest, key, session=session)
+    for _ in range(5):
+        before.publish(_plan(time.time_ns()))
+        time.sleep(0.02)
+    PowerPublisher(dest, key, session=session, clock=lambda: time.time() + 3600).publish(
+        _plan(time.time_ns() + 3600 * 10**9, level_w=20.0))
+    time.sleep(0.05)
+    after = PowerPublisher(dest, key, session=session + 50)
+    for _ in range(n_after):
+        after.publish(_plan(time.time_ns()))
+        time.sleep(0.02)
+    events = _node_events(proc, log)
+    st = events[-1]["stats"]
+    ok = sum(e["event"] == "accept" and e["session"] == session + 50 for e in events)
+    return {"after": n_after, "accepted_after": ok, "from_future": st.get("from_future", 0),
+            "replayed": st.get("replayed", 0)}
+
+
+def clock_behind(ahead_s: float, run_s: float = 4.0) -> dict:
+    """A node whose clock is `ahead_s` behind the CU's (the CU's clock ahead of the node's)."""
+    key = key_from_passphrase("bench-cu")
+    port = free_udp_port()
+    proc, log = _node_proc(port, "--quiet-s", "0.5", "--status-every", str(run_s - 0.3), duration_s=run_s + 1.0)
+    pub = PowerPublisher(f"udpout:127.0.0.1:{port}", key, clock=lambda: time.time() + ahead_s)
+    t_end = time.monotonic() + run_s
+    while time.monotonic() < t_end:
+        pub.publish(_plan(time.time_ns() + int(ahead_s * 1e9)))
+        time.sleep(0.1)
+    t_stop = time.time_ns()
+    events = _node_events(proc, log)
+    first = next(e["t_ns"] for e in events if e["event"] == "accept")
+    t_start = first + int(ahead_s * 1e9)  # the first plan's step 0 on the node's clock
+    modes = [e for e in events if e["event"] in ("active", "fallback")]
+    active_ns, state, t_prev = 0, None, t_start
+    for e in modes + [{"t_ns": t_stop, "event": "end"}]:
+        t = min(max(e["t_ns"], t_start), t_stop)
+        if state == "active":
+            active_ns += t - t_prev
+        t_prev, state = t, e["event"]
+    before = [e["reason"] for e in modes if e["event"] == "fallback" and e["t_ns"] < t_start + 10**8]
+    status = [e for e in events if e["event"] == "status"]
+    return {"ahead_s": ahead_s, "active_pct": 100.0 * active_ns / max(1, t_stop - t_start),
+            "reason_before": before[-1] if before else "-",
+            "plans_held": status[0]["plans_held"] if status else -1}
+
+
+def stepped_back_restart() -> dict:
+    """CU and node share a clock that steps back 10 s; the CU restarts (in process: GroundNode)."""
+    key = key_from_passphrase("bench-cu")
+    now = [time.time()]
+
+    def clock():
+        return now[0]
+
+    node = GroundNode(NodeConfig(node_id=1, key=key), clock=clock)
+    cu1 = PowerPublisher(None, key, clock=clock)
+    recorded = []
+    for _ in range(50):
+        for _n, f in cu1.frames_for(_plan(int(now[0] * 1e9))):
+            recorded.append(f)
+            node.feed(f, int(now[0] * 1e9))
+        now[0] += 0.1
+    now[0] -= 10.0
+    cu2 = PowerPublisher(None, key, clock=clock)
+    first_ok, plans_to_active = None, None
+    mine = []
+    for i in range(20):
+        t = int(now[0] * 1e9)
+        frames = [f for _n, f in cu2.frames_for(_plan(t, level_w=3e-4))]
+        mine += frames
+        acc = [any(e.event == "accept" for e in node.feed(f, t)) for f in frames]
+        first_ok = acc if first_ok is None else first_ok
+        st = node.state(t + 50_000_000)
+        if plans_to_active is None and st.mode == "active" and st.session == cu2.session:
+            plans_to_active = i + 1
+        now[0] += 0.1
+    t = int(now[0] * 1e9)
+    replays = recorded[-30:] + mine[:30]
+    rej = Counter(e.detail["reason"] for f in replays for e in node.feed(f, t) if e.event == "reject")
+    return {"session_step": cu2.session - cu1.session, "first_plan": f"{sum(first_ok)}/{len(first_ok)}",
+            "plans_to_active": plans_to_active, "replays": len(replays), "replays_rejected": sum(rej.values()),
+            "reasons": dict(rej)}
+
+
+def level_65535() -> dict:
+    from link.power_msg import decode_power_w, split_levels
+    from link.signing import signed_mav
+
+    port = free_udp_port()
+    proc, log = _node_proc(port, "--quiet-s", "5", duration_s=1.5)
+    mav = signed_mav(key_from_passphrase("bench-cu"), 255, 190)
+    (lim,) = split_levels(1, int(time.time()), 0, time.time_ns() // 1000, 100, [0xFFFF] * 48, 10_000)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(lim.to_tunnel(101).pack(mav), ("127.0.0.1", port))
+    events = _node_events(proc, log)
+    act = [e for e in events if e["event"] == "active"]
+    return {"decoded_w": float(decode_power_w(0xFFFF)), "applied_w": act[0]["power_w"] if act else None,
+            "clamped": events[-1]["stats"].get("clamped", 0)}
+
+
+BAD_NODE_OPTIONS = [["--id", "-5"], ["--safe-min-w", "inf"], ["--status-every", "0"], ["--duration", "-1"],
+                    ["--quiet-s", "nan"], ["--max-age-s", "-2"], ["--max-w", "0"], ["--sysid", "255"],
+                    ["--id", "155"], ["--safe-min-w", "25"], ["--id", "one"]]
+
+
+def bad_node_options() -> list[tuple[str, int, str]]:
+    rows = []
+    for bad in BAD_NODE_OPTIONS:
+        argv = ["--id", "1", *bad] if bad[0] != "--id" else bad
+        cmd = [sys.executable, "-m", "covert.cu.cli", "node", "--listen", "udpin:127.0.0.1:0",
+               "--passphrase", "p", "--duration", "0.2", *argv]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+        err = r.stderr.strip().splitlines()
+        rows.append((" ".join(bad), r.returncode, err[0] if len(err) == 1 else f"{len(err)} lines"))
+    return rows
+
+
+def hostile(args) -> None:
+    h = stuck_subscriber(args.stuck_s)
+    table(f"7a. `--publish tcpin:` with a subscriber that never reads (CU: cv, 25 nodes, {args.stuck_s:g} s "
+          "of UDP input through run_scenario)", [
+        ("ticks / plans", f"{h['ticks']} / {h['plans']}"),
+        ("tick time p99 / max", f"{h['tick_p99_ms']:.1f} ms / {h['tick_max_ms']:.1f} ms"),
+        ("stuck subscriber: frames dropped (oldest first)", h["stuck_dropped"]),
+        ("reading subscriber: frames dropped / bytes got of sent", f"{h['reader_dropped']} / {h['reader_bytes']} of {h['bytes']}"),
+        ("publisher stats queue_dropped", h["queue_dropped"]),
+    ])
+    f = future_signed_then_restart()
+    table("7b. an authentic plan signed 1 h ahead (CU clock jumped), then the CU restarts (`covert node`, UDP)", [
+        ("the future plan's frames rejected from_future", f["from_future"]),
+        ("genuine frames after the restart / accepted", f"{f['after'] * 3} / {f['accepted_after']}"),
+        ("rejected as replayed", f["replayed"]),
+    ])
+    rows = [clock_behind(a) for a in (0.45, 1.0, 1.9)]
+    table("7c. node clock behind the CU's (`covert node --max-age-s 2`, 10 Hz plans, 4 s)", [
+        (f"{r['ahead_s']:.2f} s behind", f"active {r['active_pct']:.1f}% of the time after the first plan starts; "
+         f"before it: {r['reason_before']}; plans held {r['plans_held']}") for r in rows])
+    b = stepped_back_restart()
+    table("7d. CU restart after a clock step back of 10 s (CU and node on one stepped clock; GroundNode)", [
+        ("session number step", b["session_step"]),
+        ("first plan's frames accepted", b["first_plan"]),
+        ("plans until the new session's plan is in use", b["plans_to_active"]),
+        ("replays of both sessions' frames / rejected", f"{b['replays']} / {b['replays_rejected']} {b['reasons']}"),
+    ])
+    lv = level_65535()
+    table("7e. a signed level code 65 535 (`covert node`, default --max-w = P_max)", [
+        ("decoded limit", f"{lv['decoded_w']:.3g} W"), ("applied", f"{lv['applied_w']} W"),
+        ("frames clamped", lv["clamped"])])
+    table("7f. bad `covert node` options (subprocess): exit status, stderr", [
+        (opt, f"exit {rc}: {line}") for opt, rc, line in bad_node_options()])
+
 SCENARIOS = [
     dict(name="30% loss", loss=0.3, seed=1),
     dict(name="30% duplicates", duplicate=0.3, seed=2),
@@ -250,7 +496,13 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-node", action="store_true")
     ap.add_argument("--skip-scenarios", action="store_true")
     ap.add_argument("--scenario-s", type=float, default=15.0, help="simulated seconds per CU fault scenario")
+    ap.add_argument("--skip-hostile", action="store_true", help="leave out section 7 (issue 13)")
+    ap.add_argument("--only-hostile", action="store_true", help="run only section 7 (issue 13)")
+    ap.add_argument("--stuck-s", type=float, default=30.0, help="seconds of CU input with a stuck subscriber")
     args = ap.parse_args(argv)
+    if args.only_hostile:
+        hostile(args)
+        return 0
 
     r = fuzz_decoder(args.datagrams, args.seed, args.every)
     table("1. link.codec.Decoder fuzz", [
@@ -312,6 +564,8 @@ def main(argv=None) -> int:
             ("plans made", u["plans"]),
             ("failed sends counted (CU carries on, one loud warning per 10 s)", u["publish_errors"]),
         ])
+    if not args.skip_hostile:
+        hostile(args)
     return 0
 
 

@@ -162,7 +162,7 @@ def _stats_line(node: GroundNode, t_ns: int) -> dict:
     st = node.state(t_ns)
     nonzero = {k: v for k, v in node.stats.items() if v}
     return {"t_ns": t_ns, "event": "status", "mode": st.mode, "reason": st.reason,
-            "power_w": st.power_w, "stats": nonzero}
+            "power_w": st.power_w, "plans_held": node.plans_held, "stats": nonzero}
 
 
 def run(args) -> int:
@@ -195,7 +195,8 @@ def run(args) -> int:
             if time.monotonic() >= next_status:
                 next_status += args.status_every
                 d = _stats_line(node, time.time_ns())
-                log.line(f"status mode={d['mode']} power_w={d['power_w']:.4g} {json.dumps(d['stats'])}")
+                log.line(f"status mode={d['mode']} reason={d['reason']} power_w={d['power_w']:.4g} "
+                         f"plans_held={d['plans_held']} {json.dumps(d['stats'])}")
                 log.write(d)
     except KeyboardInterrupt:
         pass
