@@ -226,19 +226,20 @@ class UdpMavlinkSource:
     tick; True ends the source (e.g. the simulation process exited). wall_timeout_s: a wall-clock
     bound on the whole run. limiter: the `InputLimiter` every datagram passes first (default one
     with its default limits; the datagram size limit applies to UDP only, a TCP read being a
-    stream chunk); its counters are in `stats` as `input_<name>`.
+    stream chunk); its counters are in `stats` as `input_<name>`. recv_batch: datagrams read per
+    receive call at most, so a flood cannot hold the tick for long in one call (256 x 64 KB is ~10 ms).
     """
 
     def __init__(self, conn: str, rate_hz: float = 10.0, time_scale: float = 1.0, duration_s: float | None = None,
                  truth: TruthListener | None = None, drain_after_done_s: float = 0.3,
                  wait_first_s: float | None = None, stop_when=None, wall_timeout_s: float | None = None,
-                 limiter: InputLimiter | None = None):
+                 limiter: InputLimiter | None = None, recv_batch: int = 256):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if duration_s is not None and not duration_s > 0:
             raise ValueError(f"duration must be > 0 s, got {duration_s}")
         self.home = None
-        self.receiver = MavlinkReceiver(conn)
+        self.receiver = MavlinkReceiver(conn, max_batch=recv_batch)
         self.rate_hz = float(rate_hz)
         self.time_scale = float(time_scale)
         self.duration_s = duration_s
