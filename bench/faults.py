@@ -157,9 +157,10 @@ def node_attack(seed: int, n_plans: int = 200, mutants_per_frame: int = 10) -> d
         for name, f in bad:
             attacks[name] += 1
             accepted_attacks += sum(e.event == "accept" for e in node.feed(f, t_rx))
-    # out of order: an authentic, newer-signed frame of an older plan
-    old_pub = PowerPublisher(None, key, session=pub.session, clock=lambda: time.time() + 1.0)  # seq 0 again
-    old = old_pub.frames_for(PowerPlan(t_ns=t + n_plans * 100_000_000, lambda_=0.5, node=(1,),
+    # out of order: an authentic, newer-signed frame of an older plan (seq 0 again, issued 0.5 s
+    # before the newest plan: one issued later would be a CU restarted with the same session number)
+    old_pub = PowerPublisher(None, key, session=pub.session, clock=lambda: time.time() + 1.0)
+    old = old_pub.frames_for(PowerPlan(t_ns=t + (n_plans - 5) * 100_000_000, lambda_=0.5, node=(1,),
                                        power_w=np.full((1, 100), 20.0), dt_s=0.1))
     for _, f in old:
         attacks["out_of_order"] += 1

@@ -32,7 +32,10 @@ older than `max_age_s` unless it was recorded within the last `max_age_s` (`stal
 rule admits: an authentic frame the CU made in the last `max_age_s` and the node never got
 (withheld, then delivered) is accepted as a late frame, as it would be without a restart;
 its plan is used only until the next plan arrives. A CU restarted within the same second (the
-same session number) is accepted as soon as its plans are issued later than the newest held.
+same session number) is accepted as soon as its plans are issued later than the newest held. Not
+admitted: a restart whose session number is one the node holds *and* whose plans are issued no
+later than that session's newest (the clock stepped back by about the earlier run's length, to
+the second): its frames cannot be told from replays of that run and are rejected.
 
 **Plans held.** Every plan accepted in the last `max_age_s` is kept (at most `max_plans`), and
 the newest one before that: a node whose clock is behind the CU's by up to `max_age_s` receives
@@ -226,8 +229,15 @@ class GroundNode:
             return self._reject(t_ns, "out_of_order", newest_seq=sess.newest_seq, **info)
         key = lim.plan_key
         plan = self._plans.get(key)
-        if plan is not None and lim.part_index in plan.parts:
-            return self._reject(t_ns, "duplicate", **info)
+        if plan is not None:
+            held_issue_us = next(iter(plan.parts.values())).issue_us
+            if lim.issue_us < held_issue_us:
+                return self._reject(t_ns, "out_of_order", newest_seq=sess.newest_seq if sess else None, **info)
+            if lim.issue_us > held_issue_us:  # a CU restarted with the same session number, seq again
+                del self._plans[key]
+                plan = None
+            elif lim.part_index in plan.parts:
+                return self._reject(t_ns, "duplicate", **info)
         # accepted: only now does any state move
         self.verifier.commit(token)
         new_session = sess is None

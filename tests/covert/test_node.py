@@ -419,3 +419,22 @@ def test_node_key_from_the_environment_and_a_world_readable_key_file_warns(tmp_p
     assert "accessible by others (mode 644)" in capsys.readouterr().err
     key.chmod(0o600)
     assert cli_main(argv + ["--key", str(key)]) == 0 and "WARNING" not in capsys.readouterr().err
+
+
+def test_a_restart_with_the_same_session_number_is_accepted_and_sessions_held_are_bounded():
+    t = time.time_ns()
+    node = fresh_node(max_sessions=2)
+    first = PowerPublisher(None, KEY, session=7)
+    for i in range(10):
+        for f in frames_for(first, t + i * S // 10):
+            node.feed(f, t + i * S // 10)
+    time.sleep(0.01)  # a restart takes a while: its signing timestamps are newer
+    again = PowerPublisher(None, KEY, session=7)  # restarted within the same second: seq 0 again
+    later = t + 11 * S // 10
+    assert [e.event for f in frames_for(again, later) for e in node.feed(f, later)] == ["accept"] * 3
+    older = PowerPublisher(None, KEY, session=7)  # seq 0, but issued before the newest plan: an older plan
+    assert {e.detail["reason"] for f in frames_for(older, t + 5 * S // 10) for e in node.feed(f, later)} == {"out_of_order"}
+    for session in (8, 9, 10):
+        for f in frames_for(PowerPublisher(None, KEY, session=session), later):
+            node.feed(f, later)
+    assert node.stats["sessions"] == 4 and len({s[3] for s in node.verifier.stream_timestamps}) == 2
