@@ -139,7 +139,8 @@ def node_attack(seed: int, n_plans: int = 200, mutants_per_frame: int = 10) -> d
     forgers = [PowerPublisher(None, wrong, clock=lambda: time.time() + 3600),
                PowerPublisher(None, wrong), PowerPublisher(None, None)]
     t = time.time_ns()
-    genuine, accepted_genuine, attacks, accepted_attacks = 0, 0, Counter(), 0
+    genuine, accepted_genuine, accepted_attacks = 0, 0, 0
+    attacks: Counter = Counter()
     sent: list[bytes] = []
     for i in range(n_plans):
         t_rx = t + i * 100_000_000
@@ -190,6 +191,7 @@ def fallback_latency(trials: int, quiet_s: float = 1.0) -> dict:
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     last_sent = []
     try:
+        assert proc.stdout is not None
         proc.stdout.readline()  # "listening on ..."
         pub = PowerPublisher(f"udpout:127.0.0.1:{port}", key)
         for _ in tqdm(range(trials), desc="node fall-back", leave=False):
@@ -226,6 +228,7 @@ def _node_proc(port: int, *extra: str, duration_s: float):
            "--passphrase", "bench-cu", "--log", log, "--duration", str(duration_s), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stdout is not None
     proc.stdout.readline()  # "listening on ..."
     return proc, log
 
@@ -361,14 +364,15 @@ def stepped_back_restart() -> dict:
         now[0] += 0.1
     now[0] -= 10.0
     cu2 = PowerPublisher(None, key, clock=clock)
-    first_ok, plans_to_active = None, None
+    first_ok: list[bool] = []
+    plans_to_active = None
     mine = []
     for i in range(20):
         t = int(now[0] * 1e9)
         frames = [f for _n, f in cu2.frames_for(_plan(t, level_w=3e-4))]
         mine += frames
         acc = [any(e.event == "accept" for e in node.feed(f, t)) for f in frames]
-        first_ok = acc if first_ok is None else first_ok
+        first_ok = first_ok or acc
         st = node.state(t + 50_000_000)
         if plans_to_active is None and st.mode == "active" and st.session == cu2.session:
             plans_to_active = i + 1
@@ -552,9 +556,9 @@ def main(argv=None) -> int:
         keys = ("name", "ticks", "sent", "dropped", "dup", "reord", "spoofed", "received", "decoded", "restarts",
                 "ooo", "collisions", "deleted", "tracks", "err_m", "plans")
         cells = [[str(h) for h in head]] + [[f"{r[k]:.2f}" if k == "err_m" else str(r[k]) for k in keys] for r in rows]
-        widths = [max(len(c[i]) for c in cells) for i in range(len(head))]
-        for j, c in enumerate(cells):
-            print("  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(c, widths))))
+        widths = [max(len(cell[i]) for cell in cells) for i in range(len(head))]
+        for j, line in enumerate(cells):
+            print("  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(line, widths))))
             if j == 0:
                 print("-" * (sum(widths) + 2 * len(widths)))
         print("(max err: the largest distance from a true position of any UAV not spoofed, at the last tick)")

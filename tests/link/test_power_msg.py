@@ -5,8 +5,16 @@ import numpy as np
 import pytest
 
 from link.mav import mavlink
-from link.power_msg import (MAX_LEVELS, PAYLOAD_TYPE_POWER_LIMITS, PowerLimits, PowerMsgError,
-                            decode_power_w, encode_power_w, node_sysid, split_levels)
+from link.power_msg import (
+    MAX_LEVELS,
+    PAYLOAD_TYPE_POWER_LIMITS,
+    PowerLimits,
+    PowerMsgError,
+    decode_power_w,
+    encode_power_w,
+    node_sysid,
+    split_levels,
+)
 
 
 def test_payload_type_is_private():

@@ -5,10 +5,22 @@ import time
 import pytest
 
 from link.mav import mavlink
-from link.signing import (BAD_SIGNATURE, MALFORMED, OK, REPLAYED, STALE, UNSIGNED,
-                          SigningVerifier, bump_timestamp, frame_signature_fields,
-                          key_from_passphrase, load_key, load_key_file, signed_mav,
-                          signing_timestamp)
+from link.signing import (
+    BAD_SIGNATURE,
+    MALFORMED,
+    OK,
+    REPLAYED,
+    STALE,
+    UNSIGNED,
+    SigningVerifier,
+    bump_timestamp,
+    frame_signature_fields,
+    key_from_passphrase,
+    load_key,
+    load_key_file,
+    signed_mav,
+    signing_timestamp,
+)
 
 KEY = key_from_passphrase("genuine")
 OTHER = key_from_passphrase("attacker")
