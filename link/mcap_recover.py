@@ -27,6 +27,7 @@ _READERS: dict[int, Any] = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opco
 _SKIP_OK = {Opcode.HEADER, Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
             Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET, Opcode.DATA_END}
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4  # start, end, uncompressed size, crc, compression length
+_FOOTER = object()  # what the scan yields for the footer: the writer finished the file
 
 
 def _parse_at(buf, pos: int, n: int):
@@ -40,7 +41,7 @@ def _parse_at(buf, pos: int, n: int):
     if op not in _OPCODES or end > n:
         return None
     if op == Opcode.FOOTER:
-        return [], n
+        return [_FOOTER], n
     if op == Opcode.CHUNK:  # cheap shape checks before decompressing anything
         if length < _CHUNK_FIXED + 8:
             return None
@@ -173,8 +174,11 @@ def recover(src, dst) -> dict:
             try:
                 w = Writer(tmp, chunk_size=256 * 1024)
                 w.start(profile=PROFILE, library="covert-cu link.mcap_io recover")
+                finished = False
                 for rec in _scan_records(buf, size, counts):
-                    if isinstance(rec, Schema):
+                    if rec is _FOOTER:
+                        finished = True
+                    elif isinstance(rec, Schema):
                         schemas.setdefault(rec.id, rec)
                     elif isinstance(rec, Channel):
                         channels.setdefault(rec.id, rec)
@@ -188,6 +192,11 @@ def recover(src, dst) -> dict:
                                 pending = [m for m in pending if not put(w, m)][-50_000:]
                 pending = [m for m in pending if not put(w, m)]
                 counts["orphans"] = len(pending)
+                if not finished and not counts["torn_tail"]:  # it ends on a record boundary, unfinished
+                    counts["torn_tail"] = True
+                    counts["damaged"] += 1
+                    if counts["error"] is None:
+                        counts["error"] = "no footer: the writer did not finish the file"
                 w.finish()
             finally:
                 if isinstance(buf, mmap.mmap):

@@ -138,3 +138,19 @@ def test_recorder_close_raises_when_the_file_was_replaced(tmp_path):
     with pytest.raises(LogWriteError, match="removed or replaced"):
         rec.close()
     assert p.read_bytes() == b"someone else's file"
+
+
+def test_a_file_cut_on_a_record_boundary_is_torn_not_complete(tmp_path):
+    """What SIGKILL leaves: the flushed chunks and nothing after them, no summary, no footer."""
+    rec = McapRecorder(tmp_path / "live.mcap", chunk_size=4096, flush_interval_s=1000)
+    for k in range(500):
+        rec.write_raw("/mavlink/in", bytes([k % 256]) * 40, 10**9 + k, None)
+    rec.flush()
+    shutil.copy(tmp_path / "live.mcap", tmp_path / "killed.mcap")  # the file as a kill -9 would leave it
+    rec.close()
+    with pytest.raises(LogReadError, match="damaged or incomplete"):
+        list(read_log(tmp_path / "killed.mcap"))
+    c = recover(tmp_path / "killed.mcap", tmp_path / "rec.mcap")
+    assert c["messages"] == 500 and c["torn_tail"] and c["truncated"] and "no footer" in c["error"]
+    c2 = recover(tmp_path / "live.mcap", tmp_path / "rec2.mcap")  # the finished one
+    assert c2["messages"] == 500 and not c2["truncated"] and not c2["torn_tail"]
