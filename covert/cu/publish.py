@@ -33,6 +33,16 @@ class PublishError(ValueError):
     """A publish destination that cannot be used (bad address, unreachable, refused)."""
 
 
+def check_node_ids(ids, sysid_base: int = NODE_SYSID_BASE) -> None:
+    """Raise ValueError (one line) unless every node id fits the wire: 0..65535 and a sysid
+    (sysid_base + id) in 1..254. Call it at start-up, before any work, with the nodes a CU will
+    publish to; a plan naming an id that does not fit cannot be sent."""
+    bad = [int(i) for i in ids if not 0 <= int(i) <= 0xFFFF or not 1 <= sysid_base + int(i) <= 254]
+    if bad:
+        raise ValueError(f"node ids {bad[:5]}{' ...' if len(bad) > 5 else ''} cannot be published to: with sysid "
+                         f"base {sysid_base} a node id must be in {max(0, 1 - sysid_base)}..{254 - sysid_base}")
+
+
 class UdpDestination:
     """A connected UDP socket to `udpout:HOST:PORT` (or `udp:HOST:PORT`, MAVProxy's --out
     meaning). Connected, so that an ICMP port-unreachable surfaces as an error on a later send

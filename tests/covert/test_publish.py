@@ -205,3 +205,13 @@ def test_a_subscriber_that_never_reads_costs_itself_not_the_cu():
     assert msgs and all(m.get_type() == "TUNNEL" and v.verify(m.get_msgbuf()) == OK for m in msgs)
     stuck.close()
     reader.close()
+
+
+def test_node_ids_that_do_not_fit_the_wire_are_refused_up_front():
+    from covert.cu.publish import check_node_ids
+
+    check_node_ids([0, 1, 154])
+    with pytest.raises(ValueError, match=r"node ids \[500\] cannot be published to: .* in 0..154"):
+        check_node_ids([1, 500])
+    with pytest.raises(ValueError, match=r"\[-101\]"):
+        check_node_ids([-101])
