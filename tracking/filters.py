@@ -73,7 +73,7 @@ def mode_params(cfg: TrackerConfig, m: int) -> dict:
         return base | dict(kind="relax", q_speed=cfg.q_speed_maneuver_m2_s3, tau_omega=cfg.tau_omega_maneuver_s,
                            sigma_omega=cfg.sigma_omega_maneuver_rad_s)
     if cfg.swarm_aware and m == STEERED:
-        return base | dict(kind="steer")
+        return base | dict(kind="steer", q_speed=cfg.q_speed_steer_m2_s3)
     return base | dict(kind="relax")
 
 

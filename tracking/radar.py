@@ -2,11 +2,12 @@
 
 `RadarModel(cfg).observe(t_ns, reports)` takes the position reports that arrived by t_ns and
 returns what the radar delivers at t_ns: each report detected with probability p_detect,
-its ENU position perturbed by N(0, sigma_m^2) per axis, delivered latency_s later (keeping its
+its ENU position perturbed by N(0, sigma_m^2) per axis and its reported velocity (when finite)
+by N(0, sigma_v_m_s^2) (default sigma_m / 10 per second: 0.5 m/s at 5 m), delivered latency_s later (keeping its
 own t_ns, the measurement time, so the tracker applies it where it belongs), plus clutter:
 false reports with sysid 0 (no UAV), uniform over `clutter_box_m`, Poisson at clutter_per_s.
-Only `p_enu_m` is perturbed (lat/lon/alt and the vehicle's own velocity are left as sent; the
-tracker uses positions only). All settings zero (sigma 0, p_detect 1, no latency, no clutter)
+Only `p_enu_m` and `v_enu_m_s` are perturbed (lat/lon/alt are left as sent). All settings zero
+(sigma 0, p_detect 1, no latency, no clutter)
 pass the reports through unchanged, so SITL or real streams can go straight in.
 """
 from __future__ import annotations
@@ -24,7 +25,8 @@ CLUTTER_SYSID = 0
 
 @dataclass(frozen=True)
 class RadarConfig:
-    """sigma_m: position noise std per ENU axis (m); p_detect: detection probability;
+    """sigma_m: position noise std per ENU axis (m); sigma_v_m_s: reported-velocity noise std per
+    axis (m/s; None: sigma_m / 10 s); p_detect: detection probability;
     latency_s: delivery delay (s); clutter_per_s: mean false reports per second;
     clutter_box_m: ((x0, x1), (y0, y1), (z0, z1)) ENU box clutter is drawn in; seed: RNG seed."""
 
@@ -34,8 +36,11 @@ class RadarConfig:
     clutter_per_s: float = 0.0
     seed: int = 0
     clutter_box_m: tuple = ((0.0, 500.0), (0.0, 500.0), (50.0, 150.0))
+    sigma_v_m_s: float | None = None
 
     def __post_init__(self) -> None:
+        if self.sigma_v_m_s is not None and not (np.isfinite(self.sigma_v_m_s) and self.sigma_v_m_s >= 0):
+            raise ValueError(f"RadarConfig.sigma_v_m_s must be >= 0 (m/s) or None, got {self.sigma_v_m_s!r}")
         if not (np.isfinite(self.sigma_m) and self.sigma_m >= 0):
             raise ValueError(f"RadarConfig.sigma_m must be >= 0 (m), got {self.sigma_m!r}")
         if not 0.0 <= self.p_detect <= 1.0:
@@ -50,8 +55,12 @@ class RadarConfig:
                              f"got {self.clutter_box_m!r}")
 
     @property
+    def velocity_sigma_m_s(self) -> float:
+        return self.sigma_m / 10.0 if self.sigma_v_m_s is None else float(self.sigma_v_m_s)
+
+    @property
     def passthrough(self) -> bool:
-        return self.sigma_m == 0 and self.p_detect == 1 and self.latency_s == 0 and self.clutter_per_s == 0
+        return self.sigma_m == 0 and self.velocity_sigma_m_s == 0 and self.p_detect == 1 and self.latency_s == 0 and self.clutter_per_s == 0
 
 
 class RadarModel:
@@ -84,7 +93,11 @@ class RadarModel:
             p = np.asarray(r.p_enu_m, float)
             if cfg.sigma_m > 0:
                 p = p + cfg.sigma_m * self.rng.standard_normal(3)
-            self._push(int(r.t_ns) + lat_ns, replace(r, p_enu_m=p))
+            v = np.asarray(r.v_enu_m_s, float)
+            sv = cfg.velocity_sigma_m_s
+            if sv > 0 and v.shape == (3,) and np.all(np.isfinite(v)):
+                v = v + sv * self.rng.standard_normal(3)
+            self._push(int(r.t_ns) + lat_ns, replace(r, p_enu_m=p, v_enu_m_s=v))
         if cfg.clutter_per_s > 0 and self._last_ns is not None and t_ns > self._last_ns:
             n = self.rng.poisson(cfg.clutter_per_s * (t_ns - self._last_ns) * 1e-9)
             box = np.asarray(cfg.clutter_box_m, float)
