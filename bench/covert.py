@@ -20,13 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from covert.adaptive import AdaptiveAllocator  # noqa: E402
-from covert.detection import detected_run  # noqa: E402
-from covert.power import FixedLambdaAllocator, safe_power_w  # noqa: E402
-from covert.types import Nodes  # noqa: E402
-from predict.types import Forecast  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -44,6 +38,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="skip the adaptive allocator for N = 10 000, L = 64")
     args = ap.parse_args(argv)
+    # Run as `python bench/covert.py`, this file would shadow the covert package: import from the repo.
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != REPO / "bench"]
+    sys.path.insert(0, str(REPO))
+    from covert.adaptive import AdaptiveAllocator
+    from covert.detection import detected_run
+    from covert.power import FixedLambdaAllocator, safe_power_w
+    from covert.types import Nodes
+    from predict.types import Forecast
+
     rng = np.random.default_rng(0)
     H = 100
     print(f"# covert tick timings, H = {H} steps, float64, median of {args.repeats} "
@@ -57,13 +60,13 @@ def main(argv=None) -> int:
             fc = Forecast(0, "bench", 0.1, tuple(range(1, L + 1)), true_p + rng.normal(0, 10, true_p.shape))
             reps = args.repeats if N * L >= 64_000 else max(args.repeats, 30)
             plan = fixed.allocate(fc, nodes)
-            t_fixed = median_ms(lambda: fixed.allocate(fc, nodes), reps)
+            t_fixed = median_ms(lambda fc=fc, nodes=nodes: fixed.allocate(fc, nodes), reps)
             if args.quick and N * L > 100_000:
                 t_adapt = float("nan")
             else:
-                t_adapt = median_ms(lambda: adaptive.allocate(fc, nodes), max(3, reps // 2))
+                t_adapt = median_ms(lambda fc=fc, nodes=nodes: adaptive.allocate(fc, nodes), max(3, reps // 2))
 
-            def detect():
+            def detect(nodes=nodes, true_p=true_p, plan=plan):
                 tw = safe_power_w(nodes.p_enu_m, true_p)
                 return detected_run(tw, plan.power_w, 0.1, 1.0), detected_run(tw, plan.power_w, 0.1, 0.1)
 
