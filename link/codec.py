@@ -334,7 +334,8 @@ class Decoder:
     Fix quality (`quality=True`): a GLOBAL_POSITION_INT is emitted only when it is a position.
     Counted and dropped instead: lat = lon = 0 (`no_fix_zero`: what autopilots send before the GPS
     fix), the sysid's latest GPS_RAW_INT says fix_type < 3 (`no_fix_gps`; only once the stream has
-    sent a GPS_RAW_INT for it), |lat| > 90 or |lon| > 180 deg (`bad_latlon`), altitude MSL outside
+    sent a GPS_RAW_INT for it; `require_gps_fix=False` drops this rule for vehicles that fly on
+    non-GPS navigation, whose GPS_RAW_INT says "no GPS" while their estimator's positions hold), |lat| > 90 or |lon| > 180 deg (`bad_latlon`), altitude MSL outside
     `alt_band_m` (`bad_alt`, default -1 000 .. 15 000 m), a non-finite ENU result (`non_finite`).
     `quality=False` emits every CRC-valid position as it is (the parser alone).
 
@@ -365,13 +366,14 @@ class Decoder:
 
     def __init__(self, origin: Origin | None = Origin(), restart_tolerance_ms: int = 1000, *, quality: bool = True,
                  alt_band_m: tuple[float, float] = (-1000.0, 15000.0), rebind_after_s: float | None = 10.0,
-                 center_m: float = 250.0, warn=None):
+                 center_m: float = 250.0, require_gps_fix: bool = True, warn=None):
         self.origin: Origin | None = origin
         self.origin_source: str | None = "configured" if origin is not None else None
         self.frame: EnuFrame | None = enu_frame(origin) if origin is not None else None
         self.first_fix: tuple[float, float, float] | None = None
         self.restart_tolerance_ms = int(restart_tolerance_ms)
         self.quality = bool(quality)
+        self.require_gps_fix = bool(require_gps_fix)
         self.alt_band_m = (float(alt_band_m[0]), float(alt_band_m[1]))
         self._alt_lo_mm, self._alt_hi_mm = self.alt_band_m[0] * 1e3, self.alt_band_m[1] * 1e3
         self.rebind_after_ns = None if rebind_after_s is None else int(rebind_after_s * 1e9)
@@ -490,7 +492,8 @@ class Decoder:
             self.vehicles[sysid] = (hb[1], hb[2])
         elif msgid == MSG_GPS_RAW_INT:
             st["gps_raw"] += 1
-            self.gps_fix[sysid] = data[p0 + 28] if plen > 28 else 0
+            if self.require_gps_fix:
+                self.gps_fix[sysid] = data[p0 + 28] if plen > 28 else 0
         elif msgid == MSG_HOME_POSITION or msgid == MSG_GPS_GLOBAL_ORIGIN:
             lat, lon, alt = _LLA.unpack(_payload(data, p0, plen, _LLA.size))
             kind = "home_position" if msgid == MSG_HOME_POSITION else "gps_global_origin"

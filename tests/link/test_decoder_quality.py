@@ -62,6 +62,9 @@ def test_gps_raw_int_without_3d_fix_means_no_position():
     assert len(dec.feed(fix(tb=5), 5, A)) == 1
     dec.feed(encode_gps_raw_int(2, 0, 0, 0, 0, fix_type=0), 6, A)  # another vehicle's GPS says nothing about 1
     assert len(dec.feed(fix(tb=7), 7, A)) == 1 and dec.stats["gps_raw"] == 3
+    nav = Decoder(None, require_gps_fix=False)  # flying on external navigation: the GPS says "no GPS"
+    nav.feed(encode_gps_raw_int(1, 0, 0, 0, 0, fix_type=0), 0, A)
+    assert len(nav.feed(fix(), 1, A)) == 1 and nav.stats["no_fix_gps"] == 0
 
 
 @pytest.mark.parametrize("kw,reason", [
