@@ -293,6 +293,53 @@ def stuck_subscriber(duration_s: float = 30.0, n_nodes: int = 25) -> dict:
             "queue_dropped": pub.stats["queue_dropped"]}
 
 
+def stuck_subscriber_cli(source_s: float = 40.0, speedup: float = 2.0) -> dict:
+    """The real thing: `covert run --publish tcpin:` (cv, 25 nodes) fed by `covert sim` over UDP,
+    with a subscriber that connects and never reads; what the MCAP log holds afterwards."""
+    from mcap.reader import make_reader
+
+    src, pub_port = free_udp_port(), free_udp_port()
+    d = tempfile.mkdtemp(prefix="faults-stuck-")
+    log = os.path.join(d, "cu.mcap")
+    cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{src}",
+                           "--publish", f"tcpin:127.0.0.1:{pub_port}", "--key", "bench-cu", "--predictor", "cv",
+                           "--duration", str(source_s), "--speedup", str(speedup), "--log", log, "--no-plot",
+                           "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    stuck = None
+    for _ in range(600):
+        try:
+            stuck = socket.create_connection(("127.0.0.1", pub_port))
+            break
+        except OSError:
+            time.sleep(0.1)
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{src}", "--duration",
+                    str(source_s + 4), "--speedup", str(speedup), "--uavs", "4"], capture_output=True, timeout=600)
+    try:
+        out, _ = cu.communicate(timeout=source_s / speedup + 60)
+        rc: object = cu.returncode
+    except subprocess.TimeoutExpired:  # it blocked: what the log holds says where
+        cu.kill()
+        out, _ = cu.communicate()
+        rc = "killed: still running 60 s after its source ended"
+    wall = time.monotonic() - t0
+    if stuck is not None:
+        stuck.close()
+    counts: Counter = Counter()
+    out_bytes = 0
+    try:
+        with open(log, "rb") as f:
+            for _, ch, msg in make_reader(f).iter_messages():
+                counts[ch.topic] += 1
+                if ch.topic == "/mavlink/out":
+                    out_bytes += len(msg.data)
+    except Exception as e:  # a CU killed mid-run leaves an unfinished log: say so, keep the table
+        counts["unreadable: " + type(e).__name__] += 1
+    latency = next((line.split("  ")[-1].strip() for line in out.splitlines() if "tick latency" in line), "?")
+    return {"rc": rc, "wall_s": wall, "ticks": counts["/cu/stats"], "frames_out": counts["/mavlink/out"],
+            "out_bytes": out_bytes, "latency": latency, "connected": stuck is not None}
+
+
 def future_signed_then_restart(n_after: int = 50) -> dict:
     """One authentic plan from a CU whose clock jumped an hour ahead, then the CU restarts."""
     key = key_from_passphrase("bench-cu")
@@ -427,6 +474,14 @@ def hostile(args) -> None:
         ("stuck subscriber: frames dropped (oldest first)", h["stuck_dropped"]),
         ("reading subscriber: frames dropped / bytes got of sent", f"{h['reader_dropped']} / {h['reader_bytes']} of {h['bytes']}"),
         ("publisher stats queue_dropped", h["queue_dropped"]),
+    ])
+    c = stuck_subscriber_cli(args.stuck_s + 10)
+    table(f"7a'. the same through the CLI: `covert run --publish tcpin:` (cv, 25 nodes) fed by `covert sim`, "
+          f"{args.stuck_s + 10:g} s of source at 2x, one subscriber that never reads", [
+        ("exit status / wall time", f"{c['rc']} / {c['wall_s']:.1f} s (subscriber connected: {c['connected']})"),
+        ("ticks recorded (/cu/stats)", c["ticks"]),
+        ("plan frames recorded (/mavlink/out)", f"{c['frames_out']} ({c['out_bytes'] / 1e6:.1f} MB)"),
+        ("tick latency p50 / p99 (summary)", c["latency"]),
     ])
     f = future_signed_then_restart()
     table("7b. an authentic plan signed 1 h ahead (CU clock jumped), then the CU restarts (`covert node`, UDP)", [
