@@ -410,6 +410,36 @@ def log_header(path) -> tuple[str, str] | None:
     return profile, library
 
 
+CU_TOPICS = ("/mavlink/in", "/cu/stats")
+"""Topics every CU log has (a run that received nothing still has /cu/stats)."""
+
+
+def log_topics(path) -> set[str]:
+    """The topics of a finished log (from its summary: no message is read). LogReadError when it
+    is not a finished, readable MCAP."""
+    path = os.fspath(path)
+    with _open_for_reading(path) as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except Exception as e:  # as in read_log
+            raise _damaged(path, e) from None
+    if summary is None:
+        raise _damaged(path, EOFError("no summary section"))
+    return {c.topic for c in summary.channels.values()}
+
+
+def require_cu_log(path) -> set[str]:
+    """Raise LogReadError (one line) unless `path` is a finished MCAP log recorded by the CU (it has
+    /mavlink/in or /cu/stats); returns its topics. For `covert evaluate` / `replay` up front, so
+    another tool's MCAP is a clear error, not an empty summary."""
+    topics = log_topics(path)
+    if not topics & set(CU_TOPICS):
+        profile, library = log_header(path) or ("", "")
+        raise LogReadError(f"{os.fspath(path)!r} is an MCAP file written by another tool ({library or 'unnamed'}, "
+                           f"profile {profile!r}), not a covert log: it has no {' or '.join(CU_TOPICS)}")
+    return topics
+
+
 def read_metadata(path) -> dict:
     """The effective configuration stored in a log (`covert.cu.config`), values JSON-decoded."""
     path = os.fspath(path)

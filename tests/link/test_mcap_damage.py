@@ -154,3 +154,22 @@ def test_a_file_cut_on_a_record_boundary_is_torn_not_complete(tmp_path):
     assert c["messages"] == 500 and c["torn_tail"] and c["truncated"] and "no footer" in c["error"]
     c2 = recover(tmp_path / "live.mcap", tmp_path / "rec2.mcap")  # the finished one
     assert c2["messages"] == 500 and not c2["truncated"] and not c2["torn_tail"]
+
+
+def test_require_cu_log_tells_a_foreign_mcap_from_ours(good_log, tmp_path):
+    from mcap.writer import Writer
+
+    from link.mcap_io import require_cu_log
+    assert {"/mavlink/in", "/cu/stats"} <= require_cu_log(good_log)
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="ros2bag")
+        w.add_message(w.register_channel("/imu", "json", w.register_schema("Imu", "jsonschema", b"{}")), 1, b"{}", 1)
+        w.finish()
+    with pytest.raises(LogReadError, match="another tool .ros2bag.*not a covert log"):
+        require_cu_log(other)
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(open(good_log, "rb").read()[:5000])
+    with pytest.raises(LogReadError, match="damaged or incomplete"):
+        require_cu_log(torn)
