@@ -21,6 +21,11 @@ at most once in a recorder's life and never while the recorder is already broken
 error before anything runs.
 
 Times are integer nanoseconds (log time = publish time = the record's `t_ns`).
+
+Reading: chunk CRCs are checked, and any damage is one `LogReadError` line. `require_cu_log` tells
+another tool's MCAP from a CU log. Salvaging is `link.mcap_recover` (`recover` here delegates).
+~460 lines, a little over the ~400 guide: the recorder, the readers and the checks of one log
+contract stay together.
 """
 from __future__ import annotations
 
