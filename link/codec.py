@@ -468,10 +468,14 @@ class Decoder:
         self.stats["sysid_collisions"] += 1
         if msgid == MSG_GLOBAL_POSITION_INT:
             self.stats["quarantined"] += 1
-            if (sysid, sender) not in self._warned:
+            if (sysid, sender) not in self._warned and len(self._warned) <= _MAX_WARNED:
                 self._warned.add((sysid, sender))
-                self._say(f"sysid {sysid} is bound to {_who(prev)}; positions for it from {_who(sender)} "
-                          "are quarantined (never tracked)")
+                if len(self._warned) > _MAX_WARNED:  # a spoofer with many addresses: memory stays bounded
+                    self._say(f"more than {_MAX_WARNED} (sysid, sender) pairs quarantined: further ones are only "
+                              "counted")
+                else:
+                    self._say(f"sysid {sysid} is bound to {_who(prev)}; positions for it from {_who(sender)} "
+                              "are quarantined (never tracked)")
         return False
 
     def _message(self, data, i, flen, msgid, hlen, plen, version, t_ns, sender):
@@ -552,6 +556,7 @@ class Decoder:
 
 
 _NOBODY = object()
+_MAX_WARNED = 1000
 _FIX_3D = 3  # GPS_FIX_TYPE_3D_FIX
 
 

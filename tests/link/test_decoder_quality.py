@@ -159,3 +159,12 @@ def test_rebinding_after_the_owner_fell_silent():
     never = Decoder(Origin(), rebind_after_s=None, warn=lambda s: None)
     never.feed(fix(), 0, A)
     assert never.feed(fix(), 10**15, B) == [] and never.stats["rebinds"] == 0
+
+
+def test_quarantine_warnings_stay_bounded_under_many_spoofed_senders():
+    said = []
+    dec = Decoder(Origin(LAT, LON, ALT), warn=said.append)
+    dec.feed(fix(), 0, A)
+    for k in range(3000):
+        dec.feed(fix(), 1, (f"10.1.{k // 250}.{k % 250}", 9999))
+    assert dec.stats["quarantined"] == 3000 and len(said) == 1001 and "only counted" in said[-1]
