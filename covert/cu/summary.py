@@ -204,10 +204,8 @@ class SummaryAccumulator:
     def _fix(self, sysid: int, t_ns: int, lat, lon, alt) -> None:
         self.reports_seen += 1
         lat, lon, alt = float(lat), float(lon), float(alt)
-        self.vs_reports.ref.add_fix(sysid, t_ns, lat, lon, alt)
-        if self.fix_ref.add_fix(sysid, t_ns, lat, lon, alt):
-            self.vs_reports.advance()
-            self._score_tracks()
+        self.vs_reports.ref.add_fix(sysid, t_ns, lat, lon, alt)  # scored on the next /tracks or /cu/stats
+        self.fix_ref.add_fix(sysid, t_ns, lat, lon, alt)
 
     def _tracks(self, t_ns, d) -> None:
         tr = d["tracks"]
@@ -220,6 +218,7 @@ class SummaryAccumulator:
         p = np.array([t["p_enu_m"] for t in tr], float).reshape(-1, 3)
         self.vs_tracks.ref.add(t_ns, uavs, p)
         self.vs_tracks.advance()
+        self.vs_reports.advance()
         if self.keep_paths:
             for u, x in zip(uavs, p):
                 self.track_path.append(u, x[:2].tolist())
