@@ -51,7 +51,8 @@ class _SwarmSlots:
         slots = np.asarray(slots, int)
         if not self.cfg.swarm_aware or len(slots) == 0:
             return None
-        steered = self.member[slots]
+        pv = self.post_pv[slots]
+        steered = self.member[slots] & (np.hypot(pv[:, 3], pv[:, 4]) >= self.cfg.steer_min_speed_m_s)
         if not steered.any():
             return None
         phi, var = steering.steer_among(self.cfg, self.post_pv, self.post_C, self.t_s, self.member, slots)

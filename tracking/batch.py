@@ -99,7 +99,7 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
             steer = None
             if cfg.swarm_aware and k >= cfg.init_reports:   # each run is one swarm: the rule on the estimates at the last sample
                 phi_des, var_des = steering.steer_inputs(cfg, pv.reshape(B, L, 6), C.reshape(B, L, 6, 6))
-                steer = (phi_des.reshape(N), var_des.reshape(N), np.ones(N, bool))
+                steer = (phi_des.reshape(N), var_des.reshape(N), np.hypot(pv[:, 3], pv[:, 4]) >= cfg.steer_min_speed_m_s)
             r = fl.step(cfg, state, rows, z, dt, steer, vk)
             pv, C = r.pv, r.C
         m = state.mu if k >= cfg.init_reports else np.full((N, M), 1.0 / M)

@@ -84,6 +84,7 @@ class TrackerConfig:
     tau_steer_s: float = 1000.0           # steered mode: mean time in it, s
     p_to_steer: float = 0.95              # share of leaving another mode into the steered mode
     q_speed_steer_m2_s3: float = 1e-3     # steered mode: speed random walk intensity (the swarm holds its speed)
+    steer_min_speed_m_s: float = 5.0      # steered mode: only tracks at least this fast are steered (no hovering swarm)
     maneuver_mode: bool = True            # the agile mode: speed changes, a wandering turn rate (the last mode)
     q_speed_maneuver_m2_s3: float = 4.6   # ... its speed random walk intensity, (m/s)^2/s
     tau_omega_maneuver_s: float = 25.0    # ... its turn rate's Gauss-Markov time constant, s
@@ -114,7 +115,7 @@ class TrackerConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrackerConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        nonneg = ["q_speed_m2_s3", "q_speed_steer_m2_s3", "q_heading_rad2_s", "q_pos_m2_s", "q_vz_m2_s3", "q_speed_maneuver_m2_s3"]
+        nonneg = ["q_speed_m2_s3", "q_speed_steer_m2_s3", "steer_min_speed_m_s", "q_heading_rad2_s", "q_pos_m2_s", "q_vz_m2_s3", "q_speed_maneuver_m2_s3"]
         for name in nonneg:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {getattr(self, name)!r}")

@@ -226,6 +226,10 @@ def imm_predict(cfg: TrackerConfig, x, P, mu, dt, steer=None):
     xn, F = mo.ct_transition(x1, dt[:, None])                      # (n, M, 5), (n, M, 5, 5)
     Pn = F @ P1 @ F.swapaxes(-1, -2)                               # P = F P Fᵀ + Q
     Pn += d.Q
+    if cfg.swarm_aware:                         # STEERED on rows not steered: the free mode's speed noise
+        free = np.ones(len(dt), bool) if steer is None else ~np.asarray(steer[2], bool)
+        if free.any():
+            Pn[free, STEERED, mo.S, mo.S] += dt[free] * (cfg.q_speed_m2_s3 - cfg.q_speed_steer_m2_s3)
     Pn += Pn.swapaxes(-1, -2)
     Pn *= 0.5
     return xn, Pn, cbar

@@ -64,7 +64,8 @@ class CTModeFilter(KalmanFilter):
         else:
             x, P = mo.relax_turn_rate(x, P, dt, par["tau_omega"], par["sigma_omega"])
         xn, self.F = mo.ct_transition(x, dt)
-        self.Q = np.diag([cfg.q_pos_m2_s, cfg.q_pos_m2_s, par["q_speed"], par["q_heading"], 0.0]) * float(dt)
+        q_speed = cfg.q_speed_m2_s3 if par["kind"] == "steer" and self.steer is None else par["q_speed"]
+        self.Q = np.diag([cfg.q_pos_m2_s, cfg.q_pos_m2_s, q_speed, par["q_heading"], 0.0]) * float(dt)
         self.x = xn[:, None]
         self.P = self.F @ P @ self.F.T + self.Q            # P = F P Fᵀ + Q
         self.x_prior, self.P_prior = self.x.copy(), self.P.copy()
