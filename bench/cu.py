@@ -82,7 +82,7 @@ def scene(L: int, n_ticks: int, seed: int = 1):
 
 
 def bench_ticks(L: int, N: int, n_ticks: int, warmup: int = 30, record: bool = False):
-    cfg = CUConfig(predictor="gkae")
+    cfg = CUConfig(predictor="gkae", origin=str(Origin()))  # the site the scene is encoded about
     nodes = Nodes.uniform(N, 500.0, seed=2)
     cu = CentralUnit.from_config(cfg, nodes)
     pred, label = gkae_for(L)
@@ -150,7 +150,7 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "live.mcap"
         ckpts, label = gkae_checkpoint_l4(d) if predictor == "gkae" else ((), predictor)
-        cfg = CUConfig(predictor=predictor, checkpoints=ckpts)
+        cfg = CUConfig(predictor=predictor, checkpoints=ckpts, origin=str(Origin()))
         run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
         runs = {b: [] for b in batches}
         for r in range(repeats):

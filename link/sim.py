@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from link.codec import encode_global_position_int_batch, encode_heartbeat
+from link.codec import encode_global_position_int_batch, encode_heartbeat, encode_home_position
 from link.connection import MavlinkSender
-from link.geodesy import Origin
+from link.geodesy import Origin, enu_to_geodetic
 from link.swarm import Swarm, SwarmConfig
 
 PAPER_DT_S = 0.1
@@ -60,8 +60,9 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
     """Fly the swarm for `duration_s` simulated seconds, sending MAVLink to `conn`.
 
     speedup: simulated seconds per wall second (1 = real time); 0 or inf = as fast as possible.
-    Returns counters: steps, frames, positions, heartbeats, dropped (frames the sender had no one
-    to give to), sim_s, wall_s, late_s (how far behind the schedule the run ended).
+    Returns counters: steps, frames, positions, heartbeats, homes (HOME_POSITION, at the area
+    centre and the origin's altitude), dropped (frames the sender had no one to give to), sim_s,
+    wall_s, late_s (how far behind the schedule the run ended).
     """
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise ValueError(f"duration_s must be a positive number of seconds, got {duration_s}")
@@ -77,7 +78,11 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
     seq = np.zeros(L, dtype=np.int64)
     swarm = Swarm(cfg, seed)
     fast = speedup == 0 or math.isinf(speedup)
-    counts: dict[str, float] = {"steps": 0, "frames": 0, "positions": 0, "heartbeats": 0, "dropped": 0}
+    counts: dict[str, float] = {"steps": 0, "frames": 0, "positions": 0, "heartbeats": 0, "homes": 0, "dropped": 0}
+    # home at the centre of the [0, 500 m]^2 area: a CU with origin "auto" then finds this origin
+    # (link.codec.Decoder places a discovered home 250 m east and north of the origin)
+    h_lat, h_lon, _ = enu_to_geodetic(np.array([250.0, 250.0, 0.0]), origin)
+    home = (int(round(float(h_lat) * 1e7)), int(round(float(h_lon) * 1e7)), int(round(origin.alt_m * 1e3)))
     truth = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if truth_addr else None
     bar = None
     if progress:
@@ -95,18 +100,20 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
                 if wait > 0:
                     time.sleep(wait)
             boot_ms = int(round(t_s * 1000.0))
-            if int(t_s) != last_beat:  # HEARTBEAT once a simulated second, from every vehicle
+            if int(t_s) != last_beat:  # HEARTBEAT and HOME_POSITION once a simulated second, from every vehicle
                 last_beat = int(t_s)
                 for i, s in enumerate(sysids):
                     tx.send(encode_heartbeat(s, seq=int(seq[i])))
+                    tx.send(encode_home_position(s, *home, seq=int(seq[i])))
                 seq += 1
                 counts["heartbeats"] += L
+                counts["homes"] += L
             for f in encode_global_position_int_batch(sysids, boot_ms, swarm.p_m, swarm.v_m_s, origin, seq & 0xFF):
                 tx.send(f)
             seq += 1
             counts["positions"] += L
             counts["steps"] += 1
-            counts["frames"] = counts["positions"] + counts["heartbeats"]
+            counts["frames"] = counts["positions"] + counts["heartbeats"] + counts["homes"]
             if truth is not None and truth_addr is not None:
                 msg = {"t_s": round(t_s, 6), "time_boot_ms": boot_ms, "uav": sysids,
                        "p_enu_m": np.round(swarm.p_m, 6).tolist(), "v_enu_m_s": np.round(swarm.v_m_s, 6).tolist(),

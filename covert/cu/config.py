@@ -26,8 +26,12 @@ class CUConfig:
     (100 = 10 s). time_scale: how much faster than real time the source runs (an accelerated
     simulation); the CU's clock runs that much faster, so the tracker and predictor see sim time.
     radar_*: the radar stand-in between the receiver and the tracker (sigma 0 and p_detect 1 pass
-    reports through unchanged, for SITL or real vehicles). nodes_*: uniform ground nodes unless
-    nodes_file (CSV id,e_m,n_m[,u_m]) is given. checkpoints: extra checkpoint files of
+    reports through unchanged, for SITL or real vehicles). origin: "LAT,LON,ALT" (the south-west
+    corner of the area of operation, ENU 0,0,0), or "auto" (default): taken from the vehicles
+    (HOME_POSITION, GPS_GLOBAL_ORIGIN, else the first valid fix, placed at the area's centre; see
+    link.codec.Decoder). nodes_*: uniform ground nodes over [0, area_m]^2 unless nodes_file is given
+    (CSV id,e_m,n_m[,u_m] in ENU metres; CSV [id,]lat,lon[,alt] or GeoJSON points, placed once the
+    origin is known: covert.cu.geonodes). checkpoints: extra checkpoint files of
     `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
     (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint.
@@ -40,7 +44,7 @@ class CUConfig:
     rate_hz: float = 10.0
     horizon_steps: int = 100
     time_scale: float = 1.0
-    origin: str = str(Origin())
+    origin: str = "auto"
     dims: int = 3
     area_m: float = 500.0
     radar_sigma_m: float = 5.0
@@ -83,15 +87,16 @@ class CUConfig:
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
-        Origin.parse(self.origin)  # raises a clear ValueError for a bad origin
+        parse_origin(self.origin)  # raises a clear ValueError for a bad origin
 
     @property
     def dt_s(self) -> float:
         return 1.0 / self.rate_hz
 
     @property
-    def origin_obj(self) -> Origin:
-        return Origin.parse(self.origin)
+    def origin_obj(self) -> Origin | None:
+        """The configured origin, or None for "auto" (found from the vehicles)."""
+        return parse_origin(self.origin)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -115,6 +120,21 @@ class CUConfig:
 
     def with_(self, **kw) -> CUConfig:
         return dataclasses.replace(self, **kw)
+
+
+def parse_origin(text) -> Origin | None:
+    """ "auto" -> None; "LAT,LON,ALT" -> Origin; anything else a one-line ValueError."""
+    if not isinstance(text, str):
+        raise ValueError(f"origin must be 'auto' or \"LAT,LON,ALT\", got {text!r}")
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        return Origin.parse(text)
+    except ValueError as e:
+        if not str(e).startswith("bad origin"):
+            raise
+        raise ValueError(f"{e}, or auto (from the vehicle); on the command line write --origin=LAT,LON,ALT "
+                         f"(with '=') when LAT is negative") from None
 
 
 def load_toml(path) -> dict:

@@ -46,12 +46,14 @@ from typing import Protocol
 from covert.adaptive import AdaptiveAllocator, Margin
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
+from covert.cu.geonodes import GeoNodes
 from covert.cu.publish import PowerPublisher, PublishError
-from covert.cu.sinks import LogRec, Sink, nodes_record, tick_records
+from covert.cu.sinks import LogRec, Sink, nodes_record, origin_record, tick_records
 from covert.power import FixedLambdaAllocator
 from covert.types import Nodes, PowerPlan
 from link.codec import Decoder
 from link.connection import Datagram
+from link.geodesy import Origin
 from link.signing import load_key
 from link.types import PositionReport
 from predict.base import Window, empty_forecast
@@ -105,7 +107,10 @@ class Tick:
     observed: what the radar model passed to the tracker; truth: simulation truth dicts (may be
     empty); tracks: the tracker's TrackSet; forecast: Forecast | None; plan: PowerPlan | None;
     out_frames: bytes sent to the ground nodes; stats: the `/cu/stats` dict; predictor: the name
-    that served the forecast (None: no forecast this tick).
+    that served the forecast (None: no forecast this tick). origin: the effective site origin
+    (None until the vehicles have given it, with origin "auto"), origin_source how it was found
+    ("configured", "home_position", "gps_global_origin", "first_fix"); notices: what this tick
+    has to say to the operator (one line each; run_loop hands them to `on_notice`).
     """
 
     t_ns: int
@@ -120,6 +125,9 @@ class Tick:
     out_frames: tuple[bytes, ...]
     stats: dict
     predictor: str | None
+    origin: Origin | None = None
+    origin_source: str | None = None
+    notices: tuple[str, ...] = ()
 
     @cached_property
     def records(self) -> list[LogRec]:
@@ -142,6 +150,9 @@ class Tracked:
     lat: dict[str, float]
     stage_counters: dict[str, int]
     track_s: float
+    origin: Origin | None = None
+    origin_source: str | None = None
+    first_fix: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -161,16 +172,24 @@ class CentralUnit:
 
     radar: None passes reports through; predictors: None makes no forecasts; allocator or nodes
     None: no plans; publisher None: nothing is sent. `decoder` defaults to
-    `link.codec.Decoder(cfg.origin_obj)`.
+    `link.codec.Decoder(cfg.origin_obj)` (origin None for "auto": found from the stream).
+    nodes: Nodes in ENU, or GeoNodes (lat/lon), placed as `self.nodes` once the origin is known.
+    An explicit origin farther than FAR_ORIGIN_M from the first valid fix is warned about loudly.
     """
 
-    def __init__(self, cfg: CUConfig, nodes: Nodes | None = None, *, tracker: Tracker,
+    FAR_ORIGIN_M = 50_000.0
+
+    def __init__(self, cfg: CUConfig, nodes: Nodes | GeoNodes | None = None, *, tracker: Tracker,
                  decoder: Decoder | None = None, radar: Radar | None = None,
                  predictors: PredictorSelector | None = None, allocator: Allocator | None = None,
                  publisher: Publisher | None = None):
         self.cfg = cfg
-        self.nodes = nodes
-        self.decoder = decoder or Decoder(cfg.origin_obj)
+        self.geo_nodes = nodes if isinstance(nodes, GeoNodes) else None
+        self.nodes: Nodes | None = None if isinstance(nodes, GeoNodes) else nodes
+        self.decoder = decoder or Decoder(cfg.origin_obj, center_m=cfg.area_m / 2)
+        self.origin: Origin | None = None
+        self.origin_source: str | None = None
+        self._fix_checked = False
         self.radar, self.tracker, self.predictors = radar, tracker, predictors
         self.allocator, self.publisher = allocator, publisher
         self.counters: Counter = Counter(ticks=0, datagrams=0, positions=0, observed=0, forecasts=0, plans=0,
@@ -180,7 +199,7 @@ class CentralUnit:
         self._k = 0
 
     @classmethod
-    def from_config(cls, cfg: CUConfig, nodes: Nodes | None = None,
+    def from_config(cls, cfg: CUConfig, nodes: Nodes | GeoNodes | None = None,
                     publisher: Publisher | None = None) -> CentralUnit:
         """Every stage, configured from `cfg`. `nodes`: covert.types.Nodes (None: no allocation)."""
         radar = RadarModel(RadarConfig(sigma_m=cfg.radar_sigma_m, p_detect=cfg.radar_p_detect, seed=cfg.radar_seed))
@@ -253,8 +272,10 @@ class CentralUnit:
             st = getattr(stage, "stats", None)
             if isinstance(st, dict):
                 counters.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
+        dec = self.decoder
         return Tracked(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
-                       counters, time.perf_counter() - t_start)
+                       counters, time.perf_counter() - t_start, dec.origin, dec.origin_source,
+                       getattr(dec, "first_fix", None))
 
     def forecast_batch(self, tracked: list[Tracked]) -> Forecasts:
         """The forecasts of these ticks, in order. Each predictor's history is taken tick by tick
@@ -339,6 +360,27 @@ class CentralUnit:
             fc = replace(fc, predictor=label)
         return fc, label
 
+    def _site(self, tr: Tracked) -> tuple[str, ...]:
+        """Take the origin (and place lat/lon nodes) once the decoder knows it; check an explicit
+        origin against the first valid fix. Returns the notices this makes."""
+        notes = []
+        if self.origin is None and tr.origin is not None:
+            self.origin, self.origin_source = tr.origin, tr.origin_source
+            if self.geo_nodes is not None:
+                self.nodes = self.geo_nodes.to_enu(self.origin)
+                notes.append(f"covert: {len(self.nodes)} ground nodes given in lat/lon placed about the origin "
+                             f"{self.origin}")
+        if not self._fix_checked and tr.first_fix is not None and self.origin is not None:
+            self._fix_checked = True
+            d = ground_distance_m(self.origin, tr.first_fix[0], tr.first_fix[1])
+            if self.origin_source == "configured" and d > self.FAR_ORIGIN_M:
+                lat, lon = tr.first_fix[0], tr.first_fix[1]
+                notes.append(f"covert: WARNING: THE ORIGIN {self.origin} (--origin) LIES {d / 1e3:,.0f} KM FROM THE "
+                             f"FIRST VALID FIX ({lat:.6f},{lon:.6f}): tracks and ground nodes are in different "
+                             f"places and every plan is meaningless; run without --origin to take it from the "
+                             f"vehicle")
+        return tuple(notes)
+
     def _allocate(self, tr: Tracked, forecast: Forecast | None) -> PowerPlan | None:
         a = self.allocator
         if a is None or self.nodes is None:
@@ -355,6 +397,7 @@ class CentralUnit:
                               batched: int = 1) -> tuple[Tick, str | None]:
         lat = tr.lat
         t_start = c = time.perf_counter()
+        notices = self._site(tr)
         plan = self._allocate(tr, forecast)
         now = time.perf_counter()
         lat["allocate_ms"] = round((now - c) * 1e3, 4)
@@ -390,7 +433,7 @@ class CentralUnit:
         if batched > 1:
             stats["batched"] = int(batched)
         tick = Tick(tr.t_ns, k, tr.datagrams, tr.reports, tr.observed, tr.truth, tr.tracks, forecast, plan, out,
-                    stats, label)
+                    stats, label, self.origin, self.origin_source, notices)
         return tick, stop
 
     def close(self) -> None:
@@ -398,10 +441,26 @@ class CentralUnit:
             self.publisher.close()
 
 
+def ground_distance_m(origin: Origin, lat_deg: float, lon_deg: float) -> float:
+    """Great-circle distance (m, haversine on a 6 371 km sphere) from the origin to lat/lon."""
+    import math
+    p1, p2 = math.radians(origin.lat_deg), math.radians(lat_deg)
+    dp, dl = p2 - p1, math.radians(lon_deg - origin.lon_deg)
+    a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    return 2 * 6_371_000.0 * math.asin(min(1.0, math.sqrt(a)))
+
+
+def _stderr(text: str) -> None:
+    import sys
+    print(text, file=sys.stderr, flush=True)
+
+
 def run_loop(source, cu: CentralUnit, sinks: Iterable[Sink] = (), progress=None, batch: int = 1,
-             pipeline: bool = False) -> int:
-    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order, and
-    the CU's ground nodes (`/nodes`) go to every sink just before the first tick.
+             pipeline: bool = False, on_origin=None, on_notice=None) -> int:
+    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
+    Before the first tick that knows them, the site origin (`/origin`, then `on_origin(origin,
+    source)`) and the CU's ground nodes (`/nodes`) go to every sink, once each. A tick's notices go
+    to `on_notice(line)` (default: stderr).
     progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run.
     RunStopped (a failed publish or log write configured to stop) propagates to the caller; the
     tick whose publish stopped the run went to the sinks first.
@@ -414,13 +473,27 @@ def run_loop(source, cu: CentralUnit, sinks: Iterable[Sink] = (), progress=None,
     the sinks: two cores work on one replay. The results are those of `tick_many` either way."""
     sinks = list(sinks)
     n = 0
+    said = {"origin": False, "nodes": False}
+    say = on_notice or _stderr
 
     def emit(tick: Tick) -> None:
         nonlocal n
-        if n == 0 and cu.nodes is not None:
-            rec = nodes_record(cu.nodes, tick.t_ns - 1)
+        for what in ("origin", "nodes"):
+            if said[what] or (tick.origin if what == "origin" else cu.nodes) is None:
+                continue
+            said[what] = True
+            if what == "origin":
+                assert tick.origin is not None
+                rec = origin_record(tick.origin, tick.origin_source, tick.t_ns - 1)
+            else:
+                assert cu.nodes is not None
+                rec = nodes_record(cu.nodes, tick.t_ns - 1)
             for s in sinks:
                 s.put(rec)
+            if what == "origin" and on_origin is not None:
+                on_origin(tick.origin, tick.origin_source)
+        for line in tick.notices:
+            say(line)
         for s in sinks:
             s.write(tick)
         if progress is not None:

@@ -17,18 +17,29 @@ from pathlib import Path
 
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
+from covert.cu.geonodes import GeoNodes, load_nodes_file
 from covert.cu.loop import CentralUnit, run_loop
 from covert.cu.sinks import FoxgloveSink, McapSink, Sink, SummarySink, summary_record
 from covert.cu.summary import SummaryAccumulator, format_table
 from covert.types import Nodes
-from link.mcap_io import McapRecorder, check_log_path
+from link.geodesy import Origin
+from link.mcap_io import CONFIG_METADATA, McapRecorder, check_log_path
 
 __all__ = ["RunStopped", "default_log", "make_nodes", "run_session", "sigterm_as_interrupt"]
 
 
-def make_nodes(cfg: CUConfig) -> Nodes:
+ORIGIN_SAYS = {
+    "configured": "--origin, the south-west corner of the area",
+    "home_position": "from the vehicle's HOME_POSITION, placed at the centre of the area",
+    "gps_global_origin": "from the vehicle's GPS_GLOBAL_ORIGIN (EKF origin), placed at the centre of the area",
+    "first_fix": "from the first valid fix, placed at the centre of the area",
+}
+
+
+def make_nodes(cfg: CUConfig) -> Nodes | GeoNodes:
+    """The ground nodes: from `cfg.nodes_file` (ENU or lat/lon, covert.cu.geonodes), else uniform."""
     if cfg.nodes_file:
-        return Nodes.from_csv(cfg.nodes_file)
+        return load_nodes_file(cfg.nodes_file)
     return Nodes.uniform(cfg.nodes_n, cfg.area_m, cfg.nodes_seed)
 
 
@@ -68,7 +79,8 @@ class _Progress:
             self.bar.close()
 
 
-def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, run_meta: dict | None = None,
+def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | GeoNodes | None = None,
+                run_meta: dict | None = None,
                 plot: bool = True, progress_total: int | None = None, quiet: bool = False,
                 title: str = "covert central unit", out=print, foxglove=None, warn=None, batch: int = 1,
                 pipeline: bool = False) -> dict:
@@ -79,6 +91,13 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, 
     the CU starts. Returns the summary dict (with "log", "png", "wall_s" and "speed_x" added).
     Ctrl-C ends the run cleanly: the log is finished and the summary printed.
     foxglove: (host, port) to also serve the topics over the Foxglove WebSocket.
+
+    Origin: the console says where the site origin came from once it is known (`--origin`, or the
+    vehicle's HOME_POSITION / GPS_GLOBAL_ORIGIN / first valid fix; a file source's pre-scanned
+    home is proposed to the decoder before the first tick). The log's configuration metadata
+    (`covert.cu.config`) holds it as `origin` ("lat,lon,alt"), `origin_source` and `cu.origin`: at
+    the start for a configured origin, else as soon as the vehicles give it (at the end, with
+    `origin` null, if they never do); `/origin` carries it too.
     batch, pipeline: replay only, see covert.cu.loop.run_loop (batched forecasts; tracking in a child
     process).
 
@@ -89,9 +108,10 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, 
     """
     log_path = check_log_path(log_path)
     nodes = nodes if nodes is not None else make_nodes(cfg)
-    # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a replay
-    # built from the log allocates from the same positions as the live run.
-    nodes = type(nodes).from_json(nodes.to_json())
+    if isinstance(nodes, Nodes):
+        # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a
+        # replay built from the log allocates from the same positions as the live run.
+        nodes = Nodes.from_json(nodes.to_json())
     acc = SummaryAccumulator(cfg.to_dict())
     interrupted = False
     stopped: RunStopped | None = None
@@ -110,17 +130,49 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, 
         if callable(source):
             source = source()
             stack.callback(source.close)
+        home = getattr(source, "home", None)  # a file source's pre-scanned HOME_POSITION / GPS_GLOBAL_ORIGIN
+        if home is not None and cu.decoder.origin is None:
+            cu.decoder.propose_origin(*home)
         progress = stack.enter_context(closing(_Progress(progress_total, title, not quiet)))
         wall0 = time.perf_counter()
-        rec = stack.enter_context(McapRecorder(log_path, metadata={"cu": cfg.to_dict(), "run": dict(run_meta or {})}))
+        meta_done = cfg.origin_obj is not None
+
+        def metadata(origin: Origin | None, how: str | None) -> dict:
+            return {"cu": {**cfg.to_dict(), "origin": str(origin) if origin is not None else cfg.origin},
+                    "run": dict(run_meta or {}), "origin": None if origin is None else str(origin),
+                    "origin_source": how}
+
+        rec = stack.enter_context(McapRecorder(log_path, metadata=metadata(cfg.origin_obj, "configured")
+                                               if meta_done else None))
 
         def sink_failed(msg: str) -> None:
             cu.counters["sink_errors"] += 1
 
         mcap = McapSink(rec, cfg.on_sink_error, on_failure=sink_failed, warn=warn)
         sinks[:0] = [mcap, SummarySink(acc)]
+
+        def write_metadata(origin: Origin | None, how: str | None) -> None:
+            nonlocal meta_done
+            meta_done = True
+            try:
+                rec.add_metadata(CONFIG_METADATA, metadata(origin, how))
+            except OSError as e:
+                mcap.failed(e)
+
+        def on_origin(origin: Origin, how: str | None) -> None:
+            out(f"covert: origin {origin} ({ORIGIN_SAYS.get(how or '', how)})")
+            if not meta_done:
+                write_metadata(origin, how)
+
+        def on_notice(line: str) -> None:
+            if "WARNING" in line:
+                (warn or _stderr)(line)
+            else:
+                out(line)
+
         try:
-            run_loop(source, cu, sinks, progress=progress, batch=batch, pipeline=pipeline)
+            run_loop(source, cu, sinks, progress=progress, batch=batch, pipeline=pipeline, on_origin=on_origin,
+                     on_notice=on_notice)
         except KeyboardInterrupt:
             interrupted = True
         except RunStopped as e:
@@ -133,6 +185,11 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, 
         summary["sink_errors"] = int(cu.counters["sink_errors"])
         summary["stopped"] = None if stopped is None else stopped.reason
         try:
+            if not meta_done:
+                write_metadata(None, None)  # the vehicles never gave an origin
+            if cu.origin is None and summary.get("ticks"):
+                out("covert: WARNING: no origin: the vehicles sent no HOME_POSITION, GPS_GLOBAL_ORIGIN "
+                    "or valid fix, so nothing was tracked")
             if acc.t_last is not None:
                 sr = summary_record(summary, acc.t_last)
                 for s in sinks:
@@ -166,3 +223,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | None = None, 
         raise stopped
     return summary
 
+
+
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)

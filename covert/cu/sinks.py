@@ -102,6 +102,23 @@ def nodes_record(nodes, t_ns: int) -> LogRec:
     return LogRec(nodes.topic, int(t_ns), nodes.to_json(int(t_ns)), nodes.schema_name, nodes.json_schema)
 
 
+ORIGIN_SCHEMA = {
+    "type": "object", "title": "site origin",
+    "properties": {"t_ns": {"type": "integer"}, "origin": {"type": "string"}, "lat_deg": {"type": "number"},
+                   "lon_deg": {"type": "number"}, "alt_m": {"type": "number"},
+                   "source": {"type": ["string", "null"]}},
+    "required": ["t_ns", "origin", "lat_deg", "lon_deg", "alt_m"],
+}
+
+
+def origin_record(origin, source: str | None, t_ns: int) -> LogRec:
+    """`/origin`: the effective site origin (ENU 0,0,0; "lat,lon,alt" and its parts) and how it was
+    found ("configured", "home_position", "gps_global_origin", "first_fix")."""
+    payload = {"t_ns": int(t_ns), "origin": str(origin), "lat_deg": float(origin.lat_deg),
+               "lon_deg": float(origin.lon_deg), "alt_m": float(origin.alt_m), "source": source}
+    return LogRec("/origin", int(t_ns), payload, "covert.Origin", ORIGIN_SCHEMA)
+
+
 def summary_record(summary: dict, t_ns: int) -> LogRec:
     return LogRec("/cu/summary", int(t_ns), summary, "covert.CuSummary", SUMMARY_SCHEMA)
 

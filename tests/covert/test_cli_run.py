@@ -11,6 +11,7 @@ import pytest
 from covert.cu.cli import build_parser, main
 from covert.cu.commands.run import config_from_args
 from covert.cu.config import CUConfig
+from link.geodesy import Origin
 from link.mcap_io import read_log, read_metadata
 from tests.conftest import free_udp_port
 
@@ -58,6 +59,8 @@ def test_live_run_with_truth_and_publishing(tmp_path):
     log = tmp_path / "run.mcap"
     cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--truth-in", f"127.0.0.1:{tport}", "--duration", "8", "--speedup", "4", "--nodes", "5",
+                           f"--origin={Origin()}",  # the sim's site (truth is in its frame; its first home may
+                           # be sent before the CU listens, and the first fix would then be the origin)
                            "--predictor", "ct", "--lambda", "0.4", "--publish",
                            f"udpout:127.0.0.1:{nodes_rx.getsockname()[1]}", "--key", "demo-passphrase",
                            "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -40,7 +40,7 @@ def test_mavsdk_vehicles_are_tracked_and_predicted(tmp_path):
     speedup = 4.0
     cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{port}",
                            "--duration", "20", "--speedup", str(speedup), "--log", str(log), "--quiet",
-                           "--no-plot", "--horizon-steps", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           "--no-plot", "--horizon-steps", "30", f"--origin={Origin()}"],  # the site of CENTRES stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)
     origin = Origin()
     vehicles = []

@@ -14,9 +14,10 @@ from covert.cu.summary import SummaryAccumulator
 from covert.types import Nodes
 from link.connection import Datagram
 from link.faults import FaultyRelay, Scenario, frame_pool, marker_frame, mutate, run_scenario
+from link.geodesy import Origin
 from link.mcap_io import McapRecorder, read_log
 
-CFG = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5)
+CFG = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, origin=str(Origin()))  # the scenarios' site
 NODES = Nodes.uniform(5, 500.0, 0)
 
 
@@ -133,7 +134,7 @@ def closed_udp_port():
 
 
 def test_unreachable_publish_destination_cu_carries_on_and_says_so(tmp_path, capfd):
-    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, publish=f"udpout:127.0.0.1:{closed_udp_port()}",
+    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, origin=str(Origin()), publish=f"udpout:127.0.0.1:{closed_udp_port()}",
                    key="a passphrase")
     cu, run, c, _, n_in = run_recorded(Scenario("unreachable", duration_s=4), tmp_path, cfg)
     assert len(run.ticks) == 41 and c["plans"] > 20

@@ -60,7 +60,7 @@ class _ListSource:
 
 
 def _cu(**kw):
-    cfg = CUConfig(predictor="gkae", **kw)
+    cfg = CUConfig(predictor="gkae", origin=str(Origin()), **kw)  # the site the scene is encoded about
     return CentralUnit.from_config(cfg, Nodes.uniform(25, 500.0, seed=1)), cfg
 
 
@@ -159,7 +159,7 @@ def test_log_replay_and_summary_from_one_code_path(tmp_path):
                 assert np.allclose(x["power_w"], y["power_w"], rtol=1e-6)
     n_in = sum(1 for _ in read_log(logs["live"], topics=["/mavlink/in"]))
     assert n_in == sum(len(st.datagrams) for st in scene) == sums["live"]["frames_in"]
-    offline = SummaryAccumulator({"horizon_steps": 20, "rate_hz": 10.0, "predictor": "gkae"})
+    offline = SummaryAccumulator({"horizon_steps": 20, "rate_hz": 10.0, "predictor": "gkae", "publish": None})
     for m in read_log(logs["live"], order="file"):
         offline.add(m.topic, m.t_ns, m.data)
     assert offline.result() == sums["live"]
@@ -235,7 +235,8 @@ def test_a_model_that_refuses_the_tracks_is_replaced_by_the_fallback_for_that_ti
     cu.predictors = PredictorSelector("gkae", 3, "ct", registry=_RefusingRegistry())
     ticks = [cu.tick(st.t_ns, st.datagrams) for st in _scene(5, lambda k: [1, 2, 3, 4])]
     assert all(t.predictor == "ct" and t.plan is not None for t in ticks)
-    assert cu.counters["predict_errors"] == 5 and ticks[-1].stats["counters"]["predict_errors"] == 5
+    n = sum(bool(t.tracks.tracks) for t in ticks)  # a new sysid is a track after a few reports (tracking.tracker)
+    assert n >= 3 and cu.counters["predict_errors"] == n and ticks[-1].stats["counters"]["predict_errors"] == n
 
 
 def test_a_real_gkae_checkpoint_serves_its_l_and_the_rest_falls_back(tmp_path):
@@ -256,7 +257,7 @@ def test_a_real_gkae_checkpoint_serves_its_l_and_the_rest_falls_back(tmp_path):
         want = "gkae" if L == 3 or "gkae" in registry.available(L, 3) else "ct"
         assert t.predictor == want, (L, t.predictor)
         assert np.isfinite(t.forecast.p_enu_m).all() and t.forecast.p_enu_m.shape == (L, 20, 3)
-    assert {len(t.tracks.tracks) for t in ticks} == {3, 4}
+    assert {len(t.tracks.tracks) for t in ticks} - {0} == {3, 4}  # 0: before the first tracks are confirmed
 
 
 class _PacedSource(_ListSource):
@@ -279,7 +280,8 @@ def _closed_udp_port():
 @pytest.mark.parametrize("policy", ["continue", "stop"])
 def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(policy, tmp_path, capsys):
     from covert.cu.session import RunStopped, run_session
-    cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
+    cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, origin=str(Origin()),
+                   publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
                    key="test-passphrase", publish_on_error=policy)
     log, lines = tmp_path / "pub.mcap", []
     src = _PacedSource(_scene(30, lambda k: [1, 2]))
@@ -311,7 +313,8 @@ def _compare_ticks(a_ticks, b_ticks, tol=1e-3):
         assert np.allclose(a.forecast.p_enu_m, b.forecast.p_enu_m, rtol=0, atol=tol)
         assert np.allclose(a.plan.power_w, b.plan.power_w, rtol=tol / 100, atol=1e-12)
         assert a.stats["counters"] == b.stats["counters"]
-        worst = max(worst, float(np.abs(a.forecast.p_enu_m - b.forecast.p_enu_m).max()))
+        if a.forecast.p_enu_m.size:
+            worst = max(worst, float(np.abs(a.forecast.p_enu_m - b.forecast.p_enu_m).max()))
     return worst
 
 
@@ -358,7 +361,8 @@ def test_batched_ticks_fall_back_per_tick_when_the_model_refuses_the_batch():
             raise ValueError("outside the training range")
 
     one, many, errors = _one_by_one_and_batched(_RefusesBatches, 12)
-    assert all(t.predictor == "ct" for t in one + many) and errors == {"one": 12, "many": 12}
+    n = sum(bool(t.tracks.tracks) for t in one)  # every tick with tracks (confirmed after a few reports)
+    assert n >= 9 and all(t.predictor == "ct" for t in one + many) and errors == {"one": n, "many": n}
     _compare_ticks(one, many, tol=0)
 
 
@@ -366,5 +370,6 @@ def test_batched_ticks_serve_a_one_tick_predictor_and_its_refusals_like_tick():
     """A predictor with only `forecast` (no batched form) that refuses: tick_many serves each tick
     with the fallback and counts it, as `tick` does."""
     one, many, errors = _one_by_one_and_batched(_Refuses, 8)
-    assert all(t.predictor == "ct" for t in one + many) and errors == {"one": 8, "many": 8}
+    n = sum(bool(t.tracks.tracks) for t in one)  # every tick with tracks (confirmed after a few reports)
+    assert n >= 5 and all(t.predictor == "ct" for t in one + many) and errors == {"one": n, "many": n}
     _compare_ticks(one, many, tol=0)

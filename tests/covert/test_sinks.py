@@ -84,11 +84,14 @@ def test_mcap_and_summary_sinks_get_the_same_records_and_nodes_come_first(tmp_pa
     with McapRecorder(tmp_path / "s.mcap") as rec:
         assert run_loop(_Source(_ticks(12)), cu, [McapSink(rec), SummarySink(acc), seen]) == 12
     kinds = [k for k, _ in seen.got]
-    assert kinds == ["rec"] + ["tick"] * 12  # /nodes once, just before the first tick
-    nodes_rec = seen.got[0][1]
-    assert nodes_rec.topic == "/nodes" and nodes_rec.t_ns == seen.got[1][1].t_ns - 1
+    assert kinds == ["rec", "rec"] + ["tick"] * 12  # /origin and /nodes once, just before the first tick
+    origin_rec, nodes_rec = seen.got[0][1], seen.got[1][1]
+    assert nodes_rec.topic == "/nodes" and nodes_rec.t_ns == seen.got[2][1].t_ns - 1
+    # origin "auto": the first valid fix, placed at the centre of the area
+    assert origin_rec.topic == "/origin" and origin_rec.payload["source"] == "first_fix"
+    assert origin_rec.payload["origin"] == str(cu.origin) == str(seen.got[2][1].origin)
     msgs = list(read_log(tmp_path / "s.mcap", order="file"))
-    want = [nodes_rec] + [r for _, t in seen.got[1:] for r in t.records]
+    want = [origin_rec, nodes_rec] + [r for _, t in seen.got[2:] for r in t.records]
     assert [(m.topic, m.t_ns) for m in msgs] == [(r.topic, r.t_ns) for r in want]
     (nodes,) = [m.data for m in msgs if m.topic == "/nodes"]
     assert len(nodes["node"]) == 5

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from covert.cu.commands.run import add_cu_arguments, config_from_args, foxglove_address
 from covert.cu.session import default_log, make_nodes, run_session, sigterm_as_interrupt
+from link.geodesy import Origin
 from link.mcap_io import check_log_path
 
 NAME = "demo"
@@ -42,6 +43,8 @@ def run(args) -> int:
     if not args.speedup > 0:
         raise ValueError(f"--speedup must be > 0, got {args.speedup}")
     cfg = config_from_args(args, time_scale=float(args.speedup))
+    if cfg.origin_obj is None:  # the simulated site: the swarm and the CU share one origin (and truth one frame)
+        cfg = cfg.with_(origin=str(Origin()))
     fox = foxglove_address(args.foxglove)
     sigterm_as_interrupt()
     dims = args.sim_dims or cfg.dims

@@ -34,15 +34,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_run(path):
-    """(CUConfig, Nodes | None) of a recorded run, from its metadata and first /nodes; a log
-    without them (recorded by something else) gets the default configuration and nodes."""
+    """(CUConfig, Nodes | None) of a recorded run, from its metadata, first /origin and first
+    /nodes; a log without them (recorded by something else) gets the default configuration
+    and nodes. The origin is the recorded run's effective one (its metadata's `origin`, else its
+    `/origin`), so the replay places everything where the run did; "auto" if it had none."""
     from covert.types import Nodes
     meta = read_metadata(path)
     cu = dict(meta.get("cu", {}))  # a log from another writer (only /mavlink/in): the defaults
-    nodes = None
-    for m in read_log(path, topics=["/nodes"], order="file"):
-        nodes = Nodes.from_json(m.data)
-        break
+    nodes, origin = None, meta.get("origin")
+    for m in read_log(path, topics=["/nodes", "/origin"], order="file"):
+        if m.topic == "/nodes" and nodes is None:
+            nodes = Nodes.from_json(m.data)
+        elif m.topic == "/origin" and origin is None:
+            origin = m.data.get("origin")
+        if nodes is not None and origin is not None:
+            break
+    if origin:
+        cu["origin"] = origin
     return CUConfig.from_dict(cu), nodes
 
 

@@ -48,10 +48,14 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     nodes = g.add_mutually_exclusive_group()
     nodes.add_argument("--nodes", type=int, default=None, metavar="N",
                        help=f"N ground nodes uniform over the area (default {d.nodes_n})")
-    nodes.add_argument("--nodes-file", default=None, metavar="CSV", help="ground nodes from a CSV: id,e_m,n_m[,u_m]")
+    nodes.add_argument("--nodes-file", default=None, metavar="FILE",
+                       help="ground nodes from a CSV with id,e_m,n_m[,u_m] (ENU m) or [id,]lat,lon[,alt] columns, "
+                            "or GeoJSON points (lat/lon nodes are placed once the origin is known)")
     g.add_argument("--node-seed", type=int, default=None, help="seed of the uniform nodes (default 0)")
     g.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
-                   help=f"site origin (default {d.origin}); write --origin=LAT,... when LAT is negative")
+                   help="site origin, the south-west corner of the area (default auto: from the vehicle's "
+                        "HOME_POSITION, GPS_GLOBAL_ORIGIN or first valid fix, placed at the area's centre); "
+                        "write --origin=LAT,LON,ALT (with '=') when LAT is negative")
     g.add_argument("--publish", default=None, metavar="CONN",
                    help=publish_help or "send the power plans to udpout:HOST:PORT (default: do not publish)")
     g.add_argument("--key", default=None, metavar="FILE|PASSPHRASE", help="MAVLink2 signing key for published plans")
@@ -113,10 +117,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from covert.cu.sources import TruthListener, UdpMavlinkSource
+    from covert.cu.sources import TruthListener, UdpMavlinkSource, file_source, is_file_source
     from link.connection import check_connection_string
 
-    check_connection_string(args.source)
+    from_file = is_file_source(args.source)
+    if not from_file:
+        check_connection_string(args.source)
     sigterm_as_interrupt()
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
@@ -125,9 +131,6 @@ def run(args) -> int:
     log = check_log_path(Path(args.log) if args.log else default_log("run"))  # before anything runs
 
     def make_source():
-        if args.source.lower().endswith(".tlog"):  # a recorded stream: its own clock, as fast as possible
-            from covert.cu.sources import TlogSource
-            return TlogSource(args.source, cfg.rate_hz)
         truth = TruthListener(args.truth_in) if args.truth_in else None
         try:  # the clock starts with the stream: --duration counts from the first datagram
             return UdpMavlinkSource(args.source, cfg.rate_hz, cfg.time_scale, args.duration, truth=truth,
@@ -137,10 +140,14 @@ def run(args) -> int:
                 truth.close()
             raise
 
-    print(f"covert run: waiting for MAVLink on {args.source}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, "
-          f"{len(nodes)} nodes, log {log}" + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
+    # a recorded stream (tlog, ULog, MCAP): read (and refused, if it is none of them) before the
+    # CU starts; its own clock, as fast as possible
+    source = file_source(args.source, cfg.rate_hz, args.duration) if from_file else make_source
+    what = f"reading {args.source}" if from_file else f"waiting for MAVLink on {args.source}"
+    print(f"covert run: {what}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, {len(nodes)} nodes, log {log}"
+          + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
-    run_session(cfg, make_source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
+    run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
                 plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run",
                 foxglove=foxglove_address(args.foxglove))
     return 0
