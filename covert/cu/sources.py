@@ -258,6 +258,13 @@ class UdpMavlinkSource:
     def address(self):
         return self.receiver.address
 
+    def _admit(self, batch) -> list:
+        """The datagrams of one receive call on the source clock that the limiter lets through."""
+        if self.time_scale != 1.0:
+            batch = [Datagram(self.clock(d.t_ns), d.data, d.sender) for d in batch]
+        admit = self.limiter.admit
+        return [d for d in batch if admit(d.t_ns, len(d.data), d.sender, self._udp)]
+
     def ticks(self) -> Iterator[SourceTick]:
         period_wall_s = 1.0 / (self.rate_hz * self.time_scale)
         wall_start = time.monotonic()
@@ -278,21 +285,18 @@ class UdpMavlinkSource:
         while True:
             k += 1
             due = start + k * period_wall_s
-            got: list = first
+            got: list = self._admit(first)
             first = []
-            while True:
+            while True:  # each batch is bounded (limiter) as it arrives: a flood never piles up here
                 wait = due - time.monotonic()
-                got.extend(self.receiver.recv(max(0.0, wait)))
+                got.extend(self._admit(self.receiver.recv(max(0.0, wait))))
                 if wait <= 0:
                     break
             if time.monotonic() - due > period_wall_s:
                 self.stats["late_ticks"] += 1
                 start += (time.monotonic() - due)  # do not burst to catch up: re-anchor the schedule
             t_ns = self.clock()
-            dgs = tuple(Datagram(self.clock(d.t_ns), d.data, d.sender) for d in got) if self.time_scale != 1.0 \
-                else tuple(got)
-            admit = self.limiter.admit
-            dgs = tuple(d for d in dgs if admit(d.t_ns, len(d.data), d.sender, self._udp))
+            dgs = tuple(got)
             for k_, v in self.limiter.stats.items():
                 self.stats[f"input_{k_}"] = v
             truth = tuple(self.truth.drain(self.clock)) if self.truth is not None else ()
