@@ -333,11 +333,12 @@ def stuck_subscriber_cli(source_s: float = 40.0, speedup: float = 2.0) -> dict:
                 counts[ch.topic] += 1
                 if ch.topic == "/mavlink/out":
                     out_bytes += len(msg.data)
+        log_state = "read back"
     except Exception as e:  # a CU killed mid-run leaves an unfinished log: say so, keep the table
-        counts["unreadable: " + type(e).__name__] += 1
+        log_state = f"unreadable ({type(e).__name__})"
     latency = next((line.split("  ")[-1].strip() for line in out.splitlines() if "tick latency" in line), "?")
     return {"rc": rc, "wall_s": wall, "ticks": counts["/cu/stats"], "frames_out": counts["/mavlink/out"],
-            "out_bytes": out_bytes, "latency": latency, "connected": stuck is not None}
+            "out_bytes": out_bytes, "latency": latency, "connected": stuck is not None, "log": log_state}
 
 
 def future_signed_then_restart(n_after: int = 50) -> dict:
@@ -475,10 +476,11 @@ def hostile(args) -> None:
         ("reading subscriber: frames dropped / bytes got of sent", f"{h['reader_dropped']} / {h['reader_bytes']} of {h['bytes']}"),
         ("publisher stats queue_dropped", h["queue_dropped"]),
     ])
-    c = stuck_subscriber_cli(args.stuck_s + 10)
+    c = stuck_subscriber_cli(args.cli_stuck_s, 3.0)
     table(f"7a'. the same through the CLI: `covert run --publish tcpin:` (cv, 25 nodes) fed by `covert sim`, "
-          f"{args.stuck_s + 10:g} s of source at 2x, one subscriber that never reads", [
+          f"{args.cli_stuck_s:g} s of source at 3x, one subscriber that never reads", [
         ("exit status / wall time", f"{c['rc']} / {c['wall_s']:.1f} s (subscriber connected: {c['connected']})"),
+        ("MCAP log", c["log"]),
         ("ticks recorded (/cu/stats)", c["ticks"]),
         ("plan frames recorded (/mavlink/out)", f"{c['frames_out']} ({c['out_bytes'] / 1e6:.1f} MB)"),
         ("tick latency p50 / p99 (summary)", c["latency"]),
@@ -559,6 +561,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-hostile", action="store_true", help="leave out section 7 (issue 13)")
     ap.add_argument("--only-hostile", action="store_true", help="run only section 7 (issue 13)")
     ap.add_argument("--stuck-s", type=float, default=30.0, help="seconds of CU input with a stuck subscriber")
+    ap.add_argument("--cli-stuck-s", type=float, default=80.0,
+                    help="source seconds of `covert run` with a stuck subscriber (80: ~8 MB of plans, twice "
+                         "what a blocking send wedged at on the machine measured)")
     args = ap.parse_args(argv)
     if args.only_hostile:
         hostile(args)
