@@ -1,9 +1,12 @@
 """Benchmark the predictors: training time per method (from the shipped checkpoints, as measured
 by `covert train`) and forecast latency of one 10 s forecast (100 steps) from a TrackSet, for
-L = 4, 16, 64 UAVs. Learned models at L != 4 have no shipped checkpoint: their latency is measured
-on a freshly initialised model of the same recipe and size (weights do not change the cost).
+L = 4, 16, 64 UAVs. The any-L GKAE (`gkae`) and the guard (`guard`: gkae, ct, cv, hold scored per
+UAV) are the shipped ones at every L; the fixed-L learned models at L != 4 have no checkpoint:
+their latency is measured on a freshly initialised model of the same recipe and size (weights do
+not change the cost). --families adds the off-swarm table (predict.reproduce.families_table).
 
     python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1]
+                            [--families circles,figure_eights,waypoints,near_hover --family-runs 20]
 """
 from __future__ import annotations
 
@@ -13,22 +16,19 @@ import sys
 import time
 from pathlib import Path
 
-# bench/ holds scripts named like the packages (bench/link.py): keep it off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import numpy as np
-import torch
-
-from link.swarm import SwarmConfig, init_state, rollout
-from predict.checkpoint import read_checkpoint
-from predict.features import Normaliser
-from predict.learned import RECIPES, LearnedPredictor, build_model
-from predict.registry import LEARNED, default_checkpoint, get_predictor
-from predict.train import _model_config
-from tracking.types import Track, TrackSet
+def _fix_path() -> None:
+    """bench/ holds scripts named like the packages (bench/link.py): keep it off the import path."""
+    here = Path(__file__).resolve().parent
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != here]
+    sys.path.insert(0, str(here.parent))
 
 
 def _tracksets(L: int, n: int, seed: int = 5):
+    import numpy as np
+
+    from link.swarm import SwarmConfig, init_state, rollout
+    from tracking.types import Track, TrackSet
     cfg = SwarmConfig(n_uavs=L)
     p, v = rollout(cfg, init_state(cfg, [seed]), n + 100)
     return [TrackSet(k * 100_000_000, tuple(Track(i + 1, 0, p[0, 100 + k, i], v[0, 100 + k, i], np.eye(6), 10.0)
@@ -36,11 +36,19 @@ def _tracksets(L: int, n: int, seed: int = 5):
 
 
 def _predictor(name: str, L: int):
+    import numpy as np
+
+    from predict.features import Normaliser
+    from predict.learned import RECIPES, LearnedPredictor, build_model
+    from predict.registry import LEARNED, default_checkpoint, get_predictor
+    from predict.train import _model_config
     if name not in LEARNED:
         return get_predictor(name, L, 3)
     path = default_checkpoint(name, L, 3)
     if path.is_file():
         return get_predictor(name, L, 3)
+    if name not in RECIPES or RECIPES[name]["kind"] not in ("gkae", "rnn", "gru", "lstm", "bilstm", "lstm_ae"):
+        return None
     r = RECIPES[name]
     in_f = (2 if r["use_velocity"] else 1) * 3 * r["feat_steps"]
     kind, mcfg = _model_config(name, L, 3, in_f, 100)
@@ -53,9 +61,17 @@ def main() -> None:
     ap.add_argument("--uavs", default="4,16,64")
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--families", default=None, help="comma list of link.families for the off-swarm table")
+    ap.add_argument("--family-runs", type=int, default=20)
+    ap.add_argument("--family-uavs", type=int, default=4)
     args = ap.parse_args()
+    _fix_path()
+    import torch
+
+    from predict.checkpoint import read_checkpoint
+    from predict.registry import LEARNED, NAMES, default_checkpoint
     torch.set_num_threads(args.threads)
-    names = list(LEARNED) + ["cv", "ct", "oracle"]
+    names = list(LEARNED) + [n for n in ("guard", "cv", "ct", "oracle") if n in NAMES]
     print("Training time (shipped checkpoints, L=4, 3D, measured by `covert train`)")
     print(f"{'method':<16}{'epochs':>8}{'params':>9}{'train s':>10}{'s/epoch':>9}{'best val m2':>13}")
     for n in LEARNED:
@@ -75,6 +91,9 @@ def main() -> None:
         row = []
         for L in Ls:
             pr = _predictor(n, L)
+            if pr is None:
+                row.append(float("nan"))
+                continue
             for ts in sets[L][:10]:
                 pr.forecast(ts, 100, 0.1)
             dts = []
@@ -84,6 +103,11 @@ def main() -> None:
                 dts.append(time.perf_counter() - t0)
             row.append(1e3 * statistics.median(dts))
         print(f"{n:<16}" + "".join(f"{x:>10.3f}" for x in row))
+    if args.families:
+        from predict.reproduce import families_table, print_families
+        fams = [f.strip() for f in args.families.split(",") if f.strip()]
+        tab = families_table(fams, args.family_uavs, 3, 5.0, args.family_runs)
+        print_families(tab, args.family_uavs, 3, args.family_runs)
 
 
 if __name__ == "__main__":

@@ -152,7 +152,8 @@ class GKAE(nn.Module):
 #   -> SAGE layer 1 with edge messages: h_i = W_s x_i + mean_{j∈N(i)} φ([x_j, r_ij, |r_ij|]), ELU
 #   -> SAGE layer 2 (as DenseSAGE), ELU                                    h   (B, L, G)
 #   -> Koopman encoder per node: 3 FC layers, tanh                          z_i (B, L, M)
-#   -> one step: z_i' = K_self z_i + K_nbr mean_{j∈N(i)} z_j + K_pool mean_j z_j (graph at t)
+#   -> one step: z_i' = K_self z_i + K_nbr (mean_{j∈N(i)} z_j − z_i) + K_pool (mean_j z_j − z_i)
+#      (the graph held at t; a node without neighbours: mean_{N(i)} z = z_i)
 #   -> Koopman decoder per node: 3 FC layers, tanh; graph decoder as GKAE  y (B, H, L, out_dims)
 # Every weight is shared across nodes, so one set of weights serves any L (L = 1: no neighbours).
 # --------------------------------------------------------------------------------------------
@@ -200,7 +201,7 @@ class NodeGKAE(nn.Module):
         self.sage1 = EdgeSAGE(cfg.in_features, cfg.rel_dims, G)
         self.sage2 = DenseSAGE(G, G)
         self.koopman_encoder = _mlp([G, Hk, Hk, M], nn.Tanh)
-        self.K_self = nn.Parameter(torch.eye(M) * 0.9 + 0.01 * torch.randn(M, M))
+        self.K_self = nn.Parameter(torch.eye(M) + 0.01 * torch.randn(M, M))
         self.K_nbr = nn.Parameter(0.01 * torch.randn(M, M))
         self.K_pool = nn.Parameter(0.01 * torch.randn(M, M)) if cfg.pool else None
         self.koopman_decoder = _mlp([M, Hk, Hk, G], nn.Tanh)
@@ -210,24 +211,26 @@ class NodeGKAE(nn.Module):
         return F.elu(self.sage2(F.elu(self.sage1(x, a, r)), a))  # (B, L, G)
 
     def koopman_blocks(self) -> list[torch.Tensor]:
-        """[K_self, K_nbr(, K_pool)] scaled together so the sum of their spectral norms is <= 1:
-        the graph operator then has norm <= 1 (mean aggregation is an average), and its
-        100-step power stays bounded."""
+        """[K_self, K_nbr(, K_pool)], each scaled to spectral norm <= 1. The step is written on
+        differences, z_i' = K_self z_i + K_nbr (mean_{N(i)} z − z_i) + K_pool (mean z − z_i) (the
+        same operator family as the sum form, with K_self − K_nbr − K_pool for the sum form's
+        K_self), so a swarm in consensus moves by K_self alone and K_self ~ I (the init) keeps
+        the 100-step power bounded without damping it."""
         ks = [self.K_self, self.K_nbr] + ([self.K_pool] if self.K_pool is not None else [])
-        total = sum(torch.linalg.matrix_norm(k, 2) for k in ks)
-        scale = torch.clamp(total, min=1.0)
-        return [k / scale for k in ks]
+        return [k / torch.clamp(torch.linalg.matrix_norm(k, 2), min=1.0) for k in ks]
 
     def advance(self, z, a, n_steps: int, steps=None):
         """z (B, L, M), a (B, L, L) -> (B, n_steps + 1, L, M): the graph Koopman operator applied
         k = 0..n_steps times (the graph held at the one of time t); with `steps` (sorted, unique)
         only those k, (B, len(steps), L, M)."""
         ks = self.koopman_blocks()
-        an = a / a.sum(-1, keepdim=True).clamp(min=1.0)
+        deg = a.sum(-1)
+        an = a / deg.clamp(min=1.0)[..., None] + torch.diag_embed((deg == 0).to(a.dtype))  # isolated: itself
         B, L, M = z.shape
         if not torch.is_grad_enabled() and L * M <= 512:
             # inference on a small graph: one (L·M)² operator, one matmul per step
-            T = torch.einsum("bij,mn->bimjn", torch.eye(L).expand(B, L, L), ks[0].t())
+            Kd = ks[0] - ks[1] - (ks[2] if len(ks) > 2 else 0.0)
+            T = torch.einsum("bij,mn->bimjn", torch.eye(L).expand(B, L, L), Kd.t())
             T = T + torch.einsum("bij,mn->bjmin", an, ks[1].t())
             if len(ks) > 2:
                 T = T + torch.einsum("bij,mn->bimjn", torch.full((B, L, L), 1.0 / L), ks[2].t())
@@ -237,7 +240,7 @@ class NodeGKAE(nn.Module):
                 zs.append(torch.bmm(zs[-1], T))
             out = torch.cat(zs, 1).view(B, n_steps + 1, L, M)
             return out if steps is None else out[:, torch.as_tensor(steps)]
-        Kst, Knt = ks[0].t(), ks[1].t()
+        Kst, Knt = (ks[0] - ks[1] - (ks[2] if len(ks) > 2 else 0.0)).t(), ks[1].t()
         Kpt = ks[2].t() if len(ks) > 2 else None
         keep = None if steps is None else set(int(k) for k in steps)
         zk, zs = z, [z] if keep is None or 0 in keep else []

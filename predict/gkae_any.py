@@ -32,6 +32,7 @@ WINDOW_STEPS = 8
 EDGE_RADIUS_M = 500.0
 EDGE_SCALE_M = 500.0
 KIND = "gkae_node"
+K_LR_SCALE = 0.05  # learning rate of the Koopman blocks relative to the rest (see train_any)
 
 
 def features(hist_p, hist_v) -> np.ndarray:
@@ -156,10 +157,12 @@ def _targets(es, horizon_steps: int, dt: float) -> np.ndarray:
 
 def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, seed: int = 0,
               train_runs: int = 3000, windows_per_run: int = 8, sigma_m: float = 5.0, horizon_steps: int = 100,
-              nodes_per_batch: int = 2048, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
-              progress: bool = True, log=print) -> dict:
+              nodes_per_batch: int = 512, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
+              progress: bool = True, log=print, data_cache=None) -> dict:
     """Train the any-L GKAE; return its checkpoint dict (predict.checkpoint). Stops at `epochs` or
-    `minutes` (data generation included)."""
+    `minutes` (data generation included). data_cache: a pickle file for the simulated and
+    tracked data of these arguments (written when missing, read when present; the data are a
+    function of the arguments, so this only saves the simulation time on a rerun)."""
     from predict.checkpoint import FORMAT_VERSION
     if minutes <= 0 or epochs < 1:
         raise ValueError(f"minutes must be > 0 and epochs >= 1, got {minutes} and {epochs}")
@@ -167,8 +170,24 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     dt, H = 0.1, horizon_steps
-    sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train")
-    val = validation_sets(sigma_m, H, val_runs)
+    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, MIX, SWARM_SPEEDS_M_S, _GROUP_RUNS)
+    cached = None
+    if data_cache is not None:
+        import pickle
+        from pathlib import Path
+        if Path(data_cache).is_file():
+            with open(data_cache, "rb") as f:
+                cached = pickle.load(f)
+            if cached.get("key") != key:
+                raise ValueError(f"data cache {data_cache} was made for other arguments; delete it")
+    if cached is None:
+        sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train")
+        val = validation_sets(sigma_m, H, val_runs)
+        if data_cache is not None:
+            with open(data_cache, "wb") as f:
+                pickle.dump({"key": key, "sets": sets, "val": val}, f)
+    else:
+        sets, val = cached["sets"], cached["val"]
     log(f"data: {len(sets)} groups, {sum(len(s) * s.hist_p.shape[2] for s in sets)} node windows, "
         f"{time.monotonic() - t_start:.0f} s")
     feats = np.concatenate([features(s.hist_p, s.hist_v).reshape(-1, 45) for s in sets])
@@ -205,7 +224,12 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                         eps=out, rmse=np.sqrt(np.mean(sq, 0)))
         return score, out
 
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    # The Koopman blocks act 100 times in a row: at the MLPs' learning rate they overshoot and the
+    # model collapses to the zero correction (seen in training); they learn at K_LR_SCALE x lr.
+    k_params = [p for n, p in model.named_parameters() if n.startswith("K_")]
+    other = [p for n, p in model.named_parameters() if not n.startswith("K_")]
+    opt = torch.optim.Adam([{"params": other, "lr": lr, "scale": 1.0}, {"params": k_params, "lr": lr * K_LR_SCALE,
+                                                                       "scale": K_LR_SCALE}])
     secs = max(1.0, minutes * 60.0 - (time.monotonic() - t_start) - 5.0)
     t0, ep, stride = time.monotonic(), 0, 5
     g_rot = torch.Generator().manual_seed(seed + 99)
@@ -220,7 +244,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         for gi, idx in order:
             frac = min(1.0, (time.monotonic() - t0) / secs)
             for g in opt.param_groups:
-                g["lr"] = lr * (0.03 + 0.97 * 0.5 * (1 + np.cos(np.pi * frac)))
+                g["lr"] = g["scale"] * lr * (0.03 + 0.97 * 0.5 * (1 + np.cos(np.pi * frac)))
             x, a, r, y = (t[torch.from_numpy(idx)] for t in groups[gi])
             steps = np.concatenate([[0], np.arange(1 + rng.integers(stride), H + 1, stride)])
             th = torch.rand(x.shape[0], generator=g_rot) * (2 * np.pi)
@@ -261,7 +285,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         "params": int(sum(p.numel() for p in model.parameters())),
         "features": {"translation_invariant": True, "augment": "rotation about z"},
         "training": {"minutes": float(minutes), "epochs_asked": int(epochs), "nodes_per_batch": nodes_per_batch,
-                     "lr": lr, "phases": [0.0, 0.0, 1.0], "end_to_end": True},
+                     "lr": lr, "k_lr_scale": K_LR_SCALE, "phases": [0.0, 0.0, 1.0], "end_to_end": True},
     }
 
 

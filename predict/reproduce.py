@@ -32,6 +32,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--retrain", action="store_true", help="train missing (or all) learned methods afresh")
     parser.add_argument("--retrain-minutes", type=float, default=3.0, help="budget per retrained method")
     parser.add_argument("--checkpoint-dir", default=None, help="where --retrain writes (default: PLOTS/checkpoints or ./checkpoints)")
+    parser.add_argument("--families", default=None,
+                        help="also the off-swarm table: comma list of link.families (e.g. circles,figure_eights,"
+                             "waypoints,near_hover,loiter,swarm), streamed through the guard")
+    parser.add_argument("--family-uavs", type=int, default=4, help="vehicles per family run (default 4)")
+    parser.add_argument("--family-runs", type=int, default=20, help="held-out runs per family (seeds 20000+)")
+    parser.add_argument("--family-seconds", type=float, default=80.0, help="length of each family run, s")
 
 
 def _parse_uavs(s: str) -> list[int]:
@@ -133,6 +139,50 @@ def _plots(res, by_L, test, preds, dims, outdir):
     fig.tight_layout(); fig.savefig(outdir / "trajectories_3d.png", dpi=120); plt.close(fig)  # noqa: E702
 
 
+def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, seconds: float = 80.0,
+                   eval_from_s: float = 20.0) -> dict:
+    """The off-swarm table: each family's held-out runs (link.families seeds 20000+), tracked as
+    the CU tracks, streamed tick by tick through the guard (predict.guard: gkae where it exists,
+    ct, cv, hold); every candidate and the served forecast scored at t0 = 20, 21, ... s.
+    Returns {family: {name: {eps_mean_m2, ci95_m2}}, "served_share": ..., "n": ...}."""
+    from link.families import FAMILIES, family_batch
+    from predict.data import family_seeds
+    from predict.guard import guarded, replay_runs
+    from predict.metrics import eps_mean_m2
+    from tracking.batch import track_runs
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"unknown families {unknown}; expected some of {', '.join(FAMILIES)}")
+    model = get_predictor("gkae", n_uavs, dims) if "gkae" in available(n_uavs, dims) else None
+    out = {}
+    for fam in families:
+        seeds = family_seeds("test", runs)
+        _, p, _ = family_batch(fam, seeds, n_uavs, seconds, 0.1, dims)
+        tr = track_runs(p, 0.1, sigma, int(seeds[0]) * 31 + 11)
+        r = replay_runs(guarded(model, dims=dims), p, tr.p_enu_m, tr.v_enu_m_s, 0.1, 100, eval_from_s)
+        row = {}
+        for name, e in r["eps"].items():
+            per_run = np.asarray(eps_mean_m2(e, 0.1)).reshape(runs, -1).mean(1)
+            row[name] = {"eps_mean_m2": float(per_run.mean()),
+                         "ci95_m2": float(1.96 * per_run.std(ddof=1) / np.sqrt(runs)) if runs > 1 else 0.0}
+        row["served_share"] = r["served_share"]
+        row["n_forecasts"] = int(len(r["eps"]["served"]))
+        out[fam] = row
+    return out
+
+
+def print_families(tab: dict, n_uavs: int, dims: int, runs: int) -> None:
+    print(f"\nOff-swarm families: L={n_uavs}, {dims}D, tracked sigma=5 m, {runs} held-out runs each, "
+          "forecasts at t0 = 20, 21, ... s, eps_mean m2 (served: the guard)")
+    cols = [c for c in ("gkae", "ct", "cv", "hold", "served") if any(c in r for r in tab.values())]
+    print(f"{'family':<15}" + "".join(f"{c:>9}" for c in cols) + f"{'served/best trivial':>21}  served share")
+    for fam, r in tab.items():
+        triv = min(r["cv"]["eps_mean_m2"], r["hold"]["eps_mean_m2"])
+        share = " ".join(f"{k} {v:.2f}" for k, v in r["served_share"].items() if v > 0.005)
+        print(f"{fam:<15}" + "".join(f"{r[c]['eps_mean_m2']:>9.0f}" for c in cols)
+              + f"{r['served']['eps_mean_m2'] / triv:>21.2f}  {share}")
+
+
 def run(args) -> int:
     Ls = _parse_uavs(args.uavs)
     if args.runs < 2:
@@ -149,7 +199,7 @@ def run(args) -> int:
     for L in Ls:
         if L == L_main:
             continue
-        m = {"gkae", "cv", "oracle"} & (methods or {"gkae", "cv", "oracle"})
+        m = {"gkae", "ct", "cv", "oracle"} & (methods or {"gkae", "ct", "cv", "oracle"})
         by_L[L], _, _ = evaluate(L, args.dims, args.sigma, args.runs, args.seed, m, args, ckpt_dir)
         print(f"L={L}: " + ", ".join(f"{k} {v['eps_mean_m2']:.0f} m2" for k, v in by_L[L].items()))
     out = {"dims": args.dims, "n_uavs": L_main, "sigma_m": args.sigma, "runs": args.runs, "seed": args.seed,
@@ -157,6 +207,13 @@ def run(args) -> int:
            "available": available(L_main, args.dims), "methods": res,
            "by_uavs": {str(L): {k: {"eps_mean_m2": v["eps_mean_m2"], "ci95_m2": v["ci95_m2"]} for k, v in r.items()}
                        for L, r in by_L.items()}}
+    if args.families:
+        fams = [f.strip() for f in args.families.split(",") if f.strip()]
+        out["families"] = families_table(fams, args.family_uavs, args.dims, args.sigma, args.family_runs,
+                                         args.family_seconds)
+        out["families_setup"] = {"n_uavs": args.family_uavs, "runs": args.family_runs, "seconds": args.family_seconds,
+                                 "seeds": "link.families 20000+", "eval_from_s": 20.0}
+        print_families(out["families"], args.family_uavs, args.dims, args.family_runs)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))
