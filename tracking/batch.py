@@ -23,8 +23,9 @@ class TrackedRuns:
 
     p_enu_m, v_enu_m_s: (B, T, L, 3), ENU m and m/s. cov: (B, T, L, 6, 6) over [p, v], or None
     when not asked for. z_enu_m: (B, T, L, 3) the noisy measurements fed to the filters.
-    mode_prob: (B, T, L, M) IMM mode probabilities [free, +turn, -turn] and, swarm-aware (M = 4),
-    steered (1/M each during start-up).
+    mode_prob: (B, T, L, M) IMM mode probabilities [free, +turn, -turn], then steered
+    (swarm-aware) and agile (maneuver_mode) (1/M each during start-up). zv_enu_m_s:
+    (B, T, L, 3) the noisy reported velocities fed to the filters (None: positions only).
     """
 
     p_enu_m: np.ndarray
@@ -32,6 +33,7 @@ class TrackedRuns:
     cov: np.ndarray | None
     z_enu_m: np.ndarray
     mode_prob: np.ndarray
+    zv_enu_m_s: np.ndarray | None = None
 
 
 def _check(p_true, dt_s, sigma_m):
@@ -107,4 +109,4 @@ def track_runs(p_true, dt_s: float, sigma_m: float, seed: int, cfg: TrackerConfi
         out_mu[:, k] = m.reshape(B, L, M)
         if out_cov is not None:
             out_cov[:, k] = C.reshape(B, L, 6, 6)
-    return TrackedRuns(out_pv[..., :3], out_pv[..., 3:], out_cov, z_all, out_mu)
+    return TrackedRuns(out_pv[..., :3], out_pv[..., 3:], out_cov, z_all, out_mu, vz_all)

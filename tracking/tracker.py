@@ -62,7 +62,8 @@ class _TrackRec:
     n_reports: int = 1
     confirmed: bool = True
     steps_seen: list = field(default_factory=list)   # anonymous: hit (1) / miss (0) per step
-    rejected: list = field(default_factory=list)     # identified: consecutive rejected (t_ns, z) since the last accepted
+    rejected: list = field(default_factory=list)     # identified: the last rejected (t_ns, z) since the last accepted ...
+    rejected_since: int = -1                         # ... and the time of the first of them (-1: none)
 
 
 class KalmanTracker:
@@ -136,6 +137,7 @@ class KalmanTracker:
             if ok:
                 r.last_ns, r.n_reports = t, r.n_reports + 1
                 r.rejected.clear()
+                r.rejected_since = -1
         self.stats["updates"] += int(res.accepted.sum())
         return res.accepted
 
@@ -159,13 +161,16 @@ class KalmanTracker:
     def _reject(self, rec: _TrackRec, t: int, z, reason: str) -> None:
         self.stats["rejected"] += 1
         self.stats["rejected_" + reason] += 1
+        if not rec.rejected:
+            rec.rejected_since = t
+        rec.rejected_since = min(rec.rejected_since, t)
         rec.rejected.append((t, z))
         del rec.rejected[:-self.cfg.reacquire_reports]
 
     def _reacquire(self, uav: int, rec: _TrackRec, v) -> bool:
         """Restart the track at its rejected reports when they agree with each other."""
         cfg, rej = self.cfg, rec.rejected
-        if len(rej) < cfg.reacquire_reports or (rej[-1][0] - rej[0][0]) * 1e-9 < cfg.reacquire_min_s:
+        if len(rej) < cfg.reacquire_reports or (rej[-1][0] - rec.rejected_since) * 1e-9 < cfg.reacquire_min_s:
             return False
         slack = 4.0 * math.sqrt(6.0) * cfg.sigma_m
         for (t0, z0), (t1, z1) in zip(rej[:-1], rej[1:]):
