@@ -26,6 +26,8 @@ Step k (0-based, k = first_step + j for the frame's j-th level) is the limit ove
 [issue + t0_offset + k·dt, issue + t0_offset + (k+1)·dt). Level code c: 0 = do not transmit
 (0 W); 1..65535 = 10^((c/100 − 150 − 30)/10) W, i.e. −149.99 .. +505.35 dBm in 0.01 dB steps. The
 encoder rounds *down*, so a decoded limit is never above the one computed (≤ 0.23 % below it).
+The code space reaches far past any radio (65535 decodes to 3.4e47 W): a node clamps every
+limit to its own maximum (`covert node --max-w`, default the paper's P_max = 20 W).
 """
 from __future__ import annotations
 
