@@ -48,6 +48,7 @@ from covert.types import PowerPlan
 from link.codec import Decoder
 from link.connection import Datagram
 from link.faults import MUTATIONS, frame_pool, marker_frame, mutate
+from link.geodesy import Origin
 from link.signing import key_from_passphrase
 
 T0 = 1_765_000_000_000_000_000
@@ -100,7 +101,7 @@ def fuzz_cu(n: int, seed: int, every: int, per_tick: int = 200) -> dict:
     from covert.cu.sinks import McapSink
     from link.mcap_io import McapRecorder, read_log
 
-    cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0))
+    cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0, origin=str(Origin())))
     path = os.path.join(tempfile.mkdtemp(prefix="faults-"), "fuzz.mcap")
     escaped, sent_markers, n_dg, ticks = 0, 0, 0, 0
     batch: list[Datagram] = []
@@ -266,7 +267,7 @@ def stuck_subscriber(duration_s: float = 30.0, n_nodes: int = 25) -> dict:
 
     th = threading.Thread(target=read, daemon=True)
     th.start()
-    cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=n_nodes),
+    cu = CentralUnit.from_config(CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=n_nodes, origin=str(Origin())),
                                  Nodes.uniform(n_nodes, 500.0, 0), publisher=pub)
     took: list[float] = []
 
@@ -302,7 +303,7 @@ def stuck_subscriber_cli(source_s: float = 40.0, speedup: float = 2.0) -> dict:
     d = tempfile.mkdtemp(prefix="faults-stuck-")
     log = os.path.join(d, "cu.mcap")
     cu = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "run", "--source", f"udpin:127.0.0.1:{src}",
-                           "--publish", f"tcpin:127.0.0.1:{pub_port}", "--key", "bench-cu", "--predictor", "cv",
+                           "--publish", f"tcpin:127.0.0.1:{pub_port}", "--passphrase", "bench-cu", "--predictor", "cv",
                            "--duration", str(source_s), "--speedup", str(speedup), "--log", log, "--no-plot",
                            "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     stuck = None
@@ -391,7 +392,7 @@ def clock_behind(ahead_s: float, run_s: float = 4.0) -> dict:
     status = [e for e in events if e["event"] == "status"]
     return {"ahead_s": ahead_s, "active_pct": 100.0 * active_ns / max(1, t_stop - t_start),
             "reason_before": before[-1] if before else "-",
-            "plans_held": status[0]["plans_held"] if status else -1}
+            "plans_held": status[0].get("plans_held", "-") if status else "-"}
 
 
 def stepped_back_restart() -> dict:
@@ -527,7 +528,8 @@ def cu_scenarios(duration_s: float, publish: str | None = None, scenarios=None) 
     from covert.types import Nodes
     from link.faults import Scenario, run_scenario
 
-    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, publish=publish, key="bench" if publish else None)
+    cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, publish=publish, passphrase="bench" if publish else None,
+                   origin=str(Origin()))  # the scenarios' site (link.faults encodes about it)
     rows = []
     for d in tqdm(SCENARIOS if scenarios is None else scenarios, desc="CU fault scenarios", leave=False):
         sc = Scenario(duration_s=duration_s, **d)
