@@ -29,7 +29,7 @@ import numpy as np
 from covert.detection import detected, grid_steps, power_fraction
 from covert.power import safe_power_w
 from link.geodesy import EnuFrame, Origin
-from predict.metrics import eps_by_step_m2, eps_mean_m2
+from predict.metrics import eps_by_step_m2, eps_mean_m2, whole_second_steps
 
 REF_MAX_GAP_S = 0.5  # frames (truth, tracks) further apart than this are not interpolated across
 FIX_MAX_GAP_S = 1.5  # a vehicle's reports further apart than this are not interpolated across
@@ -251,6 +251,7 @@ class Scorer:
         self.eps_n = 0
         self.eps_by_step: np.ndarray | None = None
         self.eps_by_step_n = 0
+        self.eps_dt_s: float | None = None  # the forecasts' step, for saying which Δt ε_mean averages
         self.det_01 = 0
         self.det_1s = 0
         self.det_n = 0
@@ -324,6 +325,7 @@ class Scorer:
         self.eps_n += 1
         if self.eps_by_step is None or len(self.eps_by_step) != H:
             self.eps_by_step, self.eps_by_step_n = np.zeros(H), 0
+        self.eps_dt_s = dt_s
         self.eps_by_step += e
         self.eps_by_step_n += 1
 
@@ -363,6 +365,8 @@ class Scorer:
             "pdet_ticks": self.det_n,
             "power_fraction": self.frac_sum / self.frac_n if self.frac_n else None,
             "unscored": self.unscored,
+            "eps_whole_s": None if self.eps_by_step is None or self.eps_dt_s is None else
+            [float((i + 1) * self.eps_dt_s) for i in whole_second_steps(len(self.eps_by_step), self.eps_dt_s)],
             "eps_by_step_m2": None if self.eps_by_step is None or not self.eps_by_step_n else
             (self.eps_by_step / self.eps_by_step_n).round(3).tolist(),
         }

@@ -320,6 +320,14 @@ def _fmt(v, spec="") -> str:
     return format(v, spec) if spec else str(v)
 
 
+def _eps_span(s: dict) -> str:
+    """Which Δt ε_mean averages: the whole seconds of the horizon (predict.metrics.eps_mean_m2)."""
+    w = s.get("eps_whole_s")
+    if not w:
+        return "dt = 1..10 s" if w is None else "every step: horizon under 1 s"
+    return f"dt = {w[0]:g}..{w[-1]:g} s" if len(w) > 1 else f"dt = {w[0]:g} s"
+
+
 def _frame_rows(s: dict) -> list[tuple[str, str]]:
     rows = [("frames in / decoded / rejected", f"{s.get('frames_in')} datagrams / {_fmt(s.get('frames_decoded'))} "
              f"MAVLink frames / {_fmt(s.get('rejected'))} junk regions ({_fmt(s.get('rejected_bytes'))} bytes), "
@@ -355,7 +363,7 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
         ("UAVs tracked (end / max / ids)", f"{s.get('uavs_tracked')} / {s.get('uavs_tracked_max')} / {s.get('uav_ids')}"),
         ("scored against", note),
         (f"tracking RMSE vs {ref}", f"{_fmt(s.get('tracking_rmse_m'), '.2f')} m"),
-        (f"forecast error eps_mean (dt = 1..10 s) vs {ref}",
+        (f"forecast error eps_mean ({_eps_span(s)}) vs {ref}",
          f"{_fmt(s.get('eps_mean_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
         (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over "
          f"{s.get('pdet_ticks')} plans" + (f" ({s['unscored']} forecasts/plans never covered)" if s.get("unscored")

@@ -112,7 +112,7 @@ def test_eps_mean_is_the_papers_whole_seconds_in_both_places():
     assert res["reference"] == "truth"
     assert res["eps_mean_m2"] == pytest.approx(EPS_EXPECTED, rel=1e-6)
     assert len(res["eps_by_step_m2"]) == H and res["eps_by_step_m2"][-1] == pytest.approx(64.0, rel=1e-4)
-    assert "eps_mean (dt = 1..10 s)" in format_table(res)
+    assert res["eps_whole_s"] == [1.0, 2.0] and "eps_mean (dt = 1..2 s)" in format_table(res)
 
 
 def test_scored_against_truth_when_the_stream_has_it():
