@@ -7,8 +7,11 @@ The CU's per-tick chain without the network: simulated truth -> radar model (σ 
 KalmanTracker -> predictor (the per-tick `forecast` the live loop uses) -> allocator, every plan
 scored against the vehicles' true positions over its 10 s horizon on the 0.1 s grid
 (covert.detection). Cases, L = 4 UAVs, 25 uniform nodes per run (drawn from the run's seed):
-- swarm: held-out test seeds of the training swarm (predict.data.split_seeds("test"));
-- circles, figure_eights: link.families on its held-out seeds (20000+);
+- swarm: held-out test seeds of the training swarm (predict.data.split_seeds("test"), from the
+  500th on);
+- circles, figure_eights: link.families on its held-out seeds (from 20500 on; the online
+  learner's two settings, bias_ewma and lr, were chosen looking at runs 20010-20011 and test
+  seeds 100-101, so the table's runs were never looked at before);
 - stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
   45 s at --seconds 90) while the UAVs fly on.
 Allocators, each inside covert.failsafe.FailSafeAllocator (as the CU runs them; expect_uavs = 4,
@@ -63,19 +66,19 @@ def truth(case: str, i: int, seconds: float):
         from link.swarm import SwarmConfig, init_state, rollout
         from predict.data import split_seeds
 
-        seed = int(split_seeds("test", 500, 0)[100 + i])
+        seed = int(split_seeds("test", 1000, 0)[500 + i])
         cfg = SwarmConfig(n_uavs=L)
         p, v = rollout(cfg, init_state(cfg, [seed]), n)
         return seed, p[0], v[0]
     from link.families import HELD_OUT_SEEDS, family_runs
 
-    seed = HELD_OUT_SEEDS[0] + 10 + i
+    seed = HELD_OUT_SEEDS[0] + 500 + i
     _, p, v = family_runs(case, n_uavs=L, duration_s=n * DT, dt_s=DT, seed=seed, dims=3)
     return seed, p, v
 
 
 def simulate(p, v, heard, predictor: str, seed: int):
-    """Per tick (t_ns, tracks, forecast, true safe power (N, H)) and the nodes, for one run."""
+    """Per tick (t_ns, tracks, forecast, true safe power (N, H), the radar's reports) and the nodes."""
     from predict.registry import get_predictor
     from tracking.radar import RadarConfig, RadarModel, truth_reports
     from tracking.tracker import KalmanTracker, TrackerConfig
@@ -87,18 +90,22 @@ def simulate(p, v, heard, predictor: str, seed: int):
     for i in range(p.shape[0] - H):
         t_ns = T0_NS + i * 10**8
         reps = truth_reports(t_ns, p[i], v[i]) if heard[i] else []
-        tracks = tracker.step(t_ns, radar.observe(t_ns, reps))
+        observed = radar.observe(t_ns, reps)
+        tracks = tracker.step(t_ns, observed)
         fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)
         true_w = safe_power_w(nodes.p_enu_m, np.swapaxes(p[i + 1:i + 1 + H], 0, 1))
-        out.append((t_ns, tracks, fc, true_w))
+        out.append((t_ns, tracks, fc, true_w, observed))
     return out, nodes
 
 
-def score(ticks, nodes, allocator):
-    """Per tick: detected (bool), used fraction, blind (bool), online α and learner's miss rate."""
+def score(ticks, nodes, allocator, reports: bool = True):
+    """Per tick: detected (bool), used fraction, blind (bool), online α and learner's miss rate.
+    reports: hand the online learner the radar's reports as well as the tracks (as the CU does)."""
     rows = []
-    for t_ns, tracks, fc, true_w in ticks:
-        if hasattr(allocator, "observe"):
+    for t_ns, tracks, fc, true_w, observed in ticks:
+        if getattr(allocator, "observes_reports", False) and reports:
+            allocator.observe(t_ns, tracks, observed)
+        elif hasattr(allocator, "observe"):
             allocator.observe(t_ns, tracks)
         if hasattr(allocator, "allocate_tick"):
             plan = allocator.allocate_tick(t_ns, tracks, fc, nodes)
@@ -116,7 +123,8 @@ def allocators(margin: Margin, case: str):
     wrap = lambda a: FailSafeAllocator(a, expect_uavs=L)  # noqa: E731
     out = {"fixed λ=0.6": lambda: wrap(FixedLambdaAllocator(0.6)),
            "adaptive": lambda: wrap(AdaptiveAllocator(margin)),
-           "adaptive-online": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01))}
+           "adaptive-online": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01)),
+           "adaptive-online, tracks only": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01))}
     if case == "stall":
         out["adaptive, no fail-safe"] = lambda: AdaptiveAllocator(margin)
     return out
@@ -187,7 +195,7 @@ def main() -> int:
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
             ticks, nodes = simulate(p, v, heard, args.predictor, seed)
             for name, make in allocators(margin, case).items():
-                rows = score(ticks, nodes, make())
+                rows = score(ticks, nodes, make(), reports="tracks only" not in name)
                 res.setdefault(name, []).extend(rows)
                 alphas.setdefault(name, []).append(rows[-1][3])
                 if name == "adaptive-online" and case == plot_case and i == 0:

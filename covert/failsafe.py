@@ -189,10 +189,18 @@ class FailSafeAllocator:
         return safe_minimum_w(nodes, self.min_alt_m, self.p_max_w, self.p_det_w, self.eta)
 
     # --- the verbs ----------------------------------------------------------------------------
-    def observe(self, t_ns: int, tracks) -> None:
-        """Pass the tick's tracks to an inner allocator that learns from them (covert.online)."""
+    @property
+    def observes_reports(self) -> bool:
+        return bool(getattr(self.inner, "observes_reports", False))
+
+    def observe(self, t_ns: int, tracks, reports=None) -> None:
+        """Pass the tick's tracks (and position reports) to an inner allocator that learns from
+        them (covert.online)."""
         if hasattr(self.inner, "observe"):
-            self.inner.observe(t_ns, tracks)
+            if self.observes_reports:
+                self.inner.observe(t_ns, tracks, reports)
+            else:
+                self.inner.observe(t_ns, tracks)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
         """The one-verb Allocator form: without the tracks nothing is known to be heard, so the

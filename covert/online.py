@@ -73,22 +73,45 @@ def _fresh_positions(tracks, t_ns: int, stale_after_s: float) -> dict[int, np.nd
     return out
 
 
+def _report_positions(reports, t_ns: int, max_age_s: float) -> dict[int, np.ndarray]:
+    """The latest position report of each identified UAV received within max_age_s before t_ns,
+    carried to t_ns along its own reported velocity (when finite)."""
+    out: dict[int, tuple[int, np.ndarray]] = {}
+    for r in reports or ():
+        sysid, t_r = int(getattr(r, "sysid", 0)), int(getattr(r, "t_ns", 0))
+        if sysid < 1 or not 0 <= (t_ns - t_r) * 1e-9 <= max_age_s:
+            continue
+        p = np.asarray(r.p_enu_m, float).reshape(3)
+        v = np.asarray(getattr(r, "v_enu_m_s", np.zeros(3)), float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            continue
+        if np.all(np.isfinite(v)):
+            p = p + v * (t_ns - t_r) * 1e-9
+        if sysid not in out or t_r >= out[sysid][0]:
+            out[sysid] = (t_r, p)
+    return {u: p for u, (_, p) in out.items()}
+
+
 class OnlineMargin:
     """The online learner (module docstring). base: the warm start (Margin); target: the plans'
     detection rate to hold; lr: η of log α; lr_shape: η_s of the per-step shape (0: shape fixed);
-    quantile: q of the shape (default the base's, else 0.9); alpha_range: (lo, hi) factors on the base α that α stays within."""
+    quantile: q of the shape (default the base's, at most 0.995, else 0.9); alpha_range: (lo, hi)
+    factors on the base α that α stays within; bias_ewma: weight of the newest (report − track)
+    offset in its running mean (1: the report itself is the truth)."""
 
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.1, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
-                 stale_after_s: float = 0.5, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+                 stale_after_s: float = 0.5, bias_ewma: float = 0.2, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
-        q = base.quantile if quantile is None else quantile
-        q = 0.9 if q is None else float(q)
+        q = quantile
+        if q is None:  # the base's shape quantile; 1.0 (the largest error) cannot be tracked online
+            q = 0.9 if base.quantile is None else min(float(base.quantile), 0.995)
         checks = [(0 < target < 1, f"target must be in (0, 1), got {target}"),
                   (lr > 0 and lr_shape >= 0, f"lr must be > 0 and lr_shape >= 0, got {lr}, {lr_shape}"),
                   (0 < q < 1, f"quantile must be in (0, 1), got {q}"),
-                  (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}")]
+                  (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}"),
+                  (0 < bias_ewma <= 1, f"bias_ewma must be in (0, 1], got {bias_ewma}")]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -105,6 +128,8 @@ class OnlineMargin:
         self.missed = 0
         self.skipped = 0  # plans not learned from: made from tracks not yet confirmed, or coasting
         self._trusted: set[int] = set()
+        self._bias: dict[int, np.ndarray] = {}
+        self.bias_ewma = float(bias_ewma)
 
     @property
     def alpha(self) -> float:
@@ -177,11 +202,35 @@ class OnlineMargin:
         self.missed += int(err)
         self.log_alpha = float(np.clip(self.log_alpha + self.lr * (float(err) - self.target), *self.log_range))
 
-    def observe(self, t_ns: int, tracks) -> None:
-        """Score every pending plan's step that falls on t_ns against this tick's fresh tracks."""
+    def _truth(self, fresh: dict, reported: dict) -> dict:
+        """Where each UAV is now: its fresh track corrected by the running mean of (report −
+        track), which is the tracker's lag plus report noise averaged down (EWMA, `bias_ewma`);
+        the report alone for a UAV without a fresh track; the track alone without reports."""
+        out = dict(fresh)
+        for u, y in reported.items():
+            if u in fresh:
+                b = self._bias.get(u)
+                d = y - fresh[u]
+                b = d if b is None else b + self.bias_ewma * (d - b)
+                self._bias[u] = b
+                out[u] = fresh[u] + b
+            else:
+                out[u] = y
+        for u in [u for u in self._bias if u not in fresh]:
+            del self._bias[u]  # a restarted track has its own lag
+        return out
+
+    def observe(self, t_ns: int, tracks, reports=None) -> None:
+        """Score every pending plan's step that falls on t_ns against where the UAVs are seen now:
+        with this tick's position reports (what the tracker was fed, e.g. Tick.observed), the fresh
+        tracks corrected by their running offset from the reports (`_truth`); else the fresh
+        confirmed tracks. The reports matter: a tracker that lags a manoeuvre it does not model
+        is off by about the same amount at the forecast's start and in its later estimates, so
+        scoring against tracks alone cannot see that error."""
         t_ns = int(t_ns)
-        truth = _fresh_positions(tracks, t_ns, self.stale_after_s)
-        self._trusted = set(truth)
+        fresh = _fresh_positions(tracks, t_ns, self.stale_after_s)
+        self._trusted = set(fresh)
+        truth = self._truth(fresh, _report_positions(reports, t_ns, self.base.dt_s))
         dt_ns = self.base.dt_s * 1e9
         groups: dict[tuple, list] = {}
         for p in self.pending:
@@ -242,8 +291,10 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
         assert self.online is not None  # set in __post_init__
         return self.online
 
-    def observe(self, t_ns: int, tracks) -> None:
-        self._learner().observe(t_ns, tracks)
+    observes_reports = True  # the loop may pass the tick's position reports to observe
+
+    def observe(self, t_ns: int, tracks, reports=None) -> None:
+        self._learner().observe(t_ns, tracks, reports)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
         ol = self._learner()

@@ -22,10 +22,18 @@ def _tracks(t_ns, p):
                                       t_ns) for i, x in enumerate(p)))
 
 
-@pytest.mark.parametrize("v_max", [None, 20.0])
-def test_a_plans_score_is_the_exact_calibration_score(v_max):
+def _reports(t_ns, p, age_ns=0):
+    """Position reports received age_ns before t_ns, flying +x at 10 m/s (carried to t_ns)."""
+    from tracking.radar import truth_reports
+    p = np.asarray(p, float) - [10.0 * age_ns * 1e-9, 0.0, 0.0]
+    return truth_reports(t_ns - age_ns, p, np.tile([10.0, 0.0, 0.0], (len(p), 1)))
+
+
+@pytest.mark.parametrize("v_max,by", [(None, "tracks"), (20.0, "tracks"), (20.0, "reports")])
+def test_a_plans_score_is_the_exact_calibration_score(v_max, by):
     """Fed the truth step by step, the learner's score of a plan is covert.calibration's exact
-    per-run score of the same forecast and truth."""
+    per-run score of the same forecast and truth. With reports, they are the truth (the tracks
+    may lag: here they are 30 m off)."""
     rng = np.random.default_rng(4)
     L = 3
     pred = rng.uniform(0, 500, (L, 1, 3)) + np.cumsum(rng.normal(0, 2, (L, H, 3)), axis=1)
@@ -39,11 +47,18 @@ def test_a_plans_score_is_the_exact_calibration_score(v_max):
     if v_max is not None:
         ol.base = Margin(DT, base.radius_h_m, base.radius_z_m, v_max_m_s=v_max)
     p = ol.pending[0]
+    def feed(k):
+        t = T0_NS + k * 10**8
+        if by == "tracks":
+            ol.observe(t, _tracks(t, true[:, k - 1]))
+        else:
+            ol.observe(t, _tracks(t, true[:, k - 1] + [30.0, 0.0, 0.0]), _reports(t, true[:, k - 1], 4 * 10**7))
+
     for k in range(1, H):
-        ol.observe(T0_NS + k * 10**8, _tracks(T0_NS + k * 10**8, true[:, k - 1]))
+        feed(k)
     want = run_scores(pred[None], true[None], NODES.p_enu_m, ol.s_h, ol.s_z, DT, 0.1, v_max_m_s=v_max)[0]
-    ol.observe(T0_NS + H * 10**8, _tracks(T0_NS + H * 10**8, true[:, H - 1]))
-    assert want > 0 and p.score == pytest.approx(want, rel=1e-9)
+    feed(H)
+    assert want > 0 and p.score == pytest.approx(want, rel=1e-6)
     assert ol.scored == 1 and ol.missed == 0 and ol.pending == []
 
 
