@@ -286,7 +286,7 @@ def test_a_node_clock_behind_the_cu_stays_active_and_clamps_to_max_w(tmp_path):
     starts in the node's future, so it needs the plans of the last 0.45 s (before: it kept 4,
     0% active, said `expired`). The levels are 1e30 W (code 65535): applied as --max-w."""
     port = free_udp_port()
-    proc, log = run_node(tmp_path, port, "--max-w", "0.5", "--quiet-s", "0.5", duration=3.0)
+    proc, log = run_node(tmp_path, port, "--max-w", "0.5", "--quiet-s", "1.0", duration=3.6)
     ahead = 0.45
     try:
         pub = PowerPublisher(f"udpout:127.0.0.1:{port}", KEY, clock=lambda: time.time() + ahead)
