@@ -210,8 +210,15 @@ class FixRef:
         return True
 
     def ready_ns(self) -> int | None:
-        """Scoring may use the reference up to this time: a UAV still reporting has a report after it."""
-        return None if self.latest_ns is None else self.latest_ns - int(self.max_gap_s * 1e9)
+        """Scoring may use the reference up to this time: the oldest last report of the UAVs still
+        reporting (last report at most FIX_MAX_GAP_S before the latest of any). A UAV silent for
+        longer cannot be interpolated past its last report plus the gap whatever comes next, so
+        it holds nothing up; everything before this time is final."""
+        if self.latest_ns is None:
+            return None
+        alive_after = self.latest_ns - int(self.max_gap_s * 1e9)
+        last = [int(self._t[u][self._n[u] - 1]) for u in self._n if self._n[u] > self._a[u]]
+        return min((t for t in last if t >= alive_after), default=self.latest_ns)
 
     def trim(self, before_ns: int) -> None:
         for u in self._t:

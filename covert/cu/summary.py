@@ -314,10 +314,10 @@ class SummaryAccumulator:
         }
 
 
-def _fmt(v, spec="") -> str:
+def _fmt(v, spec="", unit="") -> str:
     if v is None:
         return "n/a"
-    return format(v, spec) if spec else str(v)
+    return (format(v, spec) if spec else str(v)) + unit
 
 
 def _eps_span(s: dict) -> str:
@@ -362,9 +362,9 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
          + (f"   <- dropped: {'; '.join(s['sinks_dropped'])}" if s.get("sinks_dropped") else "")),
         ("UAVs tracked (end / max / ids)", f"{s.get('uavs_tracked')} / {s.get('uavs_tracked_max')} / {s.get('uav_ids')}"),
         ("scored against", note),
-        (f"tracking RMSE vs {ref}", f"{_fmt(s.get('tracking_rmse_m'), '.2f')} m"),
+        (f"tracking RMSE vs {ref}", _fmt(s.get("tracking_rmse_m"), ".2f", " m")),
         (f"forecast error eps_mean ({_eps_span(s)}) vs {ref}",
-         f"{_fmt(s.get('eps_mean_m2'), '.0f')} m^2 over {s.get('forecast_ticks')} ticks"),
+         f"{_fmt(s.get('eps_mean_m2'), '.0f', ' m^2')} over {s.get('forecast_ticks')} ticks"),
         (f"P_det vs {ref} (0.1 s / 1 s grid)", f"{_fmt(s.get('pdet'), '.4f')} / {_fmt(s.get('pdet_1s'), '.4f')} over "
          f"{s.get('pdet_ticks')} plans" + (f" ({s['unscored']} forecasts/plans never covered)" if s.get("unscored")
                                           else "")),

@@ -140,6 +140,14 @@ def test_without_truth_the_raw_fixes_not_the_tracks():
     assert res["pdet"] == 0.0 and res["tracking_rmse_m"] is None
 
 
+def test_reports_score_as_much_of_the_run_as_truth():
+    """Scoring waits for the oldest last report of the vehicles still reporting, not a fixed lag:
+    at 10 Hz the reports cover the run to within a tick of where truth does."""
+    a = run(SummaryAccumulator(CFG), 80)
+    b = run(SummaryAccumulator(CFG), 80, truth=False)
+    assert a["pdet_ticks"] - 1 <= b["pdet_ticks"] <= a["pdet_ticks"] and b["forecast_ticks"] >= a["forecast_ticks"] - 1
+
+
 def test_fixes_re_decoded_from_mavlink_in_give_the_same_figures():
     a = run(SummaryAccumulator(CFG), 80, truth=False)
     b = run(SummaryAccumulator(CFG, reports_from="mavlink"), 80, truth=False, fixes=False)

@@ -160,7 +160,8 @@ def run(args) -> int:
         diff = differences(res, live)
         agree = not diff
         print("agrees with the live summary recorded in the log" if agree else
-              "DIFFERS from the live summary recorded in the log: " + "; ".join(diff))
+              "DIFFERS from the live summary recorded in the log: " + "; ".join(diff)
+              + (f" (--warmup {args.warmup:g} s here, the live run's 5 s)" if args.warmup != 5.0 else ""))
     if json_out is not None:
         try:
             json_out.write_text(json.dumps({"summary": res, "live_summary": live, "agrees_with_live": agree}, indent=2))
