@@ -1,13 +1,22 @@
-"""Tracking benchmark: time per tracker step for L = 4, 16, 64, 256 and the accuracy table.
+"""Tracking benchmark: tracker step time, accuracy per vehicle family beside Stone Soup's tuned
+filters, the gain from reported velocity, the gate on genuine reports, the swarm before/after.
 
-    python bench/tracking.py                 # full table (~4-6 min on 2 shared cores)
-    python bench/tracking.py --runs 40 --quick
+    python bench/tracking.py                  # full tables (~6-10 min on 2 shared cores)
+    python bench/tracking.py --runs 4 --quick # smaller, no Stone Soup peers
 
-Prints medians of the per-step wall time (the live path: KalmanTracker.step with L reports,
-sigma = 5 m at 10 Hz) and, on held-out seeds (20000+), position/velocity RMSE after the first
-5 s and NEES consistency (share of samples inside the 95% chi^2 band) for sigma = 1, 5, 10 m,
-for the default swarm-aware tracker and for the single-target IMM (swarm_aware=False), plus
-sigma = 5 m with 30% of the reports missing (through the radar model and the tracker).
+Everything at sigma = 5 m, 10 Hz, L = 4, errors after the first 5 s, on held-out seeds (20000+;
+the tracker's defaults were tuned on seeds 1000+, link/families.py). Tables:
+  1. KalmanTracker.step wall time (median ms) for L = 4, 16, 64, 256 (numpy bank) and the
+     filterpy-object reference bank for small L.
+  2. Per family (swarm, circles, figure-eights, waypoints, loiter, near-hover): position / velocity
+     RMSE of the default tracker, the single-target one (swarm_aware=False), the swarm-tuned
+     defaults from before issue 12, and Stone Soup filters tuned per family on tuning seeds
+     (constant velocity KF, constant acceleration KF, constant-turn UKF): bench-only peers.
+  3. Reported velocity (noise 0.5 m/s) as a measurement: the same table with it, and the gain.
+  4. The live tracker through the radar stand-in on each family: reports rejected by the gate
+     (genuine reports: should be ~0) and the RMSE.
+  5. The swarm: how much the tracked inputs the predictors train on (tracking.batch.track_runs)
+     moved from the swarm-tuned defaults to today's.
 """
 from __future__ import annotations
 
@@ -15,6 +24,7 @@ import argparse
 import os
 import sys
 import time
+from datetime import datetime, timedelta
 
 # Run as `python bench/tracking.py`, this folder would come first on sys.path and shadow the
 # `tracking` (and `link`) packages with the bench scripts: drop it.
@@ -22,9 +32,10 @@ _here = os.path.dirname(os.path.abspath(__file__))
 sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _here]
 
 import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
+from link.families import FAMILIES, family_batch  # noqa: E402
 from link.swarm import SwarmConfig, init_state, rollout  # noqa: E402
+from tracking.bank import FilterpyBank  # noqa: E402
 from tracking.batch import track_runs  # noqa: E402
 from tracking.config import TrackerConfig  # noqa: E402
 from tracking.metrics import nees, nees_in_band, rmse  # noqa: E402
@@ -33,15 +44,21 @@ from tracking.tracker import KalmanTracker  # noqa: E402
 
 DT_NS = 100_000_000
 K0 = 50
+SIGMA = 5.0
+# The defaults before issue 12: tuned on the swarm alone (20 m/s prior, near-constant speed).
+SWARM_TUNED = TrackerConfig(
+    q_speed_m2_s3=1e-3, q_heading_rad2_s=1e-5, tau_omega_free_s=0.3, sigma_omega_free_rad_s=0.1, tau_sat_s=7.0,
+    tau_free_s=1.7, p_flip=0.7, speed_prior_m_s=20.0, tau_steer_s=60.0, maneuver_mode=False,
+    q_vz_maneuver_m2_s3=None, steer_min_speed_m_s=0.0)
 
 
-def time_steps(L: int, n_steps: int, backend: str = "numpy") -> float:
+def time_steps(L: int, n_steps: int, bank=None) -> float:
     """Median ms per KalmanTracker.step with L UAVs reporting every step."""
     cfg = SwarmConfig(n_uavs=L)
     p, _ = rollout(cfg, init_state(cfg, [L]), n_steps + 30)
     rng = np.random.default_rng(L)
-    reps = [truth_reports(k * DT_NS, p[0, k] + 5.0 * rng.standard_normal((L, 3))) for k in range(n_steps + 30)]
-    tr = KalmanTracker(backend=backend)
+    reps = [truth_reports(k * DT_NS, p[0, k] + SIGMA * rng.standard_normal((L, 3))) for k in range(n_steps + 30)]
+    tr = KalmanTracker(bank=bank)
     times = []
     for k, r in enumerate(reps):
         t0 = time.perf_counter()
@@ -51,117 +68,170 @@ def time_steps(L: int, n_steps: int, backend: str = "numpy") -> float:
     return 1e3 * float(np.median(times))
 
 
-def accuracy(p, v, sigma: float, seed: int, cfg: TrackerConfig | None = None) -> dict:
-    r = track_runs(p, 0.1, sigma, seed=seed, cfg=cfg, return_cov=True)
+def figures(p, v, cfg=None, seed=0, v_report=False) -> dict:
+    r = track_runs(p, 0.1, SIGMA, seed=seed, cfg=cfg, return_cov=True, v_true=v if v_report else None)
     e = np.concatenate([r.p_enu_m - p, r.v_enu_m_s - v], axis=-1)[:, K0:]
-    C = r.cov[:, K0:]
     return {"pos": rmse(r.p_enu_m[:, K0:], p[:, K0:]), "vel": rmse(r.v_enu_m_s[:, K0:], v[:, K0:]),
-            "nees_p": nees_in_band(nees(e[..., :3], C[..., :3, :3]), 3), "nees_pv": nees_in_band(nees(e, C), 6)}
+            "nees_pv": nees_in_band(nees(e, r.cov[:, K0:]), 6)}
 
 
-def accuracy_missing(p, v, p_detect: float, cfg: TrackerConfig | None = None) -> dict:
-    ep, ev, lost = [], [], 0
-    for b in tqdm(range(p.shape[0]), desc=f"tracker p_detect={p_detect}", leave=False):
-        radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=p_detect, seed=b))
+# ---- Stone Soup peers (bench-only) -----------------------------------------------------------
+def _stonesoup_models(kind: str, q: float, q2: float):
+    from stonesoup.models.measurement.linear import LinearGaussian
+    from stonesoup.models.transition.linear import (
+        CombinedLinearGaussianTransitionModel,
+        ConstantAcceleration,
+        ConstantVelocity,
+    )
+    from stonesoup.models.transition.nonlinear import ConstantTurnSandwich
+    qz = 0.1
+    if kind == "CV KF":
+        tm = CombinedLinearGaussianTransitionModel([ConstantVelocity(q), ConstantVelocity(q), ConstantVelocity(qz)])
+        mapping, ndim = (0, 2, 4), 6
+    elif kind == "CA KF":
+        tm = CombinedLinearGaussianTransitionModel([ConstantAcceleration(q), ConstantAcceleration(q),
+                                                    ConstantVelocity(qz)])
+        mapping, ndim = (0, 3, 6), 8
+    else:                                     # CT UKF: [x, vx, z, vz, y, vy, omega]
+        tm = ConstantTurnSandwich(linear_noise_coeffs=np.array([q, q]), turn_noise_coeff=q2,
+                                  model_list=[ConstantVelocity(qz)])
+        mapping, ndim = (0, 4, 2), 7
+    mm = LinearGaussian(ndim_state=ndim, mapping=mapping, noise_covar=np.eye(3) * SIGMA ** 2)
+    return tm, mm, mapping, ndim
+
+
+def stonesoup_track(kind: str, q: float, q2: float, z, dt_s: float = 0.1):
+    """One Stone Soup filter over reports z (T, 3): estimated positions (T, 3)."""
+    from stonesoup.predictor.kalman import KalmanPredictor, UnscentedKalmanPredictor
+    from stonesoup.types.detection import Detection
+    from stonesoup.types.hypothesis import SingleHypothesis
+    from stonesoup.types.state import GaussianState
+    from stonesoup.updater.kalman import KalmanUpdater, UnscentedKalmanUpdater
+
+    tm, mm, mapping, ndim = _stonesoup_models(kind, q, q2)
+    if kind == "CT UKF":
+        pred, upd = UnscentedKalmanPredictor(tm), UnscentedKalmanUpdater(mm)
+    else:
+        pred, upd = KalmanPredictor(tm), KalmanUpdater(mm)
+    t0 = datetime(2026, 1, 1)
+    x0 = np.zeros((ndim, 1))
+    x0[list(mapping), 0] = z[0]
+    P0 = np.eye(ndim) * 400.0
+    P0[list(mapping), list(mapping)] = SIGMA ** 2
+    if kind == "CT UKF":
+        P0[6, 6] = 0.1
+    state = GaussianState(x0, P0, timestamp=t0)
+    out = np.empty((len(z), 3))
+    out[0] = z[0]
+    for k in range(1, len(z)):
+        ts = t0 + timedelta(seconds=k * dt_s)
+        prediction = pred.predict(state, timestamp=ts)
+        state = upd.update(SingleHypothesis(prediction, Detection(z[k][:, None], timestamp=ts, measurement_model=mm)))
+        out[k] = np.asarray(state.state_vector, float)[list(mapping), 0]
+    return out
+
+
+PEER_GRID = {"CV KF": [(q, 0.0) for q in (1.0, 3.0, 10.0, 30.0)],
+             "CA KF": [(q, 0.0) for q in (0.3, 1.0, 3.0, 10.0)],
+             "CT UKF": [(q, q2) for q in (0.3, 1.0, 3.0) for q2 in (1e-3, 1e-2)]}
+
+
+def peer_rmse(kind, q, q2, p, seed):
+    rng = np.random.default_rng(seed)
+    z = p + SIGMA * rng.standard_normal(p.shape)
+    est = np.empty_like(p)
+    for b in range(p.shape[0]):
+        for u in range(p.shape[2]):
+            est[b, :, u] = stonesoup_track(kind, q, q2, z[b, :, u])
+    return rmse(est[:, K0:], p[:, K0:])
+
+
+def peers(family: str, p_eval, seconds: float) -> dict:
+    """Each Stone Soup filter tuned on one tuning run of the family, then run on p_eval."""
+    _, p_tune, _ = family_batch(family, [1000], 4, min(seconds, 25.0), 0.1)
+    out = {}
+    for kind, grid in PEER_GRID.items():
+        best = min(grid, key=lambda g: peer_rmse(kind, g[0], g[1], p_tune, 1))
+        out[kind] = (peer_rmse(kind, best[0], best[1], p_eval, 2), best)
+    return out
+
+
+# ---- the live tracker on the families --------------------------------------------------------
+def live(p, v, cfg=None, with_v=False) -> dict:
+    ep, stats = [], None
+    for b in range(p.shape[0]):
+        radar = RadarModel(RadarConfig(sigma_m=SIGMA, seed=b))
         tr = KalmanTracker(cfg)
         for k in range(p.shape[1]):
-            ts = tr.step(k * DT_NS, radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[b, k])))
-            if k >= K0:
-                uav = [t for t in ts.tracks if t.uav > 0]
-                if len(uav) != p.shape[2]:
-                    lost += 1
-                    continue
-                ep.append(np.array([t.p_enu_m for t in uav]) - p[b, k])
-                ev.append(np.array([t.v_enu_m_s for t in uav]) - v[b, k])
-    rm = lambda e: float(np.sqrt(np.mean(np.sum(np.square(e), axis=-1))))  # noqa: E731
-    return {"pos": rm(ep), "vel": rm(ev), "lost_steps": lost}
-
-
-def plot_run(path: str, seed: int = 20000, seconds: float = 40.0) -> None:
-    """PNG: one held-out run (sigma = 5 m, 30% of reports missing): truth, reports and tracks
-    from above, and each UAV's position and velocity error over time."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cfg = SwarmConfig()
-    n = int(round(seconds / cfg.dt_s))
-    p, v = rollout(cfg, init_state(cfg, [seed]), n)
-    radar = RadarModel(RadarConfig(sigma_m=5.0, p_detect=0.7, seed=seed))
-    tr = KalmanTracker()
-    z, est, vel = [], np.full((n + 1, 4, 3), np.nan), np.full((n + 1, 4, 3), np.nan)
-    for k in range(n + 1):
-        reps = radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[0, k]))
-        z += [(r.sysid, *r.p_enu_m) for r in reps]
-        for t in tr.step(k * DT_NS, reps).tracks:
-            if 1 <= t.uav <= 4:
-                est[k, t.uav - 1], vel[k, t.uav - 1] = t.p_enu_m, t.v_enu_m_s
-    z = np.array(z)
-    fig, ax = plt.subplots(1, 3, figsize=(16, 5))
-    t_s = np.arange(n + 1) * cfg.dt_s
-    for i in range(4):
-        c = f"C{i}"
-        ax[0].plot(p[0, :, i, 0], p[0, :, i, 1], color=c, lw=1, label=f"UAV {i + 1} truth")
-        zi = z[z[:, 0] == i + 1]
-        ax[0].plot(zi[:, 1], zi[:, 2], ".", color=c, ms=2, alpha=0.4)
-        ax[0].plot(est[:, i, 0], est[:, i, 1], "--", color=c, lw=1)
-        ax[1].plot(t_s, np.linalg.norm(est[:, i] - p[0, :, i], axis=1), color=c, lw=0.8)
-        ax[2].plot(t_s, np.linalg.norm(vel[:, i] - v[0, :, i], axis=1), color=c, lw=0.8)
-    ax[0].set(xlabel="east m", ylabel="north m", title="truth (lines), reports (dots), tracks (dashed)", aspect="equal")
-    ax[0].legend(fontsize=7)
-    ax[1].set(xlabel="t s", ylabel="m", title="position error", ylim=(0, 15))
-    ax[2].set(xlabel="t s", ylabel="m/s", title="velocity error", ylim=(0, 20))
-    fig.suptitle(f"KalmanTracker, sigma = 5 m, 30% of reports missing, seed {seed}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    print(f"\nplot: {path}")
+            reps = radar.observe(k * DT_NS, truth_reports(k * DT_NS, p[b, k], v[b, k] if with_v else None))
+            ts = tr.step(k * DT_NS, reps)
+            if k >= K0 and len(ts.tracks) == p.shape[2]:
+                ep.append(ts.positions() - p[b, k])
+        stats = tr.stats if stats is None else stats + tr.stats
+    return {"pos": float(np.sqrt(np.mean(np.sum(np.square(ep), axis=-1)))), "stats": stats}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=100, help="held-out runs for the accuracy table")
-    ap.add_argument("--seconds", type=float, default=60.0, help="length of each run, s")
+    ap.add_argument("--runs", type=int, default=12, help="held-out runs per family (L = 4)")
+    ap.add_argument("--seconds", type=float, default=40.0, help="length of each run, s")
     ap.add_argument("--steps", type=int, default=100, help="timed tracker steps per L")
-    ap.add_argument("--batch-runs", type=int, default=2000, help="runs for the track_runs throughput row (600 steps, L=4)")
-    ap.add_argument("--quick", action="store_true", help="skip the filterpy-backend timings and the big batch")
-    ap.add_argument("--plot", default=None, metavar="PNG", help="also draw one tracked run to this PNG")
+    ap.add_argument("--peer-runs", type=int, default=2, help="held-out runs per family for the Stone Soup peers")
+    ap.add_argument("--quick", action="store_true", help="skip the filterpy timings and the Stone Soup peers")
     a = ap.parse_args(argv)
 
-    print("\n== KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step) ==")
+    print("\n== 1. KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step) ==")
     print(f"{'L':>5} {'numpy':>10} {'filterpy':>10}")
     for L in (4, 16, 64, 256):
-        fp = time_steps(L, min(a.steps, 30), "filterpy") if (not a.quick and L <= 16) else float("nan")
+        fp = time_steps(L, min(a.steps, 30), FilterpyBank) if (not a.quick and L <= 16) else float("nan")
         print(f"{L:5d} {time_steps(L, a.steps):10.3f} {fp:10.3f}")
 
-    if not a.quick:
-        print(f"\n== track_runs throughput: {a.batch_runs} runs x 600 steps x 4 UAVs ==")
-        p = np.random.default_rng(0).uniform(0, 500, (a.batch_runs, 600, 4, 3))
-        t0 = time.perf_counter()
-        track_runs(p, 0.1, 5.0, seed=0)
-        print(f"{time.perf_counter() - t0:.1f} s")
+    seeds = range(20000, 20000 + a.runs)
+    data = {f: family_batch(f, seeds, 4, a.seconds, 0.1)[1:] for f in FAMILIES}
+    print(f"\n== 2. per family: {a.runs} held-out runs x {a.seconds:.0f} s, position / velocity RMSE (m, m/s) ==")
+    cols = ["default", "single-target", "swarm-tuned (old)"]
+    peer_cols = [] if a.quick else list(PEER_GRID)
+    print(f"{'family':>14} " + " ".join(f"{c:>19}" for c in cols)
+          + "".join(f" {'Stone Soup ' + c:>19}" for c in peer_cols) + f" {'NEES pv':>8}")
+    for f, (p, v) in data.items():
+        d = figures(p, v, seed=1)
+        row = [d, figures(p, v, TrackerConfig(swarm_aware=False), seed=1), figures(p, v, SWARM_TUNED, seed=1)]
+        line = f"{f:>14} " + " ".join(f"{r['pos']:9.2f} / {r['vel']:6.2f}  " for r in row)
+        if peer_cols:
+            ps = peers(f, p[:a.peer_runs], a.seconds)
+            line += "".join(f" {ps[c][0]:13.2f} m     " for c in peer_cols)
+        print(line + f" {d['nees_pv']:8.2f}")
+    if peer_cols:
+        print(f"(Stone Soup peers: position RMSE on the first {a.peer_runs} of those runs, each filter tuned per family "
+              "on a tuning seed over its noise grid; ours are tuned once for all families)")
 
-    cfg = SwarmConfig()
-    n = int(round(a.seconds / cfg.dt_s))
-    p, v = rollout(cfg, init_state(cfg, np.arange(20000, 20000 + a.runs)), n)
-    print(f"\n== accuracy: {a.runs} held-out runs x {a.seconds:.0f} s, L = 4, 3D wrapped, 10 Hz, after 5 s ==")
-    print("swarm-aware tracker (the default), then the single-target IMM (swarm_aware=False)")
-    print(f"{'case':>32} {'pos RMSE m':>11} {'vel RMSE m/s':>13} {'NEES p in 95%':>14} {'NEES pv in 95%':>15}")
-    for label, tcfg in (("", None), (" (single-target)", TrackerConfig(swarm_aware=False))):
-        for sigma in (1.0, 5.0, 10.0):
-            r = accuracy(p, v, sigma, seed=int(sigma * 1000), cfg=tcfg)
-            case = f"sigma = {sigma:g} m{label}"
-            print(f"{case:>32} {r['pos']:11.3f} {r['vel']:13.3f} {r['nees_p']:14.3f} {r['nees_pv']:15.3f}")
-    m_runs = max(1, a.runs // 5)
-    single = TrackerConfig(swarm_aware=False)
-    for pd, label, tcfg in ((1.0, "", None), (0.7, "", None), (1.0, " (single-target)", single),
-                            (0.7, " (single-target)", single)):
-        r = accuracy_missing(p[:m_runs], v[:m_runs], pd, tcfg)
-        label = f"5 m, {100 * (1 - pd):.0f}% missing{label}"
-        print(f"{label:>32} {r['pos']:11.3f} {r['vel']:13.3f} {'':>14} {'':>15}  (tracker, {m_runs} runs, "
-              f"steps without all tracks: {r['lost_steps']})")
-    if a.plot:
-        plot_run(a.plot)
+    print("\n== 3. reported velocity (noise 0.5 m/s) as a measurement: default tracker ==")
+    print(f"{'family':>14} {'pos only':>16} {'pos + vel':>16} {'pos gain':>9} {'vel gain':>9}")
+    for f, (p, v) in data.items():
+        a0, a1 = figures(p, v, seed=2), figures(p, v, seed=2, v_report=True)
+        print(f"{f:>14} {a0['pos']:7.2f} / {a0['vel']:5.2f} {a1['pos']:7.2f} / {a1['vel']:5.2f} "
+              f"{100 * (1 - a1['pos'] / a0['pos']):8.0f}% {100 * (1 - a1['vel'] / a0['vel']):8.0f}%")
+
+    print("\n== 4. live tracker through the radar stand-in: genuine reports rejected by the gate ==")
+    print(f"{'family':>14} {'pos RMSE':>9} {'reports':>8} {'rejected':>9}  by reason")
+    n_live = max(1, a.runs // 4)
+    for f, (p, v) in data.items():
+        r = live(p[:n_live], v[:n_live])
+        st = r["stats"]
+        why = ", ".join(f"{k[9:]} {st[k]}" for k in ("rejected_speed", "rejected_accel", "rejected_velocity",
+                                                      "rejected_chi2") if st[k])
+        print(f"{f:>14} {r['pos']:9.2f} {st['reports']:8d} {st['rejected']:9d}  {why or '-'}")
+
+    print("\n== 5. the swarm: training inputs (track_runs, sigma 5 m) before and after issue 12 ==")
+    p, v = data["swarm"]
+    old = track_runs(p, 0.1, SIGMA, seed=3, cfg=SWARM_TUNED)
+    new = track_runs(p, 0.1, SIGMA, seed=3)
+    dp = np.linalg.norm(new.p_enu_m - old.p_enu_m, axis=-1)[:, K0:]
+    dv = np.linalg.norm(new.v_enu_m_s - old.v_enu_m_s, axis=-1)[:, K0:]
+    print(f"pos RMSE old {rmse(old.p_enu_m[:, K0:], p[:, K0:]):.2f} m, new {rmse(new.p_enu_m[:, K0:], p[:, K0:]):.2f} m; "
+          f"vel RMSE old {rmse(old.v_enu_m_s[:, K0:], v[:, K0:]):.2f}, new {rmse(new.v_enu_m_s[:, K0:], v[:, K0:]):.2f} m/s")
+    print(f"new - old tracks: position mean {dp.mean():.2f} m (p95 {np.percentile(dp, 95):.2f}), "
+          f"velocity mean {dv.mean():.2f} m/s (p95 {np.percentile(dv, 95):.2f})")
     return 0
 
 

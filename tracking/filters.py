@@ -465,8 +465,19 @@ def _rows(rows):
     return slice(k, k + len(lst)) if lst == list(range(k, k + len(lst))) else rows
 
 
-def _d2(yh, Sh, yz, sz):
-    Si, _ = kf.inv_det(Sh)
+def _gate_d2(c, x, P, cbar, xv, Pv, cbv, z):
+    """d² = yᵀ S⁻¹ y of z against the moment-matched prior position: horizontal (2 dof, S = Pc +
+    R) plus vertical (1 dof)."""
+    xh = x[..., _HSL]                                              # (n, M, 2)
+    xc = np.einsum("nm,nmd->nd", cbar, xh)
+    dx = xh - xc[:, None]
+    Pc = np.einsum("nm,nmij->nij", cbar, P[..., _HSL, _HSL] + dx[..., :, None] * dx[..., None, :])
+    Si, _ = kf.inv_det(Pc + c.R2)
+    yh = z[:, :2] - xc
+    zc = np.einsum("nm,nm->n", cbv, xv[..., 0])
+    dz = xv[..., 0] - zc[:, None]
+    sz = np.einsum("nm,nm->n", cbv, Pv[..., 0, 0] + dz * dz) + c.R1[0, 0]
+    yz = z[:, 2] - zc
     return np.einsum("ni,nij,nj->n", yh, Si, yh) + yz * yz / sz
 
 
@@ -513,10 +524,8 @@ def _step_imm(cfg, s, rows, r, nup, z, dt, steer, v, hv, gate_chi2) -> StepResul
         s.x[w], s.P[w], s.mu[w], s.xv[w], s.Pv[w], s.muv[w] = imm_start(cfg, s.xcv[w], s.Pcv[w])
     x, P, cbar = imm_predict(cfg, s.x[r], s.P[r], s.mu[r], dt, steer)
     xv, Pv, cbv = vimm_predict(cfg, s.xv[r], s.Pv[r], s.muv[r], dt)
-    xc, Pc = imm_combine(x, P, cbar)
-    xvc, Pvc = imm_combine(xv, Pv, cbv)
     c = _consts(cfg)
-    d2 = _d2(z[:, :2] - xc[:, _HSL], Pc[:, _HSL, _HSL] + c.R2, z[:, 2] - xvc[:, 0], Pvc[:, 0, 0] + c.R1[0, 0])
+    d2 = _gate_d2(c, x, P, cbar, xv, Pv, cbv, z)
     x, P, mu = imm_update(cfg, x, P, cbar, z, v, hv)
     xv, Pv, muv = vimm_update(cfg, xv, Pv, cbv, z, v, hv)
     xc, Pc = imm_combine(x, P, mu)

@@ -105,7 +105,7 @@ class KalmanTracker:
                 v = np.asarray(r.v_enu_m_s, float).reshape(3)
             except (AttributeError, TypeError, ValueError):
                 v = None
-            if v is not None and not np.all(np.isfinite(v)):
+            if v is not None and not (math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])):
                 v = None
         return z, v
 
@@ -136,8 +136,9 @@ class KalmanTracker:
         for r, t, ok in zip(recs, ts, res.accepted):
             if ok:
                 r.last_ns, r.n_reports = t, r.n_reports + 1
-                r.rejected.clear()
-                r.rejected_since = -1
+                if r.rejected:
+                    r.rejected.clear()
+                    r.rejected_since = -1
         self.stats["updates"] += int(res.accepted.sum())
         return res.accepted
 
@@ -157,6 +158,23 @@ class KalmanTracker:
         if miss > 0.5 * cfg.uav_max_accel_m_s2 * dt * dt + 4.0 * sv * dt + slack:
             return "accel"
         return None
+
+    def _implausible(self, recs, items) -> list:
+        """_plausible for one report (t, z, v) per track, vectorised: the reason or None each."""
+        cfg = self.cfg
+        slots = [r.slot for r in recs]
+        pv, C = self.bank.post_pv[slots], self.bank.post_C[slots]
+        dt = (np.array([it[0] for it in items]) - np.array([r.last_ns for r in recs])) * 1e-9
+        z = np.array([it[1] for it in items])
+        sp = np.sqrt(np.maximum(np.einsum("nii->n", C[:, :3, :3]), 0.0))
+        sv = np.sqrt(np.maximum(np.einsum("nii->n", C[:, 3:, 3:]), 0.0))
+        slack = 4.0 * (math.sqrt(3.0) * cfg.sigma_m + sp)
+        d = z - pv[:, :3]
+        speed = np.sqrt(np.einsum("ni,ni->n", d, d)) > cfg.uav_max_speed_m_s * dt + slack
+        m = d - pv[:, 3:] * dt[:, None]
+        accel = np.sqrt(np.einsum("ni,ni->n", m, m)) > 0.5 * cfg.uav_max_accel_m_s2 * dt * dt + 4.0 * sv * dt + slack
+        vel = [it[2] is not None and float(it[2] @ it[2]) > cfg.uav_max_speed_m_s ** 2 for it in items]
+        return ["velocity" if a else "speed" if b else "accel" if c else None for a, b, c in zip(vel, speed, accel)]
 
     def _reject(self, rec: _TrackRec, t: int, z, reason: str) -> None:
         self.stats["rejected"] += 1
@@ -188,7 +206,7 @@ class KalmanTracker:
         per: dict[int, list] = {}
         for t, uav, z, v in items:
             per.setdefault(uav, []).append((t, z, v))
-        recs, zs, ts, vs, uavs = [], [], [], [], []
+        cand = []                                        # (uav, rec, fresh reports), newest last
         for uav, lst in per.items():
             rec = self.tracks.get(uav)
             if rec is not None and (lst[-1][0] - rec.last_ns) * 1e-9 > self.cfg.delete_after_s:
@@ -201,25 +219,32 @@ class KalmanTracker:
                 self.stats["started"] += 1
                 self.stats["superseded"] += len(lst) - 1
                 continue
-            fresh = [it for it in lst if it[0] >= rec.last_ns]
-            self.stats["out_of_order"] += len(lst) - len(fresh)
-            if not fresh:
-                continue
-            pv, C = self.bank.post_pv[rec.slot], self.bank.post_C[rec.slot]
-            chosen = None
-            for t, z, v in reversed(fresh):              # newest first
-                if chosen is not None:
-                    self.stats["superseded"] += 1
-                    continue
-                reason = self._plausible(rec, t, z, v, pv, C)
-                if reason is None:
-                    chosen = (t, z, v)
-                else:
-                    self._reject(rec, t, z, reason)
-            rec.rejected.sort(key=lambda it: it[0])
+            fresh = lst if lst[0][0] >= rec.last_ns else [it for it in lst if it[0] >= rec.last_ns]
+            if len(fresh) < len(lst):
+                self.stats["out_of_order"] += len(lst) - len(fresh)
+            if fresh:
+                cand.append((uav, rec, fresh))
+        if not cand:
+            return
+        bad = self._implausible([c[1] for c in cand], [c[2][-1] for c in cand])
+        recs, zs, ts, vs, uavs = [], [], [], [], []
+        for (uav, rec, fresh), reason in zip(cand, bad):
+            chosen = None if reason else fresh[-1]
+            if reason:                                   # the newest is not flyable: the next newest
+                self._reject(rec, fresh[-1][0], fresh[-1][1], reason)
+                pv, C = self.bank.post_pv[rec.slot], self.bank.post_C[rec.slot]
+                for t, z, v in reversed(fresh[:-1]):
+                    why = self._plausible(rec, t, z, v, pv, C)
+                    if why is None:
+                        chosen = (t, z, v)
+                        break
+                    self._reject(rec, t, z, why)
+                rec.rejected.sort(key=lambda it: it[0])
             if chosen is None:
                 self._reacquire(uav, rec, fresh[-1][2])
                 continue
+            if len(fresh) > 1:
+                self.stats["superseded"] += sum(1 for it in fresh if it[0] <= chosen[0]) - 1
             recs.append(rec)
             ts.append(chosen[0])
             zs.append(chosen[1])
@@ -228,6 +253,8 @@ class KalmanTracker:
         if not recs:
             return
         ok = self._update(recs, zs, ts, vs, self.cfg.gate_ident_chi2)
+        if ok.all() and all(r.confirmed for r in recs):
+            return
         for uav, rec, t, z, v, good in zip(uavs, recs, ts, zs, vs, ok):
             if not good:
                 self._reject(rec, t, z, "chi2")
