@@ -16,6 +16,9 @@ class _Parser(argparse.ArgumentParser):
     """Bad options are one line (with a pointer to --help), not argparse's usage block."""
 
     def error(self, message: str):
+        for flag, form in (("--origin", "--origin=LAT,LON,ALT"),):
+            if f"argument {flag}" in message and "expected one argument" in message:
+                message += f" (write {form}, with '=', when the value starts with '-')"
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except (CliError, ValueError, FileNotFoundError) as e:
+    except (CliError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"covert {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -7,12 +7,14 @@ then command-line flags. The effective configuration is written into every log's
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import tomllib
 
 from link.geodesy import Origin
+from link.signing import key_file_warning, key_from_passphrase, load_key_file
 
 ALLOCATORS = ("fixed", "adaptive")
 ON_ERROR = ("continue", "stop")
@@ -39,6 +41,9 @@ class CUConfig:
     finish cleanly, exit status 2) or "continue" (warn loudly, drop that sink, count it in
     /cu/stats and the summary). publish_on_error: sending power limits fails (destination
     unreachable): "continue" (default: warn loudly, count) or "stop" (finish the log, exit 2).
+    key: a signing key FILE (32 raw bytes or 64 hex digits; a missing file is an error, never a
+    passphrase); passphrase: a signing passphrase (key = sha256, as MAVProxy); neither is written
+    into a log. Every field is checked for its type and range at construction (one-line ValueError).
     """
 
     rate_hz: float = 10.0
@@ -65,11 +70,16 @@ class CUConfig:
     nodes_file: str | None = None
     publish: str | None = None
     key: str | None = None
+    passphrase: str | None = None
     on_sink_error: str = "stop"
     publish_on_error: str = "continue"
 
     def __post_init__(self) -> None:
+        self._check_types()
         object.__setattr__(self, "checkpoints", tuple(str(c) for c in self.checkpoints))
+        finite = [f.name for f in fields(self) if f.type == "float" and not math.isfinite(getattr(self, f.name))]
+        if finite:
+            raise ValueError(f"{finite[0]} must be a finite number, got {getattr(self, finite[0])}")
         checks = [
             (self.rate_hz > 0, f"rate_hz must be > 0 ticks per second, got {self.rate_hz}"),
             (int(self.horizon_steps) >= 1, f"horizon_steps must be >= 1, got {self.horizon_steps}"),
@@ -84,10 +94,39 @@ class CUConfig:
             (self.publish_on_error in ON_ERROR,
              f"publish_on_error {self.publish_on_error!r}: expected one of {ON_ERROR}"),
         ]
+        checks += [
+            (self.area_m > 0, f"area_m must be > 0 m, got {self.area_m}"),
+            (self.nodes_seed >= 0, f"nodes seed must be >= 0, got {self.nodes_seed}"),
+            (self.radar_seed >= 0, f"radar seed must be >= 0, got {self.radar_seed}"),
+            (self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}"),
+            (self.p_max_w > 0 and self.p_det_w > 0 and self.eta > 0,
+             f"p_max_w, p_det_w and eta must be > 0, got {self.p_max_w}, {self.p_det_w}, {self.eta}"),
+            (not (self.key and self.passphrase), "give a signing key file or a passphrase, not both"),
+        ]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
         parse_origin(self.origin)  # raises a clear ValueError for a bad origin
+
+    def _check_types(self) -> None:
+        """Each field has its declared type (a TOML file can say rate_hz = "fast"): one-line ValueError."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            t = str(f.type)
+            if t == "float":
+                ok, want = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
+            elif t == "int":
+                ok, want = isinstance(v, int) and not isinstance(v, bool), "an integer"
+            elif t == "str":
+                ok, want = isinstance(v, str), "a string"
+            elif t == "str | None":
+                ok, want = v is None or isinstance(v, str), "a string"
+            elif t == "tuple":
+                ok, want = isinstance(v, (list, tuple)) and all(isinstance(c, str) for c in v), "a list of paths"
+            else:
+                continue
+            if not ok:
+                raise ValueError(f"{f.name} must be {want}, got {v!r}")
 
     @property
     def dt_s(self) -> float:
@@ -100,8 +139,9 @@ class CUConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        if d.get("key"):
-            d["key"] = "<given>"  # never write a signing key or passphrase into a log
+        for k in ("key", "passphrase"):
+            if d.get(k):
+                d[k] = "<given>"  # never write a signing key or passphrase into a log
         return d
 
     @classmethod
@@ -114,12 +154,26 @@ class CUConfig:
         d = dict(d)
         if "checkpoints" in d:
             d["checkpoints"] = tuple(str(c) for c in (d["checkpoints"] or ()))
-        if d.get("key") == "<given>":
-            d["key"] = None
+        for k in ("key", "passphrase"):
+            if d.get(k) == "<given>":
+                d[k] = None
         return cls(**d)
 
     def with_(self, **kw) -> CUConfig:
         return dataclasses.replace(self, **kw)
+
+    def signing_key(self, warn=None) -> bytes | None:
+        """The 32-byte signing key: from the key file (FileNotFoundError / ValueError, one line, if it
+        is missing or malformed; `warn(line)` if others can read it) or the passphrase; None if neither."""
+        if self.key:
+            key = load_key_file(self.key)
+            w = key_file_warning(self.key)
+            if w and warn is not None:
+                warn(f"covert: WARNING: {w}")
+            return key
+        if self.passphrase:
+            return key_from_passphrase(self.passphrase)
+        return None
 
 
 def parse_origin(text) -> Origin | None:

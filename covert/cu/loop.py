@@ -54,7 +54,6 @@ from covert.types import Nodes, PowerPlan
 from link.codec import Decoder
 from link.connection import Datagram
 from link.geodesy import Origin
-from link.signing import load_key
 from link.types import PositionReport
 from predict.base import Window, empty_forecast
 from predict.selector import PredictorSelector
@@ -217,7 +216,7 @@ class CentralUnit:
                 margin = Margin.load(cfg.margin_file) if cfg.margin_file else None
                 allocator = AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
         if publisher is None and cfg.publish:
-            key = load_key(cfg.key) if cfg.key else None
+            key = cfg.signing_key()
             on_error = "raise" if cfg.publish_on_error == "stop" else "continue"
             publisher = PowerPublisher(cfg.publish, key, on_error=on_error)
         return cls(cfg, nodes, radar=radar, tracker=tracker, predictors=predictors, allocator=allocator,

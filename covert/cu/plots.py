@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 
 
 def plot_run(acc, path, title: str = "covert central unit", area_m: float = 500.0) -> Path:
@@ -19,24 +20,28 @@ def plot_run(acc, path, title: str = "covert central unit", area_m: float = 500.
     fig, ax = plt.subplots(figsize=(8, 7.5), dpi=110)
     colours = plt.get_cmap("tab10")
     uavs = sorted(set(acc.truth_path) | set(acc.track_path))
+    styles: dict[str, Line2D] = {}  # legend: one entry per line style (in black), then one colour per UAV
     for i, u in enumerate(uavs):
         c = colours(i % 10)
         if u in acc.truth_path:
             p = np.asarray(acc.truth_path[u])
-            ax.plot(p[:, 0], p[:, 1], "-", color=c, lw=1.0, alpha=0.45, label="true" if i == 0 else None)
+            ax.plot(p[:, 0], p[:, 1], "-", color=c, lw=1.0, alpha=0.45)
+            styles.setdefault("true", Line2D([], [], ls="-", color="k", lw=1.0, alpha=0.45))
         if u in acc.track_path:
             p = np.asarray(acc.track_path[u])
-            ax.plot(p[:, 0], p[:, 1], ":", color=c, lw=1.4, label="tracked" if i == 0 else None)
+            ax.plot(p[:, 0], p[:, 1], ":", color=c, lw=1.4)
             ax.annotate(f"UAV {u}", p[-1], fontsize=8, color=c)
-    first = True
+            styles.setdefault("tracked", Line2D([], [], ls=":", color="k", lw=1.4))
     for fc in acc.forecasts_kept:
         fp = np.asarray(fc["p_enu_m"], float).reshape(len(fc["uav"]), -1, 3)
         for j, u in enumerate(fc["uav"]):
-            c = colours(uavs.index(u) % 10) if u in uavs else "k"
-            ax.plot(fp[j, :, 0], fp[j, :, 1], "--", color=c, lw=1.6,
-                    label=f"predicted ({fc['predictor']}, 10 s)" if first else None)
-            ax.plot(fp[j, 0, 0], fp[j, 0, 1], "o", color=c, ms=3)
-            first = False
+            fc_colour = colours(uavs.index(u) % 10) if u in uavs else "k"
+            ax.plot(fp[j, :, 0], fp[j, :, 1], "--", color=fc_colour, lw=1.6)
+            ax.plot(fp[j, 0, 0], fp[j, 0, 1], "o", color=fc_colour, ms=3)
+            styles.setdefault(f"predicted ({fc['predictor']}, {fp.shape[1] * float(fc.get('dt_s', 0.1)):g} s)",
+                              Line2D([], [], ls="--", color="k", lw=1.6))
+    shown = uavs[:12]  # a legend of every UAV of a large swarm would cover the picture
+    per_uav = [Line2D([], [], ls="-", color=colours(i % 10), lw=3) for i in range(len(shown))]
     if acc.nodes:
         ids = sorted(acc.nodes)
         pos = np.array([acc.nodes[i] for i in ids], float)
@@ -55,7 +60,8 @@ def plot_run(acc, path, title: str = "covert central unit", area_m: float = 500.
     ax.axvline(0, color="0.85", lw=0.5)
     ax.plot([0, area_m, area_m, 0, 0], [0, 0, area_m, area_m, 0], color="0.6", lw=0.8)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(list(styles.values()) + per_uav, list(styles) + [f"UAV {u}" for u in shown], loc="upper right",
+              fontsize=8, ncol=2 if len(shown) > 6 else 1)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

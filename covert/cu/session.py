@@ -15,17 +15,20 @@ import time
 from contextlib import ExitStack, closing
 from pathlib import Path
 
+from covert.adaptive import Margin
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
 from covert.cu.geonodes import GeoNodes, load_nodes_file
 from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.publish import check_node_ids
 from covert.cu.sinks import FoxgloveSink, McapSink, Sink, SummarySink, summary_record
 from covert.cu.summary import SummaryAccumulator, format_table
 from covert.types import Nodes
+from link.connection import check_connection_string
 from link.geodesy import Origin
 from link.mcap_io import CONFIG_METADATA, McapRecorder, check_log_path
 
-__all__ = ["RunStopped", "default_log", "make_nodes", "run_session", "sigterm_as_interrupt"]
+__all__ = ["RunStopped", "default_log", "make_nodes", "preflight", "run_session", "sigterm_as_interrupt"]
 
 
 ORIGIN_SAYS = {
@@ -41,6 +44,37 @@ def make_nodes(cfg: CUConfig) -> Nodes | GeoNodes:
     if cfg.nodes_file:
         return load_nodes_file(cfg.nodes_file)
     return Nodes.uniform(cfg.nodes_n, cfg.area_m, cfg.nodes_seed)
+
+
+def preflight(cfg: CUConfig, nodes: Nodes | GeoNodes, warn=None) -> None:
+    """What must hold before any work starts (one-line ValueError / FileNotFoundError otherwise):
+    the predictor names, checkpoint and margin files; the signing key file exists and holds a
+    key (`warn(line)` if others can read it); with --publish, the destination is a connection
+    string and every node id fits a MAVLink sysid."""
+    from predict import registry
+    if cfg.predictor not in registry.NAMES:
+        raise ValueError(f"unknown predictor {cfg.predictor!r}; expected one of {', '.join(registry.NAMES)}")
+    if cfg.fallback_predictor not in registry.PHYSICAL:
+        raise ValueError(f"fallback predictor {cfg.fallback_predictor!r} must work for any L: expected one of "
+                         f"{', '.join(registry.PHYSICAL)}")
+    for c in cfg.checkpoints:
+        if not Path(c).is_file():
+            raise FileNotFoundError(f"checkpoint {c!r} does not exist")
+    if cfg.margin_file:
+        try:
+            Margin.load(cfg.margin_file)
+        except OSError as e:
+            raise ValueError(f"--margin {cfg.margin_file!r}: {e.strerror or e}") from None
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"--margin {cfg.margin_file!r} is not a margin file (covert.adaptive.Margin JSON): "
+                             f"{e}") from None
+    cfg.signing_key(warn)
+    if cfg.publish:
+        check_connection_string(cfg.publish)
+        try:
+            check_node_ids(nodes.ids)
+        except ValueError as e:
+            raise ValueError(f"--publish: {e}" + (f" (--nodes-file {cfg.nodes_file})" if cfg.nodes_file else "")) from None
 
 
 def default_log(command: str) -> Path:
@@ -108,6 +142,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | GeoNodes | No
     """
     log_path = check_log_path(log_path)
     nodes = nodes if nodes is not None else make_nodes(cfg)
+    preflight(cfg, nodes)  # the commands ran it already, with its warnings; here for other callers
     if isinstance(nodes, Nodes):
         # Use the nodes exactly as /nodes records them (positions rounded to 0.1 mm), so that a
         # replay built from the log allocates from the same positions as the live run.

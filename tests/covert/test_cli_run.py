@@ -62,7 +62,7 @@ def test_live_run_with_truth_and_publishing(tmp_path):
                            f"--origin={Origin()}",  # the sim's site (truth is in its frame; its first home may
                            # be sent before the CU listens, and the first fix would then be the origin)
                            "--predictor", "ct", "--lambda", "0.4", "--publish",
-                           f"udpout:127.0.0.1:{nodes_rx.getsockname()[1]}", "--key", "demo-passphrase",
+                           f"udpout:127.0.0.1:{nodes_rx.getsockname()[1]}", "--passphrase", "demo-passphrase",
                            "--log", str(log), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sim = subprocess.Popen([sys.executable, "-m", "covert.cu.cli", "sim", "--out", f"udpout:127.0.0.1:{port}",
                             "--truth-out", f"127.0.0.1:{tport}", "--duration", "20", "--speedup", "4", "--seed", "2"],
@@ -89,7 +89,7 @@ def test_live_run_with_truth_and_publishing(tmp_path):
     assert cu.returncode == 0, out
     assert "tracking RMSE vs truth" in out and log.with_suffix(".png").is_file()
     meta = read_metadata(log)
-    assert meta["cu"]["lambda_"] == 0.4 and meta["cu"]["key"] == "<given>" and meta["run"]["command"] == "run"
+    assert meta["cu"]["lambda_"] == 0.4 and meta["cu"]["passphrase"] == "<given>" and meta["run"]["command"] == "run"
     sent = [m.data for m in read_log(log, topics=["/mavlink/out"])]
     plans = [m.data for m in read_log(log, topics=["/power"])]
     assert len(plans) > 40 and all(p["lambda"] == 0.4 and len(p["node"]) == 5 for p in plans)

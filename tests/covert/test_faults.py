@@ -135,7 +135,7 @@ def closed_udp_port():
 
 def test_unreachable_publish_destination_cu_carries_on_and_says_so(tmp_path, capfd):
     cfg = CUConfig(radar_sigma_m=0.0, predictor="cv", nodes_n=5, origin=str(Origin()), publish=f"udpout:127.0.0.1:{closed_udp_port()}",
-                   key="a passphrase")
+                   passphrase="a passphrase")
     cu, run, c, _, n_in = run_recorded(Scenario("unreachable", duration_s=4), tmp_path, cfg)
     assert len(run.ticks) == 41 and c["plans"] > 20
     assert c["publish_errors"] > 0 and cu.publisher.stats["send_errors"] == c["publish_errors"]

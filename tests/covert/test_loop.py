@@ -282,7 +282,7 @@ def test_an_unreachable_publish_destination_is_counted_loudly_or_stops_cleanly(p
     from covert.cu.session import RunStopped, run_session
     cfg = CUConfig(predictor="cv", nodes_n=3, horizon_steps=10, origin=str(Origin()),
                    publish=f"udpout:127.0.0.1:{_closed_udp_port()}",
-                   key="test-passphrase", publish_on_error=policy)
+                   passphrase="test-passphrase", publish_on_error=policy)
     log, lines = tmp_path / "pub.mcap", []
     src = _PacedSource(_scene(30, lambda k: [1, 2]))
     if policy == "continue":

@@ -8,12 +8,13 @@ the summary table and writes the PNG next to the log.
 from __future__ import annotations
 
 import argparse
+import math
 import subprocess
 import sys
 from pathlib import Path
 
 from covert.cu.commands.run import add_cu_arguments, config_from_args, foxglove_address
-from covert.cu.session import default_log, make_nodes, run_session, sigterm_as_interrupt
+from covert.cu.session import default_log, make_nodes, preflight, run_session, sigterm_as_interrupt
 from link.geodesy import Origin
 from link.mcap_io import check_log_path
 
@@ -38,10 +39,12 @@ def run(args) -> int:
 
     if not 1 <= args.uavs <= 255:
         raise ValueError(f"--uavs must be 1..255 (MAVLink sysids), got {args.uavs}")
-    if not args.duration > 0:
-        raise ValueError(f"--duration must be > 0 simulated seconds, got {args.duration}")
-    if not args.speedup > 0:
-        raise ValueError(f"--speedup must be > 0, got {args.speedup}")
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ValueError(f"--duration must be a finite number > 0 of simulated seconds, got {args.duration}")
+    if not (args.speedup > 0 and math.isfinite(args.speedup)):
+        raise ValueError(f"--speedup must be a finite number > 0, got {args.speedup}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     cfg = config_from_args(args, time_scale=float(args.speedup))
     if cfg.origin_obj is None:  # the simulated site: the swarm and the CU share one origin (and truth one frame)
         cfg = cfg.with_(origin=str(Origin()))
@@ -49,6 +52,7 @@ def run(args) -> int:
     sigterm_as_interrupt()
     dims = args.sim_dims or cfg.dims
     nodes = make_nodes(cfg)
+    preflight(cfg, nodes, warn=lambda line: print(line, file=sys.stderr, flush=True))
     log = check_log_path(Path(args.log) if args.log else default_log("demo"))  # before anything runs
     wall_bound = args.duration / args.speedup + 60.0
     sim: dict[str, subprocess.Popen] = {}  # the swarm process, started by make_source once the CU is ready

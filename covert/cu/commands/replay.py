@@ -7,13 +7,17 @@ fast as the machine allows. Power plans are published only with `--publish`.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 from pathlib import Path
 
+from covert.cu.commands.run import add_key_arguments
 from covert.cu.config import CUConfig
-from covert.cu.session import default_log, run_session
+from covert.cu.session import default_log, preflight, run_session
 from covert.cu.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
+from link.signing import PASSPHRASE_ENV
 
 NAME = "replay"
 BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.cu.loop.run_loop
@@ -26,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predictor", default=None, help="forecast with another predictor than the recorded run")
     parser.add_argument("--lambda", dest="lambda_", type=float, default=None, help="another descaling factor")
     parser.add_argument("--publish", default=None, metavar="CONN", help="also publish the plans to udpout:HOST:PORT")
+    add_key_arguments(parser)
     parser.add_argument("--batch", type=int, default=BATCH_TICKS, metavar="TICKS",
                         help=f"ticks per forecast-model call, with the tracking in a second process (default "
                              f"{BATCH_TICKS}; 1: one process, tick by tick, as live)")
@@ -55,14 +60,18 @@ def load_run(path):
 
 
 def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, quiet=True, printer=print,
-           batch: int = BATCH_TICKS) -> dict:
+           batch: int = BATCH_TICKS, key: str | None = None, passphrase: str | None = None, warn=None) -> dict:
+    """Re-run the recorded log `path` into `out`; `publish` with `key` (a file) or `passphrase` signs
+    the plans (the recorded run's key is never in its log)."""
     cfg, nodes = load_run(path)
-    over = {"publish": publish, "key": None if publish is None else cfg.key}
+    over = {"publish": publish, "key": key, "passphrase": passphrase}
     if predictor:
         over["predictor"] = predictor
     if lambda_ is not None:
         over["lambda_"] = lambda_
     cfg = cfg.with_(**over)
+    if nodes is not None:
+        preflight(cfg, nodes, warn=warn)
     t0 = time.perf_counter()
     source = McapReplaySource(path, cfg.rate_hz)
     load_s = time.perf_counter() - t0
@@ -78,13 +87,17 @@ def run(args) -> int:
     if not Path(args.log_in).is_file():
         raise FileNotFoundError(f"no log at {args.log_in!r}")
     out = Path(args.log) if args.log else default_log("replay")
-    if out.resolve() == Path(args.log_in).resolve():
+    if out.resolve() == Path(args.log_in).resolve() or (out.exists() and os.path.samefile(out, args.log_in)):
         raise ValueError("--log must differ from the log being replayed")
     check_log_path(out)
     if args.batch < 1:
         raise ValueError(f"--batch must be >= 1 tick, got {args.batch}")
+    passphrase = args.passphrase
+    if not args.key and not passphrase:
+        passphrase = os.environ.get(PASSPHRASE_ENV) or None
     s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet,
-               batch=args.batch)
+               batch=args.batch, key=args.key, passphrase=passphrase,
+               warn=lambda line: print(line, file=sys.stderr, flush=True))
     if s.get("speed_x"):
         print(f"replayed {s['duration_s']:.1f} s of log in {s['wall_s']:.2f} s: {s['speed_x']:.0f}x real time")
     return 0

@@ -7,11 +7,16 @@ log, the summary, the PNG) is covert.cu.session.run_session.
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import sys
 from pathlib import Path
 
 from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
-from covert.cu.session import default_log, make_nodes, run_session, sigterm_as_interrupt
+from covert.cu.session import default_log, make_nodes, preflight, run_session, sigterm_as_interrupt
 from link.mcap_io import check_log_path
+from link.signing import PASSPHRASE_ENV
+from link.sim import parse_host_port
 
 NAME = "run"
 HELP = "the central unit against any MAVLink stream: track, forecast, allocate, publish, record to MCAP"
@@ -23,6 +28,7 @@ _FLAG_FIELDS = {
     "radar_seed": "radar_seed", "predictor": "predictor", "checkpoints": "checkpoints", "fallback_predictor": "fallback_predictor",
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
+    "passphrase": "passphrase",
     "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
 
@@ -58,7 +64,7 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
                         "write --origin=LAT,LON,ALT (with '=') when LAT is negative")
     g.add_argument("--publish", default=None, metavar="CONN",
                    help=publish_help or "send the power plans to udpout:HOST:PORT (default: do not publish)")
-    g.add_argument("--key", default=None, metavar="FILE|PASSPHRASE", help="MAVLink2 signing key for published plans")
+    add_key_arguments(g)
     g.add_argument("--on-log-error", choices=ON_ERROR, default=None,
                    help=f"a log write fails mid-run (disk full): stop cleanly with exit status 2, or continue "
                         f"without the log, warning loudly (default {d.on_sink_error})")
@@ -78,8 +84,23 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def add_key_arguments(g) -> None:
+    """--key FILE | --passphrase P: how published plans are signed (as `covert node` takes them)."""
+    k = g.add_mutually_exclusive_group()
+    k.add_argument("--key", default=None, metavar="FILE",
+                   help="MAVLink2 signing key FILE for published plans (32 raw bytes or 64 hex digits)")
+    k.add_argument("--passphrase", default=None, metavar="P",
+                   help=f"signing passphrase (key = sha256(P), as MAVProxy); or set {PASSPHRASE_ENV} in the "
+                        "environment, which keeps it out of the process list")
+
+
 def config_from_args(args, **override) -> CUConfig:
-    """CUConfig from defaults, then `--config` TOML, then the flags given, then `override`."""
+    """CUConfig from defaults, then `--config` TOML, then the flags given, then `override`; a
+    passphrase from $COVERT_PASSPHRASE when neither --key nor --passphrase (nor the TOML) gives one."""
     values: dict = {}
     if getattr(args, "config", None):
         values.update(load_toml(args.config))
@@ -89,6 +110,12 @@ def config_from_args(args, **override) -> CUConfig:
             values[fld] = v
     if values.get("nodes_file"):
         values.pop("nodes_n", None)
+    if getattr(args, "key", None):  # a flag wins over the TOML's key or passphrase
+        values.pop("passphrase", None)
+    elif getattr(args, "passphrase", None):
+        values.pop("key", None)
+    if not values.get("key") and not values.get("passphrase") and os.environ.get(PASSPHRASE_ENV):
+        values["passphrase"] = os.environ[PASSPHRASE_ENV]
     values.update(override)
     return CUConfig.from_dict(values)
 
@@ -124,10 +151,20 @@ def run(args) -> int:
     if not from_file:
         check_connection_string(args.source)
     sigterm_as_interrupt()
-    if args.duration is not None and not args.duration > 0:
-        raise ValueError(f"--duration must be > 0 seconds, got {args.duration}")
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise ValueError(f"--duration must be > 0 seconds (finite; leave it out to run until Ctrl-C), "
+                         f"got {args.duration}")
+    if args.truth_in:
+        try:
+            parse_host_port(args.truth_in)
+        except ValueError as e:
+            raise ValueError(f"--truth-in: {e}") from None
+    if args.truth_in and from_file:
+        raise ValueError("--truth-in listens to a live simulation: it cannot go with a file --source")
     cfg = config_from_args(args)
+    fox = foxglove_address(args.foxglove)
     nodes = make_nodes(cfg)
+    preflight(cfg, nodes, warn=_stderr)
     log = check_log_path(Path(args.log) if args.log else default_log("run"))  # before anything runs
 
     def make_source():
@@ -149,5 +186,5 @@ def run(args) -> int:
     total = int(args.duration * cfg.rate_hz) if args.duration else None
     run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
                 plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run",
-                foxglove=foxglove_address(args.foxglove))
+                foxglove=fox)
     return 0

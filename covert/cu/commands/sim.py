@@ -66,11 +66,18 @@ def _origin(text: str) -> Origin:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    def one_line_error(message: str):  # a bad option is one line, not a usage dump
-        parser.exit(2, f"{parser.prog}: error: {message}\n")
+def _seed(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return x
 
-    parser.error = one_line_error
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # (a bad option is one line: covert.cu.cli's parser says so, with the '=' form for --origin)
     parser.add_argument("--out", type=_conn, default="udpout:127.0.0.1:14550",
                         help="where to send: udpout:HOST:PORT (default udpout:127.0.0.1:14550), udpin:, udp:, "
                              "tcp:, tcpin: or a .tlog file")
@@ -79,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=_positive(float), default=60.0, help="simulated seconds (default 60)")
     parser.add_argument("--rate", type=_positive(float), default=10.0,
                         help="steps (GLOBAL_POSITION_INT) per second; Δt = 1/rate, θ_max scaled to keep 18°/s (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="swarm seed (default 0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="swarm seed (default 0)")
     parser.add_argument("--speedup", type=_speedup, default=1.0,
                         help="simulated seconds per wall second; 0 or 'max' = as fast as possible (default 1)")
     parser.add_argument("--truth-out", type=_addr, default=None, metavar="HOST:PORT",
@@ -87,7 +94,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--literal-heading", action="store_true",
                         help="the paper's pseudo-code taken literally (no heading wrap: the swarm drifts east)")
     parser.add_argument("--origin", type=_origin, default=Origin(), metavar="LAT,LON,ALT",
-                        help="site origin, the south-west corner of the area (default ArduPilot SITL home)")
+                        help="site origin, the south-west corner of the area (default ArduPilot SITL home); "
+                             "write --origin=LAT,LON,ALT when LAT is negative")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
 
 
@@ -97,6 +105,7 @@ def run(args) -> int:
           f"for {args.duration:g} s, speedup {'max' if args.speedup == 0 else f'{args.speedup:g}'}", flush=True)
     c = run_swarm(args.out, cfg, seed=args.seed, rate_hz=args.rate, duration_s=args.duration, speedup=args.speedup,
                   origin=args.origin, truth_out=args.truth_out, progress=args.progress)
-    print(f"covert sim: sent {c['frames']} frames ({c['positions']} GLOBAL_POSITION_INT, {c['heartbeats']} HEARTBEAT) "
+    print(f"covert sim: sent {c['frames']} frames ({c['positions']} GLOBAL_POSITION_INT, {c['heartbeats']} HEARTBEAT, "
+          f"{c.get('homes', 0)} HOME_POSITION) "
           f"in {c['wall_s']:.2f} s wall, {c['dropped']} dropped", flush=True)
     return 0

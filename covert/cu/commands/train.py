@@ -1,6 +1,10 @@
 """`covert train`: train one predictor on tracked swarm data and write its checkpoint."""
 from __future__ import annotations
 
+import math
+import os
+from pathlib import Path
+
 NAME = "train"
 HELP = "train a predictor (gkae, gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae) to a checkpoint"
 
@@ -27,15 +31,63 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="checkpoint path (.pt)")
 
 
+def check_out(path) -> Path:
+    """Probe that a checkpoint can be written at `path` before training (one-line ValueError):
+    its folder is created, and the file opened (a new one with a byte written, then removed)."""
+    p = Path(path)
+    try:
+        if p.is_dir():
+            raise IsADirectoryError(21, "is a folder, expected a .pt file path")
+        for up in p.parents:
+            if up.exists() and not up.is_dir():
+                raise NotADirectoryError(20, f"{str(up)!r} is a file, not a folder")
+        os.makedirs(p.parent if str(p.parent) else ".", exist_ok=True)
+        if p.exists():
+            with open(p, "ab"):
+                pass
+        else:
+            with open(p, "wb") as f:
+                f.write(b"\0")
+                f.flush()
+            p.unlink()
+    except OSError as e:
+        raise ValueError(f"--out {str(path)!r}: cannot write the checkpoint there ({e.strerror or e})") from None
+    return p
+
+
+def _check_args(args) -> None:
+    from predict.data import SEED_STRIDE
+    checks = [
+        (args.uavs >= 1, f"--uavs must be >= 1, got {args.uavs}"),
+        (math.isfinite(args.sigma) and args.sigma >= 0, f"--sigma must be a finite number >= 0 m, got {args.sigma}"),
+        (math.isfinite(args.minutes) and args.minutes > 0, f"--minutes must be a finite number > 0, got {args.minutes}"),
+        (args.epochs >= 1, f"--epochs must be >= 1, got {args.epochs}"),
+        (1 <= args.train_runs <= SEED_STRIDE, f"--train-runs must be 1..{SEED_STRIDE}, got {args.train_runs}"),
+        (1 <= args.val_runs <= SEED_STRIDE, f"--val-runs must be 1..{SEED_STRIDE}, got {args.val_runs}"),
+        (args.windows_per_run >= 1, f"--windows-per-run must be >= 1, got {args.windows_per_run}"),
+        (args.batch_size >= 1, f"--batch-size must be >= 1, got {args.batch_size}"),
+        (math.isfinite(args.lr) and args.lr > 0, f"--lr must be a finite number > 0, got {args.lr}"),
+        (args.threads >= 1, f"--threads must be >= 1, got {args.threads}"),
+        (0 <= args.seed <= 9, f"--seed must be a seed block 0..9, got {args.seed}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise ValueError(msg)
+    for log in args.from_log:
+        if not Path(log).is_file():
+            raise FileNotFoundError(f"--from-log {log!r}: no such file")
+
+
 def run(args) -> int:
+    _check_args(args)
+    check_out(args.out)  # before any training: a checkpoint that cannot be written fails now, not in 5 minutes
+
     import torch
 
     from predict.checkpoint import save_checkpoint
     from predict.train import train
 
-    if args.uavs < 1:
-        raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     ckpt = train(args.method, dims=args.dims, n_uavs=args.uavs, sigma_m=args.sigma, minutes=args.minutes,
                  epochs=args.epochs, seed=args.seed, train_runs=args.train_runs,
                  windows_per_run=args.windows_per_run, val_runs=args.val_runs, batch_size=args.batch_size,
