@@ -3,7 +3,7 @@
 Each tick, for the datagrams a source received since the last one (times on the source's clock):
 decode (link.codec.Decoder) -> radar model (tracking.radar) -> tracker step (tracking.tracker)
 -> forecast (predict.selector) -> allocate (covert.power / covert.adaptive) -> publish
-(covert.cu.publish.PowerPublisher) -> a `Tick` record that `run_loop` hands to every sink.
+(covert.cu.publish.PowerPublisher) -> a `Tick` record that `covert.cu.driver.run_loop` hands to every sink.
 
 The tick has three halves, named by what they make: `track()` -> `Tracked` (decode, radar,
 tracker), `forecast_batch()` -> `Forecasts` (one model call for many ticks in a replay), and
@@ -30,12 +30,12 @@ Stops: a publish failure with `publish_on_error` "stop" raises covert.cu.command
 right after that tick has been handed out (so it is still recorded); nothing later is allocated
 or published.
 
-(Over ~400 lines because it holds the pipelined replay, `_front_worker` / `_run_pipelined`,
-which must share `track` and `forecast_batch` with the live path.)
+`covert.cu.driver.run_loop` drives a CentralUnit from a source into sinks (live, batched, or
+pipelined over two processes for a replay). (~450 lines, over the ~400 guide: the stage
+Protocols, the records the halves pass on, and the halves themselves read best side by side.)
 """
 from __future__ import annotations
 
-import multiprocessing
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -48,7 +48,7 @@ from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
 from covert.cu.geonodes import GeoNodes
 from covert.cu.publish import PowerPublisher, PublishError
-from covert.cu.sinks import LogRec, Sink, nodes_record, origin_record, tick_records
+from covert.cu.sinks import LogRec, tick_records
 from covert.power import FixedLambdaAllocator
 from covert.types import Nodes, PowerPlan
 from link.codec import Decoder
@@ -62,8 +62,7 @@ from tracking.radar import RadarConfig, RadarModel
 from tracking.tracker import KalmanTracker, TrackerConfig
 from tracking.types import TrackSet
 
-__all__ = ["Allocator", "CentralUnit", "Forecasts", "Publisher", "Radar", "RunStopped", "Tick", "Tracked", "Tracker",
-           "run_loop"]
+__all__ = ["Allocator", "CentralUnit", "Forecasts", "Publisher", "Radar", "RunStopped", "Tick", "Tracked", "Tracker"]
 
 
 class Radar(Protocol):
@@ -281,7 +280,7 @@ class CentralUnit:
         (`window`), then one model call per (predictor, L) group (`forecast_windows`). A model that
         refuses a group is asked again window by window, and the fallback serves exactly the
         ticks it refuses, as `tick` would have. In a pipelined replay this runs in the tracking
-        process (see run_loop) and the result travels with the Tracked ticks."""
+        process (see covert.cu.driver.run_loop) and the result travels with the Tracked ticks."""
         c = time.perf_counter()
         n = len(tracked)
         if self.predictors is None:
@@ -447,137 +446,3 @@ def ground_distance_m(origin: Origin, lat_deg: float, lon_deg: float) -> float:
     dp, dl = p2 - p1, math.radians(lon_deg - origin.lon_deg)
     a = math.sin(dp / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
     return 2 * 6_371_000.0 * math.asin(min(1.0, math.sqrt(a)))
-
-
-def _stderr(text: str) -> None:
-    import sys
-    print(text, file=sys.stderr, flush=True)
-
-
-def run_loop(source, cu: CentralUnit, sinks: Iterable[Sink] = (), progress=None, batch: int = 1,
-             pipeline: bool = False, on_origin=None, on_notice=None) -> int:
-    """Drive `cu` from `source` until the source ends; every tick goes to every sink, in order.
-    Before the first tick that knows them, the site origin (`/origin`, then `on_origin(origin,
-    source)`) and the CU's ground nodes (`/nodes`) go to every sink, once each. A tick's notices go
-    to `on_notice(line)` (default: stderr).
-    progress: an optional callable(tick) run after the sinks (e.g. a tqdm update). Returns ticks run.
-    RunStopped (a failed publish or log write configured to stop) propagates to the caller; the
-    tick whose publish stopped the run went to the sinks first.
-
-    For a replay only (each tick's output waits for up to `batch` ticks): batch > 1 hands the
-    ticks to `track` / `forecast_batch` `batch` at a time, so the forecast model is called once per
-    batch; pipeline=True (with batch > 1, where the OS can fork) also moves the source, decoder,
-    radar model, tracker and forecasts to a forked child process (as torch's DataLoader workers
-    are) that sends their results over a pipe while this process allocates, publishes and feeds
-    the sinks: two cores work on one replay. The results are those of `tick_many` either way."""
-    sinks = list(sinks)
-    n = 0
-    said = {"origin": False, "nodes": False}
-    say = on_notice or _stderr
-
-    def emit(tick: Tick) -> None:
-        nonlocal n
-        for what in ("origin", "nodes"):
-            if said[what] or (tick.origin if what == "origin" else cu.nodes) is None:
-                continue
-            said[what] = True
-            if what == "origin":
-                assert tick.origin is not None
-                rec = origin_record(tick.origin, tick.origin_source, tick.t_ns - 1)
-            else:
-                assert cu.nodes is not None
-                rec = nodes_record(cu.nodes, tick.t_ns - 1)
-            for s in sinks:
-                s.put(rec)
-            if what == "origin" and on_origin is not None:
-                on_origin(tick.origin, tick.origin_source)
-        for line in tick.notices:
-            say(line)
-        for s in sinks:
-            s.write(tick)
-        if progress is not None:
-            progress(tick)
-        n += 1
-
-    def run_batch(tracked: list[Tracked], forecasts: Forecasts | None = None) -> None:
-        if forecasts is None:
-            forecasts = cu.forecast_batch(tracked)
-        for tick in cu.allocate_and_publish(tracked, forecasts):
-            emit(tick)
-
-    if batch <= 1:
-        for st in source.ticks():
-            run_batch([cu.track(st.t_ns, st.datagrams, st.truth)])
-        return n
-    if pipeline and "fork" in multiprocessing.get_all_start_methods():
-        _run_pipelined(source, cu, run_batch, batch)
-        return n
-    buf: list[Tracked] = []
-    for st in source.ticks():
-        buf.append(cu.track(st.t_ns, st.datagrams, st.truth))
-        if len(buf) >= batch:
-            run_batch(buf)
-            buf = []
-    if buf:
-        run_batch(buf)
-    return n
-
-
-def _front_worker(source, cu: CentralUnit, batch: int, conn) -> None:
-    """The child of a pipelined replay: iterate the source, `track` each tick and, `batch` ticks at
-    a time, `forecast_batch` them; send ("tracked", tracked, forecasts) per batch, then ("end",
-    source stats); ("error", exception) if anything fails."""
-    import os
-    import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it finishes the log and stops us
-    try:
-        buf = []
-        for st in source.ticks():
-            buf.append(cu.track(st.t_ns, st.datagrams, st.truth))
-            if len(buf) >= batch:
-                conn.send(("tracked", buf, cu.forecast_batch(buf)))
-                buf = []
-        if buf:
-            conn.send(("tracked", buf, cu.forecast_batch(buf)))
-        conn.send(("end", {k: int(v) for k, v in (getattr(source, "stats", None) or {}).items()}))
-    except BaseException as e:  # every failure goes to the parent, which raises it
-        try:
-            conn.send(("error", e))
-        except Exception:  # an exception that does not pickle: its text
-            conn.send(("error", RuntimeError(f"{type(e).__name__}: {e}")))
-    finally:
-        conn.close()
-        # No interpreter shutdown: the forked copies of the parent's open log and stdout buffers
-        # must not be flushed a second time from here.
-        os._exit(0)
-
-
-def _run_pipelined(source, cu: CentralUnit, run_batch, batch: int) -> None:
-    ctx = multiprocessing.get_context("fork")
-    recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_front_worker, args=(source, cu, batch, send), daemon=True, name="covert-replay-front")
-    proc.start()
-    send.close()
-    try:
-        while True:
-            try:
-                kind, payload, *rest = recv.recv()
-            except EOFError:
-                proc.join(timeout=5)
-                raise RuntimeError(f"the replay's tracking process ended without a result (exit code "
-                                   f"{proc.exitcode})") from None
-            if kind == "tracked":
-                run_batch(payload, rest[0])
-            elif kind == "end":
-                st = getattr(source, "stats", None)
-                if st is not None:
-                    for k, v in payload.items():  # the child iterated the source: its counts, here
-                        st[k] = v
-                return
-            else:
-                raise payload
-    finally:
-        recv.close()
-        if proc.is_alive():
-            proc.terminate()
-        proc.join(timeout=5)

@@ -18,8 +18,9 @@ from pathlib import Path
 from covert.adaptive import Margin
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
+from covert.cu.driver import run_loop
 from covert.cu.geonodes import GeoNodes, load_nodes_file
-from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.loop import CentralUnit
 from covert.cu.publish import check_node_ids
 from covert.cu.sinks import FoxgloveSink, McapSink, Sink, SummarySink, summary_record
 from covert.cu.summary import SummaryAccumulator, format_table
@@ -132,7 +133,7 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | GeoNodes | No
     (`covert.cu.config`) holds it as `origin` ("lat,lon,alt"), `origin_source` and `cu.origin`: at
     the start for a configured origin, else as soon as the vehicles give it (at the end, with
     `origin` null, if they never do); `/origin` carries it too.
-    batch, pipeline: replay only, see covert.cu.loop.run_loop (batched forecasts; tracking in a child
+    batch, pipeline: replay only, see covert.cu.driver.run_loop (batched forecasts; tracking in a child
     process).
 
     Faults: an unwritable `log_path` is a ValueError before anything is built or started. A log

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from covert.cu.config import CUConfig
-from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.driver import run_loop
+from covert.cu.loop import CentralUnit
 from covert.cu.sinks import McapSink, SummarySink
 from covert.cu.sources import McapReplaySource, SourceTick
 from covert.cu.summary import SummaryAccumulator

@@ -8,7 +8,8 @@ import pytest
 
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
-from covert.cu.loop import CentralUnit, run_loop
+from covert.cu.driver import run_loop
+from covert.cu.loop import CentralUnit
 from covert.cu.sinks import LogRec, McapSink, SummarySink, round_significant, tick_records
 from covert.cu.sources import SourceTick
 from covert.cu.summary import SummaryAccumulator

@@ -20,7 +20,7 @@ from link.mcap_io import check_log_path, read_log, read_metadata
 from link.signing import PASSPHRASE_ENV
 
 NAME = "replay"
-BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.cu.loop.run_loop
+BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.cu.driver.run_loop
 HELP = "re-run the pipeline from a recorded log's /mavlink/in (as fast as possible) into a new log"
 
 
