@@ -12,12 +12,16 @@ scored against the vehicles' true positions over its 10 s horizon on the 0.1 s g
 - circles, figure_eights: link.families on its held-out seeds (from 20500 on; the online
   learner's two settings, bias_ewma and lr, were chosen looking at runs 20010-20011 and test
   seeds 100-101, so the table's runs were never looked at before);
+- circles_radar, figure_eights_radar: the same runs seen by a radar only (no reported velocity,
+  so the tracker must infer it: it lags the manoeuvres);
 - stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
   45 s at --seconds 90) while the UAVs fly on.
 Allocators, each inside covert.failsafe.FailSafeAllocator (as the CU runs them; expect_uavs = 4,
 vmax 30 m/s): fixed λ = 0.6; adaptive with the offline margin (calibrated here on validation
 swarm runs, target 1%, unless --margin); adaptive-online warm-started from the same margin
-(covert.online, target 1%). The stall case also runs the bare adaptive allocator (no fail-safe).
+(covert.online, target 1%), also learning from the tracks only (no reports); and both again from
+the CU's default, uncalibrated linear margin (Margin.linear: what `--allocator adaptive` uses
+without --margin). The stall case also runs the bare adaptive allocator (no fail-safe).
 Columns: plans scored, P_det (Wilson 95%), used power fraction (mean min(P_tx, P_true)/P_true,
 start-up and blind ticks included, where the nodes are told 0 W), plans issued while blind and
 how many of them are detections, and the online α at the end.
@@ -42,6 +46,7 @@ from covert.types import Nodes, uniform_nodes_p  # noqa: E402
 
 DT, H, L = 0.1, 100, 4
 T0_NS = 1_700_000_000 * 10**9
+PLOT_ALLOCATOR = "adaptive-online, default margin"
 STALL_S = 15.0  # from a third of the run on
 
 
@@ -62,6 +67,7 @@ def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Ma
 
 def truth(case: str, i: int, seconds: float):
     n = int(round(seconds / DT)) + H
+    case = case.removesuffix("_radar")
     if case in ("swarm", "stall"):
         from link.swarm import SwarmConfig, init_state, rollout
         from predict.data import split_seeds
@@ -77,7 +83,7 @@ def truth(case: str, i: int, seconds: float):
     return seed, p, v
 
 
-def simulate(p, v, heard, predictor: str, seed: int):
+def simulate(p, v, heard, predictor: str, seed: int, velocity: bool = True):
     """Per tick (t_ns, tracks, forecast, true safe power (N, H), the radar's reports) and the nodes."""
     from predict.registry import get_predictor
     from tracking.radar import RadarConfig, RadarModel, truth_reports
@@ -89,7 +95,7 @@ def simulate(p, v, heard, predictor: str, seed: int):
     out = []
     for i in range(p.shape[0] - H):
         t_ns = T0_NS + i * 10**8
-        reps = truth_reports(t_ns, p[i], v[i]) if heard[i] else []
+        reps = truth_reports(t_ns, p[i], v[i] if velocity else np.full_like(v[i], np.nan)) if heard[i] else []
         observed = radar.observe(t_ns, reps)
         tracks = tracker.step(t_ns, observed)
         fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)
@@ -124,7 +130,9 @@ def allocators(margin: Margin, case: str):
     out = {"fixed λ=0.6": lambda: wrap(FixedLambdaAllocator(0.6)),
            "adaptive": lambda: wrap(AdaptiveAllocator(margin)),
            "adaptive-online": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01)),
-           "adaptive-online, tracks only": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01))}
+           "adaptive-online, tracks only": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01)),
+           "adaptive, default margin": lambda: wrap(AdaptiveAllocator(Margin.linear())),
+           "adaptive-online, default margin": lambda: wrap(OnlineAdaptiveAllocator(Margin.linear(), target=0.01))}
     if case == "stall":
         out["adaptive, no fail-safe"] = lambda: AdaptiveAllocator(margin)
     return out
@@ -162,9 +170,9 @@ def main() -> int:
     ap.add_argument("--val-runs", type=int, default=600, help="validation swarm runs for the offline margin")
     ap.add_argument("--margin", type=Path, default=None, help="use this offline margin (JSON) instead")
     ap.add_argument("--save-margin", type=Path, default=None, help="write the calibrated margin here")
-    ap.add_argument("--cases", default="swarm,circles,figure_eights,stall")
-    ap.add_argument("--plot", type=Path, default=None, help="PNG of the online margin and running P_det "
-                                                             "over the first figure_eights run (or the first case's)")
+    ap.add_argument("--cases", default="swarm,circles,figure_eights,circles_radar,figure_eights_radar,stall")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of the online margin (from the default margin) and running P_det "
+                                                             "over the first figure_eights(_radar) run (or the first case's)")
     args = ap.parse_args()
     if args.runs < 1 or args.seconds < 20:
         ap.error("--runs must be >= 1 and --seconds >= 20")
@@ -183,7 +191,7 @@ def main() -> int:
     print("| case | allocator | plans | P_det [95% CI] | used power | blind plans | blind detections | online α |")
     print("|---|---|---|---|---|---|---|---|")
     plot_rows = None
-    plot_case = "figure_eights" if "figure_eights" in cases else cases[0]
+    plot_case = next((c for c in ("figure_eights_radar", "figure_eights") if c in cases), cases[0])
     for case in cases:
         res: dict[str, list] = {}
         alphas: dict[str, list] = {}
@@ -193,13 +201,13 @@ def main() -> int:
             if case == "stall":
                 k0 = int(round(args.seconds / 3 / DT))
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
-            ticks, nodes = simulate(p, v, heard, args.predictor, seed)
+            ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"))
             for name, make in allocators(margin, case).items():
                 rows = score(ticks, nodes, make(), reports="tracks only" not in name)
                 res.setdefault(name, []).extend(rows)
                 alphas.setdefault(name, []).append(rows[-1][3])
-                if name == "adaptive-online" and case == plot_case and i == 0:
-                    plot_rows = (rows, f"{case} run {i} (seed {seed}), {args.predictor}, adaptive-online")
+                if name == PLOT_ALLOCATOR and case == plot_case and i == 0:
+                    plot_rows = (rows, f"{case} run {i} (seed {seed}), {args.predictor}, {name}")
         for name, rows in res.items():
             r = pdet([x[0] for x in rows])
             frac = np.mean([x[1] for x in rows])
