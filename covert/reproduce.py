@@ -25,6 +25,8 @@ from covert.adaptive import AdaptiveAllocator
 from covert.calibration import Calibrator, allowed_detections
 from covert.detection import detected_run, pdet, power_fraction
 from covert.power import check_lambda, safe_power_w
+from covert.sweep import Engine, eval_set
+from covert.sweep import add_arguments as add_sweep_arguments
 from covert.types import uniform_nodes_p
 
 PREDICTORS = ("gkae", "lstm_ae", "cv", "ct", "oracle")
@@ -59,6 +61,7 @@ def add_arguments(parser) -> None:
                         help="confidence of the calibration's P_det bound (0 = plain conformal)")
     parser.add_argument("--fig6b-runs", type=int, default=400, help="held-out runs per (L, V_max) cell of Fig. 6b")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_sweep_arguments(parser)
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,12 +77,13 @@ class Scene:
 
 
 def make_scene(swarm_cfg, split: str, runs: int, seed: int, sigma_m: float, n_max: int = 100,
-               horizon_steps: int = 100, progress: bool = False) -> Scene:
-    from predict.data import make_eval_set, split_seeds
+               horizon_steps: int = 100, progress: bool = False, engine: Engine | None = None) -> Scene:
+    """The runs simulated and tracked in seed blocks by `engine` (covert.sweep; None: serially)."""
+    from predict.data import split_seeds
 
     skip = VAL_SKIP if split == "val" else 0
     seeds = split_seeds(split, skip + runs, seed)[skip:]
-    es = make_eval_set(swarm_cfg, seeds, sigma_m=sigma_m, horizon_steps=horizon_steps, progress=progress)
+    es = eval_set(engine, swarm_cfg, seeds, sigma_m=sigma_m, horizon_steps=horizon_steps, progress=progress)
     nodes = np.stack([uniform_nodes_p(n_max, swarm_cfg.area_m, np.random.default_rng([int(s), _NODE_STREAM]))
                       for s in es.seeds])
     return Scene(es, nodes)
@@ -124,58 +128,65 @@ def calibrated_lambda(true_w, hat_w, target: float, confidence: float | None) ->
     return float(min(1.0, lam_star[c]))
 
 
-def _bar(it, progress, desc):
-    if not progress:
-        return it
-    from tqdm import tqdm
-    return tqdm(it, desc=desc, unit="step")
+def headline_one(setup: dict, tn, vn, true_t, true_v, val_true_p, net_cfg, name: str, pt, pv) -> tuple:
+    """One predictor's share of run_headline (a task of the sweep): ({allocator: entry}, headline rows,
+    frontier rows, {file suffix: margin}). setup: lam, conf, target, v_max_m_s."""
+    lam, conf, target = setup["lam"], setup["conf"], setup["target"]
+    entries, rows, frontier, margins = {}, [], [], {}
+    hat_t, hat_v = safe_power_w(tn, pt), safe_power_w(vn, pv)
+    entries["fixed"] = {"lambda": lam, **metrics(true_t, lam * hat_t, tn, net_cfg)}
+    lam_c = calibrated_lambda(true_v, hat_v, target, conf)
+    entries["fixed_calibrated"] = {"lambda": lam_c, "target": target, **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
+    cals = {}
+    for key, vmax in (("adaptive", setup["v_max_m_s"]), ("adaptive_margin_only", None)):
+        cal = cals[key] = Calibrator(pv, val_true_p, vn, predictor=name, v_max_m_s=vmax, vz_max_m_s=0.0)
+        margin = margins["" if key == "adaptive" else "_margin_only"] = cal.margin(target, conf)
+        tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
+        entries[key] = {"target": target, "confidence": conf, "quantile": margin.quantile,
+                        "v_max_m_s": margin.v_max_m_s, "alpha": margin.alpha, "val_runs": margin.n_runs,
+                        "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
+                        **metrics(true_t, tx, tn, net_cfg)}
+    for key in ("fixed", "fixed_calibrated", "adaptive", "adaptive_margin_only"):
+        r = entries[key]
+        rows.append([name, key, r.get("lambda", r.get("target")), r["pdet"], *r["pdet_ci95"], r["pdet_0p1s"],
+                     r["power_fraction"], r["rate_mbps"]])
+    if name in FRONTIER_PREDICTORS:
+        for lv in LAMBDA_SWEEP:
+            r = metrics(true_t, lv * hat_t, tn, net_cfg)
+            frontier.append([name, "fixed", lv, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+        for key, cal in cals.items():
+            for tg in TARGET_SWEEP:
+                r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
+                frontier.append([name, key, tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+    return entries, rows, frontier, margins
 
 
 def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: bool,
-                 v_max_m_s: float | None = None) -> tuple[dict, list, list]:
+                 v_max_m_s: float | None = None, engine: Engine | None = None) -> tuple[dict, list, list]:
     """Fixed λ, calibrated fixed λ and the adaptive allocator at N = 25 for every predictor;
     the frontier rows for FRONTIER_PREDICTORS. Returns (summary, headline rows, frontier rows).
     v_max_m_s: the swarm's top speed, the adaptive margins' reach bound (Algorithm 1 never
-    changes altitude, so the vertical reach is 0)."""
-    lam = check_lambda(args.lambda_)
-    conf = args.confidence if args.confidence > 0 else None
+    changes altitude, so the vertical reach is 0). One engine task per predictor (headline_one),
+    merged in the order of `preds`."""
+    setup = {"lam": check_lambda(args.lambda_), "conf": args.confidence if args.confidence > 0 else None,
+             "target": args.target, "v_max_m_s": v_max_m_s}
     n = 25
     tn, vn = test.nodes_p[:, :n], val.nodes_p[:, :n]
     true_t, true_v = safe_power_w(tn, test.true_p), safe_power_w(vn, val.true_p)
-    summary = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}, "adaptive_margin_only": {}}
+    summary: dict = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}, "adaptive_margin_only": {}}
     rows, frontier = [], []
-    for name in _bar(list(preds), progress, "allocators"):
-        pt, pv = preds[name]
-        hat_t, hat_v = safe_power_w(tn, pt), safe_power_w(vn, pv)
-        m = metrics(true_t, lam * hat_t, tn, net_cfg)
-        summary["fixed"][name] = {"lambda": lam, **m}
-        lam_c = calibrated_lambda(true_v, hat_v, args.target, conf)
-        summary["fixed_calibrated"][name] = {"lambda": lam_c, "target": args.target,
-                                             **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
-        cals = {}
-        for key, vmax in (("adaptive", v_max_m_s), ("adaptive_margin_only", None)):
-            cal = cals[key] = Calibrator(pv, val.true_p, vn, predictor=name, v_max_m_s=vmax, vz_max_m_s=0.0)
-            margin = cal.margin(args.target, conf)
-            tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
-            if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
-                args.plots.mkdir(parents=True, exist_ok=True)
-                margin.save(args.plots / f"margin_{name}{'' if key == 'adaptive' else '_margin_only'}.json")
-            summary[key][name] = {"target": args.target, "confidence": conf, "quantile": margin.quantile,
-                                  "v_max_m_s": margin.v_max_m_s, "alpha": margin.alpha, "val_runs": margin.n_runs,
-                                  "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
-                                  **metrics(true_t, tx, tn, net_cfg)}
-        for key in ("fixed", "fixed_calibrated", "adaptive", "adaptive_margin_only"):
-            r = summary[key][name]
-            rows.append([name, key, r.get("lambda", r.get("target")), r["pdet"], *r["pdet_ci95"], r["pdet_0p1s"],
-                         r["power_fraction"], r["rate_mbps"]])
-        if name in FRONTIER_PREDICTORS:
-            for lv in LAMBDA_SWEEP:
-                r = metrics(true_t, lv * hat_t, tn, net_cfg)
-                frontier.append([name, "fixed", lv, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
-            for key, cal in cals.items():
-                for tg in TARGET_SWEEP:
-                    r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
-                    frontier.append([name, key, tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
+    shared = (setup, tn, vn, true_t, true_v, val.true_p, net_cfg)
+    parts = (engine or Engine()).map(headline_one, [(name, *preds[name]) for name in preds], shared=shared,
+                                     progress=progress, desc="allocators")
+    for name, (entries, r, f, margins) in zip(preds, parts):
+        for key, entry in entries.items():
+            summary[key][name] = entry
+        rows += r
+        frontier += f
+        if args.plots:  # for the central unit: AdaptiveAllocator.from_file(DIR/margin_<name>.json)
+            args.plots.mkdir(parents=True, exist_ok=True)
+            for suffix, margin in margins.items():
+                margin.save(args.plots / f"margin_{name}{suffix}.json")
     summary["reference"] = {"rate_mbps_truly_safe": float(network.rate_bps(true_t, tn, net_cfg).mean() / 1e6),
                             "rate_mbps_pmax": float(network.rate_bps(np.full_like(true_t, 20.0), tn, net_cfg).mean()
                                                     / 1e6)}
@@ -217,24 +228,31 @@ def fig6a_rows(test: Scene, preds: dict) -> list:
     return rows
 
 
-def fig6b_rows(args, lam: float, progress: bool) -> list:
-    """P_det against L for several V_max with oracle forecasts (re-simulated at each cell's own
-    L and V_max), plus any learned predictor with a checkpoint for that L at the trained 20 m/s."""
+def fig6b_cell(v: float, L: int, runs: int, seed: int, sigma: float, lam: float, block_runs: int) -> list:
+    """One (V_max, L) cell of Fig. 6b (a task of the sweep): its rows."""
     from link.swarm import SwarmConfig
     from predict.registry import available
 
+    cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
+    names = ["oracle"] + (["gkae"] if v == 20.0 and "gkae" in available(L, 3) else [])
+    sc = make_scene(cfg, "test", runs, seed, sigma, n_max=25, engine=Engine(block_runs=block_runs))
+    preds, _ = forecasts(names, [sc], L, 3, cfg)
+    true_w = safe_power_w(sc.nodes_p, sc.true_p)
     rows = []
-    for v in _bar(V_SWEEP, progress, "Fig 6b speeds"):
-        for L in L_SWEEP:
-            cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
-            names = ["oracle"] + (["gkae"] if v == 20.0 and "gkae" in available(L, 3) else [])
-            sc = make_scene(cfg, "test", min(args.runs, args.fig6b_runs), args.seed, args.sigma, n_max=25)
-            preds, _ = forecasts(names, [sc], L, 3, cfg)
-            true_w = safe_power_w(sc.nodes_p, sc.true_p)
-            for name, (p,) in preds.items():
-                r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, p)))
-                rows.append([L, v, name, lam, r.p, r.lo, r.hi])
+    for name, (p,) in preds.items():
+        r = pdet(detected_run(true_w, lam * safe_power_w(sc.nodes_p, p)))
+        rows.append([L, v, name, lam, r.p, r.lo, r.hi])
     return rows
+
+
+def fig6b_rows(args, lam: float, progress: bool, engine: Engine | None = None) -> list:
+    """P_det against L for several V_max with oracle forecasts (re-simulated at each cell's own
+    L and V_max), plus any learned predictor with a checkpoint for that L at the trained 20 m/s.
+    One sweep task per cell, rows in (V_max, L) order."""
+    engine = engine or Engine(block_runs=getattr(args, "block_runs", Engine().block_runs))
+    cells = [(v, L, min(args.runs, args.fig6b_runs), args.seed, args.sigma, lam, engine.block_runs)
+             for v in V_SWEEP for L in L_SWEEP]
+    return [r for rows in engine.map(fig6b_cell, cells, progress=progress, desc="Fig 6b cells") for r in rows]
 
 
 def _save(fig, path) -> None:
@@ -334,7 +352,14 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
 def run(args) -> int:
     """JSON: {"config", "fixed": {PRED: {"lambda", "pdet", "pdet_ci95", "pdet_0p1s", "power_fraction",
     "rate_mbps", ...}}, "fixed_calibrated": {...}, "adaptive": {PRED: {"target", "pdet", "pdet_ci95",
-    "power_fraction", ...}}, "ratios", "missing": {PRED: why}, "reference", "figures"}."""
+    "power_fraction", ...}}, "ratios", "missing": {PRED: why}, "reference", "figures"}.
+    --workers / --ray-address: the engine (covert.sweep) that makes the scenes and runs the
+    per-predictor and per-cell tasks; the results do not depend on it."""
+    with Engine.from_args(args) as eng:
+        return _run(args, eng)
+
+
+def _run(args, eng: Engine) -> int:
     from link.swarm import SwarmConfig
 
     if args.runs < 1 or args.val_runs < 1:
@@ -360,22 +385,22 @@ def run(args) -> int:
     progress = not args.no_progress
     t0 = time.time()
     cfg = SwarmConfig(n_uavs=4, dims=3)
-    test = make_scene(cfg, "test", args.runs, args.seed, args.sigma, progress=progress)
-    val = make_scene(cfg, "val", args.val_runs, args.seed, args.sigma, n_max=25, progress=progress)
+    test = make_scene(cfg, "test", args.runs, args.seed, args.sigma, progress=progress, engine=eng)
+    val = make_scene(cfg, "val", args.val_runs, args.seed, args.sigma, n_max=25, progress=progress, engine=eng)
     raw, missing = forecasts(names, [test, val], 4, 3, cfg)
     preds = {k: tuple(v) for k, v in raw.items()}
     net_cfg = network.NetworkConfig()
-    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s)
+    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s, engine=eng)
     f5 = f6a = f6b = None
     if args.figures == "all":
         f5 = fig5_rows(test, preds, args.lambda_)
         f6a = fig6a_rows(test, {k: v for k, v in preds.items() if k in ("gkae", "cv", "oracle")})
-        f6b = fig6b_rows(args, args.lambda_, progress)
+        f6b = fig6b_rows(args, args.lambda_, progress, engine=eng)
     files = write_plots(args.plots, rows, frontier, f5, f6a, f6b) if args.plots else []
     out = {"config": {"runs": args.runs, "val_runs": args.val_runs, "seed": args.seed, "sigma_m": args.sigma,
                       "n_uavs": 4, "dims": 3, "wrap_heading": True, "n_nodes": 25, "horizon_s": 10.0,
                       "figures": args.figures, "tracker": test.es.tracker, "network": asdict(net_cfg),
-                      "val_seed_skip": VAL_SKIP, "seconds": round(time.time() - t0, 1)},
+                      "val_seed_skip": VAL_SKIP, **eng.config(), "seconds": round(time.time() - t0, 1)},
            **summary, "ratios": ratios(summary["fixed"]), "missing": missing,
            "figures": {"fig5": f5, "fig6a": f6a, "fig6b": f6b}, "plots": files}
     if args.json:
