@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from covert.sweep import Engine, eval_set
+from covert.sweep import add_arguments as add_sweep_arguments
 from link.swarm import SwarmConfig
-from predict.data import make_eval_set, split_seeds
+from predict.data import split_seeds
 from predict.metrics import summarise
 from predict.registry import LEARNED, PHYSICAL, available, default_checkpoint, get_predictor
 
@@ -38,6 +40,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--family-uavs", type=int, default=4, help="vehicles per family run (default 4)")
     parser.add_argument("--family-runs", type=int, default=20, help="held-out runs per family (seeds 20000+)")
     parser.add_argument("--family-seconds", type=float, default=80.0, help="length of each family run, s")
+    add_sweep_arguments(parser)  # --workers, --ray-address, --block-runs: the test runs made in seed blocks
 
 
 def _parse_uavs(s: str) -> list[int]:
@@ -72,9 +75,9 @@ def _predictors(L, dims, methods, args, ckpt_dir):
     return preds
 
 
-def evaluate(L, dims, sigma, runs, seed, methods, args, ckpt_dir, keep_predictions=False):
+def evaluate(L, dims, sigma, runs, seed, methods, args, ckpt_dir, keep_predictions=False, engine=None):
     cfg = SwarmConfig(n_uavs=L, dims=dims)
-    test = make_eval_set(cfg, split_seeds("test", runs, seed), sigma, progress=True)
+    test = eval_set(engine, cfg, split_seeds("test", runs, seed), sigma_m=sigma, progress=True)
     res, preds_out = {}, {}
     for name, pred in _predictors(L, dims, methods, args, ckpt_dir).items():
         p = pred.predict_batch(test.hist_p, test.hist_v, 100)
@@ -184,6 +187,11 @@ def print_families(tab: dict, n_uavs: int, dims: int, runs: int) -> None:
 
 
 def run(args) -> int:
+    with Engine.from_args(args) as eng:  # covert.sweep: serial, or Ray tasks per seed block
+        return _run(args, eng)
+
+
+def _run(args, eng) -> int:
     Ls = _parse_uavs(args.uavs)
     if args.runs < 2:
         raise ValueError(f"--runs must be >= 2, got {args.runs}")
@@ -193,18 +201,19 @@ def run(args) -> int:
     ckpt_dir = args.checkpoint_dir or (Path(args.plots) / "checkpoints" if args.plots else Path("checkpoints"))
     L_main = 4 if 4 in Ls else Ls[0]
     by_L = {}
-    res, test, preds = evaluate(L_main, args.dims, args.sigma, args.runs, args.seed, methods, args, ckpt_dir, True)
+    res, test, preds = evaluate(L_main, args.dims, args.sigma, args.runs, args.seed, methods, args, ckpt_dir, True,
+                                engine=eng)
     by_L[L_main] = res
     _print_table(res, L_main, args.dims, args.sigma, args.runs)
     for L in Ls:
         if L == L_main:
             continue
         m = {"gkae", "ct", "cv", "oracle"} & (methods or {"gkae", "ct", "cv", "oracle"})
-        by_L[L], _, _ = evaluate(L, args.dims, args.sigma, args.runs, args.seed, m, args, ckpt_dir)
+        by_L[L], _, _ = evaluate(L, args.dims, args.sigma, args.runs, args.seed, m, args, ckpt_dir, engine=eng)
         print(f"L={L}: " + ", ".join(f"{k} {v['eps_mean_m2']:.0f} m2" for k, v in by_L[L].items()))
     out = {"dims": args.dims, "n_uavs": L_main, "sigma_m": args.sigma, "runs": args.runs, "seed": args.seed,
            "test_seeds": [int(test.seeds[0]), int(test.seeds[-1])], "tracker": test.tracker,
-           "available": available(L_main, args.dims), "methods": res,
+           "available": available(L_main, args.dims), "config": eng.config(), "methods": res,
            "by_uavs": {str(L): {k: {"eps_mean_m2": v["eps_mean_m2"], "ci95_m2": v["ci95_m2"]} for k, v in r.items()}
                        for L, r in by_L.items()}}
     if args.families:
