@@ -52,25 +52,28 @@ SWARM_TUNED = TrackerConfig(
     q_vz_maneuver_m2_s3=None, steer_min_speed_m_s=0.0)
 
 
-def time_steps(L: int, n_steps: int, bank=None) -> float:
-    """Median ms per KalmanTracker.step with L UAVs reporting every step."""
+def time_steps(L: int, n_steps: int, bank=None) -> tuple[float, float]:
+    """Median ms per KalmanTracker.step with L UAVs reporting every step: (wall, CPU) (the CPU
+    time of this thread, robust on a shared machine)."""
     cfg = SwarmConfig(n_uavs=L)
     p, _ = rollout(cfg, init_state(cfg, [L]), n_steps + 30)
     rng = np.random.default_rng(L)
     reps = [truth_reports(k * DT_NS, p[0, k] + SIGMA * rng.standard_normal((L, 3))) for k in range(n_steps + 30)]
     tr = KalmanTracker(bank=bank)
-    times = []
+    wall, cpu = [], []
     for k, r in enumerate(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         tr.step(k * DT_NS, r)
         if k >= 30:                          # past the start-up phase: the IMM path
-            times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def figures(p, v, cfg=None, seed=0, v_report=False) -> dict:
     r = track_runs(p, 0.1, SIGMA, seed=seed, cfg=cfg, return_cov=True, v_true=v if v_report else None)
     e = np.concatenate([r.p_enu_m - p, r.v_enu_m_s - v], axis=-1)[:, K0:]
+    assert r.cov is not None
     return {"pos": rmse(r.p_enu_m[:, K0:], p[:, K0:]), "vel": rmse(r.v_enu_m_s[:, K0:], v[:, K0:]),
             "nees_pv": nees_in_band(nees(e, r.cov[:, K0:]), 6)}
 
@@ -137,6 +140,8 @@ PEER_GRID = {"CV KF": [(q, 0.0) for q in (1.0, 3.0, 10.0, 30.0)],
 
 
 def peer_rmse(kind, q, q2, p, seed):
+    """Position RMSE of a Stone Soup filter on p (B, T, L, 3) with the noise track_runs draws
+    for the same seed (the same reports as ours)."""
     rng = np.random.default_rng(seed)
     z = p + SIGMA * rng.standard_normal(p.shape)
     est = np.empty_like(p)
@@ -176,34 +181,36 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=12, help="held-out runs per family (L = 4)")
     ap.add_argument("--seconds", type=float, default=40.0, help="length of each run, s")
     ap.add_argument("--steps", type=int, default=100, help="timed tracker steps per L")
-    ap.add_argument("--peer-runs", type=int, default=2, help="held-out runs per family for the Stone Soup peers")
+    ap.add_argument("--peer-runs", type=int, default=3, help="held-out runs per family for the Stone Soup peers")
     ap.add_argument("--quick", action="store_true", help="skip the filterpy timings and the Stone Soup peers")
     a = ap.parse_args(argv)
 
-    print("\n== 1. KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step) ==")
-    print(f"{'L':>5} {'numpy':>10} {'filterpy':>10}")
+    print("\n== 1. KalmanTracker.step, sigma = 5 m, every UAV reporting (median ms per step, wall / CPU) ==")
+    print(f"{'L':>5} {'numpy':>17} {'filterpy':>17}")
     for L in (4, 16, 64, 256):
-        fp = time_steps(L, min(a.steps, 30), FilterpyBank) if (not a.quick and L <= 16) else float("nan")
-        print(f"{L:5d} {time_steps(L, a.steps):10.3f} {fp:10.3f}")
+        fp = time_steps(L, min(a.steps, 30), FilterpyBank) if (not a.quick and L <= 16) else (np.nan, np.nan)
+        nw = time_steps(L, a.steps)
+        print(f"{L:5d} {nw[0]:8.3f} / {nw[1]:6.3f} {fp[0]:8.3f} / {fp[1]:6.3f}")
 
     seeds = range(20000, 20000 + a.runs)
     data = {f: family_batch(f, seeds, 4, a.seconds, 0.1)[1:] for f in FAMILIES}
     print(f"\n== 2. per family: {a.runs} held-out runs x {a.seconds:.0f} s, position / velocity RMSE (m, m/s) ==")
     cols = ["default", "single-target", "swarm-tuned (old)"]
     peer_cols = [] if a.quick else list(PEER_GRID)
-    print(f"{'family':>14} " + " ".join(f"{c:>19}" for c in cols)
-          + "".join(f" {'Stone Soup ' + c:>19}" for c in peer_cols) + f" {'NEES pv':>8}")
+    print(f"{'family':>14} " + " ".join(f"{c:>19}" for c in cols) + f" {'NEES pv':>8}"
+          + ("" if a.quick else f"  | {a.peer_runs} runs: {'default':>8}" + "".join(f" {c:>9}" for c in peer_cols)))
     for f, (p, v) in data.items():
         d = figures(p, v, seed=1)
         row = [d, figures(p, v, TrackerConfig(swarm_aware=False), seed=1), figures(p, v, SWARM_TUNED, seed=1)]
-        line = f"{f:>14} " + " ".join(f"{r['pos']:9.2f} / {r['vel']:6.2f}  " for r in row)
+        line = f"{f:>14} " + " ".join(f"{r['pos']:9.2f} / {r['vel']:6.2f}  " for r in row) + f" {d['nees_pv']:8.2f}"
         if peer_cols:
             ps = peers(f, p[:a.peer_runs], a.seconds)
-            line += "".join(f" {ps[c][0]:13.2f} m     " for c in peer_cols)
-        print(line + f" {d['nees_pv']:8.2f}")
+            ours = figures(p[:a.peer_runs], v[:a.peer_runs], seed=2)["pos"]
+            line += f"  | {'':>6} {ours:8.2f}" + "".join(f" {ps[c][0]:9.2f}" for c in peer_cols)
+        print(line)
     if peer_cols:
-        print(f"(Stone Soup peers: position RMSE on the first {a.peer_runs} of those runs, each filter tuned per family "
-              "on a tuning seed over its noise grid; ours are tuned once for all families)")
+        print(f"(right: position RMSE on the first {a.peer_runs} runs, the same noisy reports for every filter; the "
+              "Stone Soup filters are tuned per family on a tuning seed over a noise grid, ours once for all families)")
 
     print("\n== 3. reported velocity (noise 0.5 m/s) as a measurement: default tracker ==")
     print(f"{'family':>14} {'pos only':>16} {'pos + vel':>16} {'pos gain':>9} {'vel gain':>9}")

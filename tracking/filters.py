@@ -193,8 +193,11 @@ def _dt_terms(cfg: TrackerConfig, dt) -> _DtTerms:
     the same few time steps again and again)."""
     c = _consts(cfg)
     if dt.size > _DT_CACHE_N:
-        return _DtTerms(cfg, c, dt)
-    key = (id(cfg), dt.dtype.str, dt.size, dt.tobytes())
+        if not (dt.size and dt.min() == dt.max()):
+            return _DtTerms(cfg, c, dt)
+        key = (id(cfg), dt.dtype.str, dt.size, float(dt[0]))         # a batch's regular samples
+    else:
+        key = (id(cfg), dt.dtype.str, dt.size, dt.tobytes())
     e = _DT_TERMS.get(key)
     if e is None or e[0] is not cfg:
         if len(_DT_TERMS) >= _DT_CACHE_SIZE:
@@ -443,7 +446,8 @@ class FilterState:
 class StepResult:
     """pv (n, 6), C (n, 6, 6): posteriors of the rows (accepted rows updated, the others as
     predicted); accepted (n,) bool: inside the gate (all True without one); d2 (n,): the
-    report's squared Mahalanobis distance to the prediction (position, 3 dof)."""
+    report's squared Mahalanobis distance to the prediction (position, 3 dof; IMM rows: NaN
+    when no gate was asked)."""
 
     pv: np.ndarray
     C: np.ndarray
@@ -525,7 +529,7 @@ def _step_imm(cfg, s, rows, r, nup, z, dt, steer, v, hv, gate_chi2) -> StepResul
     x, P, cbar = imm_predict(cfg, s.x[r], s.P[r], s.mu[r], dt, steer)
     xv, Pv, cbv = vimm_predict(cfg, s.xv[r], s.Pv[r], s.muv[r], dt)
     c = _consts(cfg)
-    d2 = _gate_d2(c, x, P, cbar, xv, Pv, cbv, z)
+    d2 = _gate_d2(c, x, P, cbar, xv, Pv, cbv, z) if gate_chi2 is not None else np.full(len(dt), np.nan)
     x, P, mu = imm_update(cfg, x, P, cbar, z, v, hv)
     xv, Pv, muv = vimm_update(cfg, xv, Pv, cbv, z, v, hv)
     xc, Pc = imm_combine(x, P, mu)
