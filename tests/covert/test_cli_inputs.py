@@ -65,6 +65,9 @@ BAD = [  # (argv, what the one line must say); {d} is the test's folder
     (["train", "--method", "gkae", "--out", "{d}/afile/x.pt"], "cannot write the checkpoint there"),
     (["train", "--method", "gkae", "--out", "/proc/nope/x.pt"], "cannot write the checkpoint there"),
     (["train", "--method", "gkae", "--out", "{d}/x.pt", "--seed", "12"], "--seed must be a seed block 0..9"),
+    (["reproduce", "predictors", "--runs", "2", "--json", "/proc/nope/x.json"], "--json '/proc/nope/x.json': cannot write"),
+    (["reproduce", "covert", "--runs", "2", "--plots", "{d}/afile"], "cannot write figures there (is a file"),
+    (["reproduce", "covert", "--runs", "2", "--sigma", "nan"], "--sigma must be a finite number >= 0"),
     (["sim", "--seed", "-1"], "expected an integer >= 0"),
     (["sim", "--origin", "-35,149,584"], "write --origin=LAT,LON,ALT"),
 ]

@@ -6,6 +6,10 @@ The two targets live with the stages they measure: `predict.reproduce` (Table IV
 """
 from __future__ import annotations
 
+import math
+import os
+from pathlib import Path
+
 from covert import reproduce as covert_reproduce
 from predict import reproduce as predict_reproduce
 
@@ -26,5 +30,42 @@ def add_arguments(parser) -> None:
         p.set_defaults(_target_run=mod.run)
 
 
+def _check_outputs(args) -> None:
+    """Before any simulation: --json can be written, --plots is (or can become) a writable folder,
+    --sigma is a finite number >= 0 (one-line ValueError)."""
+    sigma = getattr(args, "sigma", None)
+    if sigma is not None and not (math.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"--sigma must be a finite number >= 0 m, got {sigma}")
+    js = getattr(args, "json", None)
+    if js:
+        p = Path(js)
+        try:
+            if p.is_dir():
+                raise IsADirectoryError(21, "is a folder, expected a .json file path")
+            for up in p.parents:
+                if up.exists() and not up.is_dir():
+                    raise NotADirectoryError(20, f"{str(up)!r} is a file, not a folder")
+            os.makedirs(p.parent if str(p.parent) else ".", exist_ok=True)
+            existed = p.exists()
+            with open(p, "a"):
+                pass
+            if not existed:
+                p.unlink()
+        except OSError as e:
+            raise ValueError(f"--json {str(js)!r}: cannot write there ({e.strerror or e})") from None
+    plots = getattr(args, "plots", None)
+    if plots:
+        d = Path(plots)
+        try:
+            if d.exists() and not d.is_dir():
+                raise NotADirectoryError(20, "is a file, expected a folder")
+            os.makedirs(d, exist_ok=True)
+            if not os.access(d, os.W_OK):
+                raise PermissionError(13, "the folder is not writable")
+        except OSError as e:
+            raise ValueError(f"--plots {str(plots)!r}: cannot write figures there ({e.strerror or e})") from None
+
+
 def run(args) -> int:
+    _check_outputs(args)
     return int(args._target_run(args) or 0)
