@@ -6,7 +6,7 @@ seeds); each block is one task whose randomness comes from its own seeds only (`
 the results are merged in block order. The output therefore depends on the seeds and the block
 size, never on the engine or the number of workers:
 
-    with Engine(workers=2) as eng:                       # a local Ray with 2 CPUs, shut down on exit
+    with Engine(workers=2) as eng:              # a local Ray with 2 CPUs, started at the first map, shut down on exit
         es = eval_set(eng, SwarmConfig(n_uavs=4, dims=3), split_seeds("test", 2000))
         rows = eng.map(cell_fn, [(L, v) for L in Ls for v in Vs])   # results in the order given
 
@@ -21,6 +21,8 @@ Tasks must be module-level functions (Ray ships them by reference); shared input
 """
 from __future__ import annotations
 
+import importlib
+import socket
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -66,6 +68,29 @@ def block_rng(block_seeds, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng([int(b[0]), int(b.size), int(stream)])
 
 
+def _import_ray():
+    try:
+        return importlib.import_module("ray")
+    except ImportError:
+        raise EngineUnavailable(RAY_MISSING) from None
+
+
+def check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail in seconds, with one line, where no Ray head listens at HOST:PORT (ray.init itself
+    retries for minutes). 'auto' (the head of this machine's `ray start`) is left to Ray."""
+    if address == "auto":
+        return
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--ray-address {address!r}: expected HOST:PORT of a Ray head (e.g. 10.0.0.5:6379) or 'auto'")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise EngineUnavailable(f"--ray-address {address!r}: no Ray head answers there ({e.strerror or e}); "
+                                "start one with 'ray start --head' or leave the option out for a local Ray") from None
+
+
 class Engine:
     """Maps a function over tasks and returns the results in task order (see the module doc)."""
 
@@ -94,10 +119,7 @@ class Engine:
     def start(self) -> Engine:
         if self.kind == "serial" or self._ray is not None:
             return self
-        try:
-            import ray
-        except ImportError:
-            raise EngineUnavailable(RAY_MISSING) from None
+        ray = _import_ray()
         if not ray.is_initialized():
             try:
                 if self.address is not None:
@@ -120,7 +142,12 @@ class Engine:
         self._ray, self._started = None, False
 
     def __enter__(self) -> Engine:
-        return self.start()
+        """Checks that the engine can run here (Ray importable); Ray itself starts at the first map."""
+        if self.kind != "serial":
+            _import_ray()
+        if self.address is not None:
+            check_reachable(self.address)
+        return self
 
     def __exit__(self, *exc) -> None:
         self.close()
