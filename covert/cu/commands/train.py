@@ -28,7 +28,12 @@ def add_arguments(parser) -> None:
                         help="centroid-relative inputs, random rotations about z and UAV orders (symmetries of the dynamics)")
     parser.add_argument("--from-log", action="append", default=[], metavar="MCAP",
                         help="add the windows of a recorded CU log (/tracks + /truth) to the training data (repeatable)")
-    parser.add_argument("--out", required=True, help="checkpoint path (.pt)")
+    parser.add_argument("--out", required=True, help="checkpoint path (.pt); with --seeds it holds {seed}")
+    parser.add_argument("--seeds", default=None, metavar="LIST",
+                        help="a sweep of seed blocks (e.g. 0,1,2): one checkpoint per seed, --out with {seed} "
+                             "(e.g. ckpt/gkae_s{seed}.pt), trained in parallel with --workers")
+    from covert.sweep import add_arguments as add_sweep_arguments
+    add_sweep_arguments(parser, block_help=False)
 
 
 def check_out(path) -> Path:
@@ -78,8 +83,59 @@ def _check_args(args) -> None:
             raise FileNotFoundError(f"--from-log {log!r}: no such file")
 
 
+def _sweep_seeds(args) -> list[int]:
+    """--seeds as a list of distinct seed blocks 0..9 (one-line ValueError otherwise)."""
+    try:
+        seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= s <= 9 for s in seeds):
+        raise ValueError(f"--seeds must be a comma list of distinct seed blocks 0..9 (e.g. 0,1,2), got {args.seeds!r}")
+    if "{seed}" not in str(args.out):
+        raise ValueError(f"--out {str(args.out)!r} must hold {{seed}} with --seeds (e.g. ckpt/gkae_s{{seed}}.pt)")
+    return seeds
+
+
+def train_one(kw: dict, threads: int, seed: int) -> dict:
+    """One seed of a `covert train --seeds` sweep (a covert.sweep task): the checkpoint dict, saved by
+    the caller (so a cluster's workers need no shared disk)."""
+    import torch
+
+    from predict.train import train
+    torch.set_num_threads(threads)
+    return train(seed=seed, **kw)
+
+
+def run_sweep(args) -> int:
+    """--seeds: one training per seed block, serially or as Ray tasks (--workers/--ray-address), each
+    from its own seed; checkpoints written here in seed order. With --epochs reached before --minutes
+    the weights do not depend on the engine (a wall-clock budget can stop workers at other epochs)."""
+    from covert.sweep import Engine
+    from predict.checkpoint import save_checkpoint
+
+    seeds = _sweep_seeds(args)
+    outs = [check_out(str(args.out).replace("{seed}", str(s))) for s in seeds]
+    kw = {"method": args.method, "dims": args.dims, "n_uavs": args.uavs, "sigma_m": args.sigma, "minutes": args.minutes,
+          "epochs": args.epochs, "train_runs": args.train_runs, "windows_per_run": args.windows_per_run,
+          "val_runs": args.val_runs, "batch_size": args.batch_size, "lr": args.lr, "progress": False,
+          "logs": args.from_log, "augment": args.augment}
+    with Engine.from_args(args) as eng:
+        ckpts = eng.map(train_one, [(s,) for s in seeds], shared=(kw, args.threads), progress=True,
+                        desc=f"train {args.method}")
+        engine = eng.config()
+    for s, ckpt, out in zip(seeds, ckpts, outs):
+        ckpt.setdefault("training", {})["sweep"] = {"seeds": seeds, **{k: engine[k] for k in ("engine", "workers")}}
+        path = save_checkpoint(ckpt, out)
+        print(f"{args.method} seed {s}: {ckpt['params']} params, {ckpt['epochs']} epochs, best val eps_mean "
+              f"{ckpt['best_val_eps_m2']:.0f} m2, {ckpt['train_seconds']:.0f} s -> {path}")
+    print(f"{len(seeds)} checkpoints ({engine['engine']}, {engine['workers']} workers)")
+    return 0
+
+
 def run(args) -> int:
     _check_args(args)
+    if args.seeds is not None:
+        return run_sweep(args)
     check_out(args.out)  # before any training: a checkpoint that cannot be written fails now, not in 5 minutes
 
     import torch
