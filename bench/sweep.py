@@ -22,6 +22,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -49,7 +50,8 @@ def time_scenes(runs: int, workers: int, block_runs: int) -> dict:
     one = make_eval_set(cfg, blocks[0], sigma_m=5.0)
     moved_in = len(pickle.dumps((cfg, {"sigma_m": 5.0}, blocks[0])))
     moved_out = len(pickle.dumps(one))
-    rows, ref = [], None
+    rows: list[dict[str, Any]] = []
+    ref = None
     for w in (1, workers):
         t0 = time.perf_counter()
         with Engine(workers=w, block_runs=block_runs) as eng:
@@ -74,9 +76,9 @@ def time_scenes(runs: int, workers: int, block_runs: int) -> dict:
 def time_headline(runs: int, workers: int, block_runs: int) -> list:
     from covert.cu.cli import main
 
-    out = []
+    out: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as d:
-        ref = None
+        ref: Any = None
         for w in (1, workers):
             path = Path(d) / f"w{w}.json"
             t0 = time.perf_counter()

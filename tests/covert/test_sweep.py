@@ -122,3 +122,20 @@ def test_engine_module_reports_missing_ray_cleanly(monkeypatch):
     with pytest.raises(EngineUnavailable, match="cluster"), Engine(workers=2):
         pass
     assert sweep.Engine(workers=1).__enter__().kind == "serial"  # the serial engine needs no Ray
+
+
+def test_train_seed_sweep_matches_single_runs(tmp_path, capsys):
+    import torch
+
+    tiny = ["train", "--method", "gru", "--dims", "2", "--uavs", "2", "--minutes", "1", "--epochs", "1",
+            "--train-runs", "12", "--windows-per-run", "2", "--val-runs", "4"]
+    assert main([*tiny, "--seeds", "2,1", "--out", str(tmp_path / "gru_s{seed}.pt")]) == 0
+    assert main([*tiny, "--seed", "1", "--out", str(tmp_path / "single.pt")]) == 0
+    load = lambda name: torch.load(tmp_path / name, weights_only=False)
+    s1, s2, single = load("gru_s1.pt"), load("gru_s2.pt"), load("single.pt")
+    assert s1["training"]["sweep"] == {"seeds": [2, 1], "engine": "serial", "workers": 1}
+    assert all(torch.equal(s1["state_dict"][k], v) for k, v in single["state_dict"].items())
+    assert not all(torch.equal(s2["state_dict"][k], v) for k, v in single["state_dict"].items())
+    assert main([*tiny, "--seeds", "1,1", "--out", str(tmp_path / "x{seed}.pt")]) == 2
+    assert main([*tiny, "--seeds", "1", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "must hold {seed}" in capsys.readouterr().err
