@@ -11,7 +11,9 @@ size, never on the engine or the number of workers:
         rows = eng.map(cell_fn, [(L, v) for L in Ls for v in Vs])   # results in the order given
 
 - `Engine(workers=1)` runs everything in this process and needs nothing extra.
-- `Engine(workers=N)`, N > 1, starts a local Ray for the run (`ray.init(num_cpus=N)`, no dashboard).
+- `Engine(workers=N)`, N > 1, starts a local Ray for the run (`ray.init(num_cpus=N)`, no dashboard,
+  workers at nice 0 unless RAY_worker_niceness says otherwise: Ray's default 15 starves them next to
+  other work, which the serial engine, at nice 0, does not suffer).
 - `Engine(address="HOST:6379")` joins a running cluster (`ray start --head` on one machine,
   `ray start --address HOST:6379` on the others; each needs this project installed at the same commit).
 Ray is the optional extra `cluster` (`pip install -e '.[cluster]'`); without it an engine that
@@ -22,6 +24,7 @@ Tasks must be module-level functions (Ray ships them by reference); shared input
 from __future__ import annotations
 
 import importlib
+import os
 import socket
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -124,7 +127,8 @@ class Engine:
             try:
                 if self.address is not None:
                     ray.init(address=self.address, include_dashboard=False, log_to_driver=True)
-                else:
+                else:  # workers at the driver's priority (Ray's default nice 15 starves them on a busy machine)
+                    os.environ.setdefault("RAY_worker_niceness", "0")
                     ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=True)
             except Exception as e:  # ray raises ConnectionError, RuntimeError, ValueError, ...: all one line
                 where = f"the Ray cluster at {self.address!r}" if self.address else "a local Ray"
