@@ -92,7 +92,10 @@ def test_live_run_with_truth_and_publishing(tmp_path):
     assert meta["cu"]["lambda_"] == 0.4 and meta["cu"]["passphrase"] == "<given>" and meta["run"]["command"] == "run"
     sent = [m.data for m in read_log(log, topics=["/mavlink/out"])]
     plans = [m.data for m in read_log(log, topics=["/power"])]
-    assert len(plans) > 40 and all(p["lambda"] == 0.4 and len(p["node"]) == 5 for p in plans)
+    # the first ~0.2 s are the fail-safe start-up (a new sysid is a track after 3 reports): no lambda
+    start = [p for p in plans if p["lambda"] is None]
+    assert len(start) <= 5 and all(p["lambda"] is None for p in plans[:len(start)])
+    assert len(plans) > 40 and all(p["lambda"] == 0.4 and len(p["node"]) == 5 for p in plans[len(start):])
     assert len(sent) >= len(plans) * 5 and sorted(sent) == sorted(got)  # what went out is what was logged
     assert all(f[0] == 0xFD and f[2] & 0x01 for f in sent)  # MAVLink2, signed
     (summary,) = [m.data for m in read_log(log, topics=["/cu/summary"])]
