@@ -50,7 +50,8 @@ def read_checkpoint(path) -> dict:
 def load_predictor(path, n_uavs: int | None = None, dims: int | None = None):
     """Rebuild the predictor in `path`; refuse (ValueError) one made for other dims or another L.
     An any-L checkpoint (model_kind "gkae_node", data dims and n_uavs "any") serves every L >= 1
-    and dims 2 and 3 (predict.gkae_any)."""
+    and dims 2 and 3 (predict.gkae_any). A fixed-L GKAE saved as method "gkae" before the any-L
+    model became the default loads as "gkae_l4" (the same model and weights)."""
     ckpt = read_checkpoint(path)
     data = ckpt["data"]
     if ckpt["model_kind"] == "gkae_node":
@@ -67,6 +68,9 @@ def load_predictor(path, n_uavs: int | None = None, dims: int | None = None):
         raise ValueError(f"checkpoint {path} was made for dims={data['dims']}, not dims={dims}")
     if n_uavs is not None and int(data["n_uavs"]) != int(n_uavs):
         raise ValueError(f"checkpoint {path} was made for L={data['n_uavs']} UAVs, not L={n_uavs}")
+    method = ckpt["method"]
+    if method == "gkae" and ckpt["model_kind"] == "gkae":  # a fixed-L GKAE made before the any-L default
+        method = "gkae_l4"
     try:
         model = build_model(ckpt["model_kind"], dict(ckpt["model_config"]))
         model.load_state_dict(ckpt["state_dict"])
@@ -74,5 +78,5 @@ def load_predictor(path, n_uavs: int | None = None, dims: int | None = None):
     except (RuntimeError, TypeError, KeyError) as e:
         raise ValueError(f"checkpoint {path} does not rebuild its model: {e}") from e
     info = {k: ckpt.get(k) for k in ("epochs", "epochs_by_phase", "best_val_eps_m2", "train_seconds", "data", "features")}
-    return LearnedPredictor(ckpt["method"], model, norm, int(data["dims"]), int(data["n_uavs"]),
+    return LearnedPredictor(method, model, norm, int(data["dims"]), int(data["n_uavs"]),
                             int(ckpt["horizon_steps"]), float(ckpt["dt_s"]), ckpt.get("val_rmse_by_step"), info)

@@ -13,7 +13,8 @@ from predict.gkae import GKAE, PAPER_SIZES, GkaeConfig
 
 # method -> how its inputs are built. feat_steps: ticks in each node's features; window: ticks read.
 RECIPES = {
-    "gkae": dict(kind="gkae", feat_steps=8, use_velocity=True, sizes={}),
+    "gkae": dict(kind="gkae_node", feat_steps=8, use_velocity=True, sizes={}),  # any L: predict.gkae_any
+    "gkae_l4": dict(kind="gkae", feat_steps=8, use_velocity=True, sizes={}),  # the fixed-L GKAE (was `gkae`)
     "gkae_paper": dict(kind="gkae", feat_steps=8, use_velocity=True, sizes=PAPER_SIZES),
     "gkae_positions": dict(kind="gkae", feat_steps=1, use_velocity=False, sizes={}),
     **{k: dict(kind=k, feat_steps=1, use_velocity=True, sizes={}) for k in RECURRENT},

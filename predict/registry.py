@@ -1,8 +1,9 @@
 """One place that builds any predictor by name.
 
 Physical (always available): cv, ct; evaluation only: oracle. Learned (need a checkpoint made by
-`covert train`): gkae, gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae. Shipped
-checkpoints live in predict/checkpoints/<name>_L<L>_<dims>d.pt.
+`covert train`): gkae (any L, predict/checkpoints/gkae_any.pt), gkae_l4 (the earlier fixed-L
+default), gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae; fixed-L checkpoints live in
+predict/checkpoints/<name>_L<L>_<dims>d.pt. Serving: guard (predict.guard; any L).
 """
 from __future__ import annotations
 
@@ -11,19 +12,24 @@ from pathlib import Path
 from link.swarm import SwarmConfig
 
 PHYSICAL = ("cv", "ct", "oracle")
-LEARNED = ("gkae", "gkae_paper", "gkae_positions", "rnn", "gru", "lstm", "bilstm", "lstm_ae")
-NAMES = LEARNED + PHYSICAL
+LEARNED = ("gkae", "gkae_l4", "gkae_paper", "gkae_positions", "rnn", "gru", "lstm", "bilstm", "lstm_ae")
+SERVING = ("guard",)  # predict.guard: gkae, ct, cv, hold scored per UAV on its realised error; any L
+NAMES = LEARNED + SERVING + PHYSICAL
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 
 
 def default_checkpoint(name: str, n_uavs: int, dims: int) -> Path:
-    """Where the shipped checkpoint of `name` for L UAVs in `dims` D lives (it may not exist)."""
+    """Where the shipped checkpoint of `name` for L UAVs in `dims` D lives (it may not exist): the
+    any-L file `<name>_any.pt` (predict.gkae_any: every L >= 1, dims 2 and 3) where there is one."""
+    any_l = CHECKPOINT_DIR / f"{name}_any.pt"
+    if any_l.is_file():
+        return any_l
     return CHECKPOINT_DIR / f"{name}_L{int(n_uavs)}_{int(dims)}d.pt"
 
 
 def available(n_uavs: int = 4, dims: int = 3) -> list[str]:
     """Names that `get_predictor` can build for this L and dims without training anything."""
-    return [n for n in LEARNED if default_checkpoint(n, n_uavs, dims).is_file()] + list(PHYSICAL)
+    return [n for n in LEARNED if default_checkpoint(n, n_uavs, dims).is_file()] + list(SERVING) + list(PHYSICAL)
 
 
 def get_predictor(name: str, n_uavs: int = 4, dims: int = 3, checkpoint=None, swarm_cfg: SwarmConfig | None = None):
@@ -43,6 +49,10 @@ def get_predictor(name: str, n_uavs: int = 4, dims: int = 3, checkpoint=None, sw
     if name == "ct":
         from predict.physical import ConstantTurnPredictor
         return ConstantTurnPredictor()
+    if name == "guard":
+        from predict.guard import guarded
+        has = checkpoint is not None or default_checkpoint("gkae", n_uavs, dims).is_file()
+        return guarded(get_predictor("gkae", n_uavs, dims, checkpoint) if has else None, dims=dims)
     if name == "oracle":
         from predict.oracle import OraclePredictor
         return OraclePredictor(swarm_cfg or SwarmConfig(n_uavs=n_uavs, dims=dims))

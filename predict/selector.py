@@ -35,12 +35,16 @@ class PredictorSelector:
         self._cache: dict[tuple[str, int], Predictor] = {}
         self._choice: dict[int, str] = {}
         self.errors: dict[int, str] = {}  # L -> why the requested predictor could not serve it
+        self._any: Predictor | None = None  # an any-L model given in `checkpoints`
         if checkpoints:
             from predict.checkpoint import load_predictor  # torch: only when a learned model is asked for
             for path in checkpoints:
                 pred = load_predictor(path, dims=self.dims)
                 if pred.method != name:
                     raise ValueError(f"checkpoint {path} holds {pred.method!r}, not the predictor {name!r}")
+                if pred.n_uavs is None:  # an any-L checkpoint (predict.gkae_any) serves every L
+                    self._any = self._warm(pred, 4)
+                    continue
                 self._cache[(name, pred.n_uavs)] = self._warm(pred, pred.n_uavs)
                 self._choice[pred.n_uavs] = name
 
@@ -54,6 +58,8 @@ class PredictorSelector:
         """(predictor, label) for L = n_uavs. A checkpoint that cannot be loaded (corrupt, made for
         other dims) is reported once in `errors` and the fallback serves that L from then on."""
         L = max(1, int(n_uavs))
+        if self._any is not None:
+            return self._any, self.name
         name = self.choose(L)
         key = (name, L)
         if key not in self._cache:

@@ -1,6 +1,9 @@
 """Training any learned predictor on tracked swarm data, to a checkpoint that rebuilds it.
 
-GKAE methods train in the paper's two steps, then end to end (our addition, documented):
+The default `gkae` is the any-L model (predict.gkae_any.train_any: its own data mixture of L,
+speeds, 2D/3D and path families; `dims`, `n_uavs`, `swarm_cfg` and `augment` do not apply).
+Fixed-L GKAE methods (gkae_l4, gkae_paper, gkae_positions) train in the paper's two steps, then
+end to end (our addition, documented):
   1. graph autoencoder (L_grec): SAGE encoder + graph decoder reconstruct each node's true
      position at t (as a scaled correction to its tracked position) from the graph at t;
   2. KAE on the frozen graph embeddings: L_rec + L_pred, α1 = α2 = 1, over τ = `tau` ticks,
@@ -100,6 +103,13 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
     UAV order (exact symmetries of the swarm dynamics), in every phase."""
     if method not in RECIPES:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(RECIPES)}")
+    if RECIPES[method]["kind"] == "gkae_node":  # the any-L GKAE: its own mixture of L, dims and families
+        from predict.gkae_any import train_any
+        if logs:
+            raise ValueError(f"{method} does not train from logs yet; use gkae_l4 (fixed L) for --from-log")
+        return train_any(method, minutes=minutes, epochs=epochs, seed=seed, train_runs=train_runs,
+                         windows_per_run=windows_per_run, sigma_m=sigma_m, horizon_steps=horizon_steps,
+                         nodes_per_batch=2 * batch_size, lr=lr, val_runs=val_runs, progress=progress)
     if dims not in (2, 3):
         raise ValueError(f"dims must be 2 or 3, got {dims}")
     if minutes <= 0 or epochs < 1:

@@ -333,7 +333,7 @@ def test_batched_ticks_match_tick_by_tick_through_a_changing_swarm():
     for i in range(0, len(scene), 16):
         many += rep.tick_many([(st.t_ns, st.datagrams, st.truth) for st in scene[i:i + 16]])
     print("largest forecast difference, batched vs one by one (m):", _compare_ticks(one, many))
-    assert {t.predictor for t in many} >= {"ct"}
+    assert {t.predictor for t in many} == {"gkae" if "gkae" in registry.available(L, 3) else "ct" for L in (3, 4, 7)}
     assert all(t.stats["batched"] == 16 for t in many[:96]) and many[-1].stats["batched"] == 4
     assert rep.predictor_ticks == live.predictor_ticks
 

@@ -29,6 +29,6 @@ def tiny_ckpt(tmp_path_factory):
     from predict.checkpoint import save_checkpoint
     from predict.train import train
 
-    ck = train("gkae", dims=3, n_uavs=4, minutes=0.25, epochs=12, train_runs=96, windows_per_run=8,
+    ck = train("gkae_l4", dims=3, n_uavs=4, minutes=0.25, epochs=12, train_runs=96, windows_per_run=8,
                val_runs=32, horizon_steps=20, batch_size=64, tau=3, progress=False)
     return save_checkpoint(ck, tmp_path_factory.mktemp("ckpt") / "gkae_tiny.pt"), ck

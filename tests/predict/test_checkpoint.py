@@ -12,7 +12,7 @@ def test_round_trip_rebuilds_the_same_model(tiny_ckpt, test_set3, tmp_path):
     a = load_predictor(path, n_uavs=4, dims=3)
     p1 = a.predict_batch(test_set3.hist_p[:4], test_set3.hist_v[:4], 20)
     copy = save_checkpoint(read_checkpoint(path), tmp_path / "copy.pt")
-    p2 = get_predictor("gkae", 4, 3, checkpoint=copy).predict_batch(test_set3.hist_p[:4], test_set3.hist_v[:4], 20)
+    p2 = get_predictor("gkae_l4", 4, 3, checkpoint=copy).predict_batch(test_set3.hist_p[:4], test_set3.hist_v[:4], 20)
     np.testing.assert_array_equal(p1, p2)
     assert a.params == ck["params"] and a.epochs == ck["epochs"]
     for key in ("format_version", "model_config", "state_dict", "normalisation", "data", "best_val_eps_m2"):
@@ -23,9 +23,9 @@ def test_round_trip_rebuilds_the_same_model(tiny_ckpt, test_set3, tmp_path):
 def test_refuses_other_dims_and_L(tiny_ckpt):
     path, _ = tiny_ckpt
     with pytest.raises(ValueError, match="dims=3"):
-        get_predictor("gkae", 4, 2, checkpoint=path)
+        get_predictor("gkae_l4", 4, 2, checkpoint=path)
     with pytest.raises(ValueError, match="L=4"):
-        get_predictor("gkae", 7, 3, checkpoint=path)
+        get_predictor("gkae_l4", 7, 3, checkpoint=path)
     with pytest.raises(ValueError, match="not 'lstm'"):
         get_predictor("lstm", 4, 3, checkpoint=path)
 
@@ -54,7 +54,7 @@ def test_forecast_from_tracksets_and_fallback(tiny_ckpt):
     v = np.array([[20.0, 0, 0], [0, 20, 0], [-20, 0, 0], [0, -20, 0]])
     ts = TrackSet(0, tuple(Track(i + 1, 0, p[i], v[i], np.eye(6), 3.0) for i in range(4)))
     f = g.forecast(ts, horizon_steps=20)
-    assert f.p_enu_m.shape == (4, 20, 3) and f.spread_m.shape == (4, 20) and f.predictor == "gkae"
+    assert f.p_enu_m.shape == (4, 20, 3) and f.spread_m.shape == (4, 20) and f.predictor == "gkae_l4"
     three = TrackSet(1, ts.tracks[:3])
     with pytest.raises(ValueError, match="trained for L=4 UAVs, got 3"):  # the CU's one fallback serves it
         g.forecast(three, horizon_steps=20)

@@ -54,7 +54,7 @@ def test_shapes_and_paper_size():
 def test_tiny_gkae_trains_and_beats_cv(tiny_ckpt, test_set3):
     path, ck = tiny_ckpt
     assert ck["epochs_by_phase"][0] >= 1 and ck["epochs_by_phase"][1] >= 1 and ck["epochs_by_phase"][2] >= 1
-    g = get_predictor("gkae", 4, 3, checkpoint=path)
+    g = get_predictor("gkae_l4", 4, 3, checkpoint=path)
     es = test_set3
     H = 20
     fut = es.future_p[:, :, :H]

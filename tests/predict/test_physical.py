@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from link.swarm import SwarmConfig
 from predict.metrics import eps_by_step_m2, summarise
 from predict.registry import NAMES, available, get_predictor
 from predict.types import Forecast, Predictor

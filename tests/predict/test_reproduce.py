@@ -24,7 +24,7 @@ def test_reproduce_predictors_writes_table_json_and_plots(tmp_path, capsys):
     for f in ("fig4b_error_vs_dt.png", "fig4c_error_vs_L.png", "trajectories_3d.png"):
         assert (tmp_path / "figs" / f).stat().st_size > 1000
     text = capsys.readouterr().out
-    assert "Table IV" in text and "skipping gkae for L=2" in text
+    assert "Table IV" in text and "gkae" in res["by_uavs"]["2"]  # the any-L GKAE serves L = 2
 
 
 def test_reproduce_rejects_bad_uavs():
