@@ -95,7 +95,7 @@ def _report_positions(reports, t_ns: int, max_age_s: float) -> dict[int, np.ndar
 class OnlineMargin:
     """The online learner (module docstring). base: the warm start (Margin); target: the plans'
     detection rate to hold; lr: η of log α; lr_shape: η_s of the per-step shape (0: shape fixed);
-    quantile: q of the shape (default the base's, at most 0.995, else 0.9); alpha_range: (lo, hi)
+    quantile: q of the shape (default the base's, at most 0.995, else 0.99); alpha_range: (lo, hi)
     factors on the base α that α stays within; bias_ewma: weight of the newest (report − track)
     offset in its running mean (1: the report itself is the truth)."""
 
@@ -106,7 +106,7 @@ class OnlineMargin:
         target = 0.01 if target is None else float(target)
         q = quantile
         if q is None:  # the base's shape quantile; 1.0 (the largest error) cannot be tracked online
-            q = 0.9 if base.quantile is None else min(float(base.quantile), 0.995)
+            q = 0.99 if base.quantile is None else min(float(base.quantile), 0.995)
         checks = [(0 < target < 1, f"target must be in (0, 1), got {target}"),
                   (lr > 0 and lr_shape >= 0, f"lr must be > 0 and lr_shape >= 0, got {lr}, {lr_shape}"),
                   (0 < q < 1, f"quantile must be in (0, 1), got {q}"),

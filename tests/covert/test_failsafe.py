@@ -178,3 +178,56 @@ def test_telemetry_stall_no_plan_issued_while_blind_is_a_detection(inner):
     late = [r for r in safe if r[0] >= 29.0]
     assert all(r[4]["mode"] == "normal" for r in late)
     assert np.mean([r[3] for r in late]) > 0.2  # power is back after the stall
+
+
+def test_the_cu_wires_the_fail_safe_and_the_online_margin():
+    """covert run's pipeline (CentralUnit.from_config) over real MAVLink frames with a 8 s stall:
+    the fail-safe wraps the online allocator by default, plans while blind are the safe minimum
+    and no detection against the true paths, /cu/stats says why, /margin carries the margin."""
+    from covert.cu.config import CUConfig
+    from covert.cu.loop import CentralUnit
+    from covert.online import OnlineAdaptiveAllocator
+    from link.codec import encode_global_position_int
+    from link.connection import Datagram
+    from link.geodesy import Origin
+
+    cfg = CUConfig(predictor="cv", allocator="adaptive-online", expect_uavs=3, origin=str(Origin()), nodes_n=25)
+    cu = CentralUnit.from_config(cfg, NODES)
+    assert isinstance(cu.allocator, FailSafeAllocator) and isinstance(cu.allocator.inner, OnlineAdaptiveAllocator)
+    assert cu.allocator.vmax_m_s == 30.0 and cu.allocator.forget_s == 300.0
+    p, v = swarm_truth(2_000_321, 25.0, n_uavs=3)
+    ticks = []
+    for k in range(250):
+        t = T0_NS + k * 10**8
+        heard = not 100 <= k < 180
+        dgs = tuple(Datagram(t - 10**6, encode_global_position_int(s + 1, k * 100, p[k, s], v[k, s], Origin()),
+                             ("127.0.0.1", 7001 + s)) for s in range(3)) if heard else ()
+        ticks.append(cu.tick(t, dgs))
+    modes = [tk.stats.get("failsafe", {}).get("mode") for tk in ticks]
+    blind = [k for k, m in enumerate(modes) if m == "blind"]
+    assert blind and 109 <= blind[0] <= 112 and max(blind) < 182
+    for k in blind:
+        tk = ticks[k]
+        assert np.all(tk.plan.power_w == 0.0) and tk.stats["failsafe"]["blind"]
+        true_w = safe_power_w(NODES.p_enu_m, np.swapaxes(p[k + 1:k + 1 + H], 0, 1))
+        assert not detected_run(true_w, tk.plan.power_w, DT, 0.1)
+    assert ticks[-1].stats["counters"]["failsafe_blind"] == len(blind)
+    rec = {r.topic: r for r in ticks[-1].records}
+    assert "/margin" in rec and rec["/margin"].payload["alpha"] > 0 and "margin" not in rec["/cu/stats"].payload
+    assert rec["/margin"].payload["scored"] > 0  # it has learned from the plans before the stall
+
+
+def test_cli_flags_reach_the_config():
+    import argparse
+
+    from covert.cu.commands.run import add_cu_arguments, config_from_args
+
+    ap = argparse.ArgumentParser()
+    add_cu_arguments(ap)
+    cfg = config_from_args(ap.parse_args(["--allocator", "adaptive-online", "--vmax", "25", "--forget-s", "60",
+                                          "--expect-uavs", "3"]))
+    assert (cfg.allocator, cfg.vmax_m_s, cfg.forget_s, cfg.expect_uavs, cfg.failsafe) == (
+        "adaptive-online", 25.0, 60.0, 3, True)
+    assert config_from_args(ap.parse_args(["--no-failsafe"])).failsafe is False
+    with pytest.raises(ValueError, match="expect_uavs"):
+        config_from_args(ap.parse_args(["--expect-uavs", "0"]))
