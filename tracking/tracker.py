@@ -11,7 +11,8 @@ in replay). Per step:
      `uav_max_speed_m_s` / `uav_max_accel_m_s2` from the track, or a reported speed beyond it)
      or outside the chi^2 innovation gate `gate_ident_chi2` is rejected and counted by reason
      (`rejected_speed`, `rejected_accel`, `rejected_velocity`, `rejected_chi2`): a jump is not a
-     teleport. `reacquire_reports` consecutive rejected reports that agree with each other over
+     teleport; when a sysid has several reports in a tick, all are checked (one vectorised
+     prediction) and the newest inside the gate is the one filtered. `reacquire_reports` consecutive rejected reports that agree with each other over
      at least `reacquire_min_s`, none accepted meanwhile, restart the track there
      (`reacquired`), and a track silent longer than `delete_after_s` is restarted. A new
      sysid is output only once `confirm_reports` reports were accepted within
@@ -188,6 +189,7 @@ class KalmanTracker:
     def _reacquire(self, uav: int, rec: _TrackRec, v) -> bool:
         """Restart the track at its rejected reports when they agree with each other."""
         cfg, rej = self.cfg, rec.rejected
+        rej.sort(key=lambda it: it[0])
         if len(rej) < cfg.reacquire_reports or (rej[-1][0] - rec.rejected_since) * 1e-9 < cfg.reacquire_min_s:
             return False
         slack = 4.0 * math.sqrt(6.0) * cfg.sigma_m
@@ -227,40 +229,61 @@ class KalmanTracker:
         if not cand:
             return
         bad = self._implausible([c[1] for c in cand], [c[2][-1] for c in cand])
-        recs, zs, ts, vs, uavs = [], [], [], [], []
+        pend = []                                        # (uav, rec, chosen (t, z, v), reports superseded)
+        multi = []
         for (uav, rec, fresh), reason in zip(cand, bad):
-            chosen = None if reason else fresh[-1]
-            if reason:                                   # the newest is not flyable: the next newest
-                self._reject(rec, fresh[-1][0], fresh[-1][1], reason)
-                pv, C = self.bank.post_pv[rec.slot], self.bank.post_C[rec.slot]
-                for t, z, v in reversed(fresh[:-1]):
-                    why = self._plausible(rec, t, z, v, pv, C)
-                    if why is None:
-                        chosen = (t, z, v)
-                        break
-                    self._reject(rec, t, z, why)
-                rec.rejected.sort(key=lambda it: it[0])
-            if chosen is None:
-                self._reacquire(uav, rec, fresh[-1][2])
-                continue
-            if len(fresh) > 1:
-                self.stats["superseded"] += sum(1 for it in fresh if it[0] <= chosen[0]) - 1
-            recs.append(rec)
-            ts.append(chosen[0])
-            zs.append(chosen[1])
-            vs.append(chosen[2])
-            uavs.append(uav)
-        if not recs:
+            if len(fresh) > 1:                           # several reports this tick: gated together below
+                multi.append((uav, rec, fresh))
+            elif reason:
+                self._reject(rec, fresh[0][0], fresh[0][1], reason)
+                self._reacquire(uav, rec, fresh[0][2])
+            else:
+                pend.append((uav, rec, fresh[0], 0))
+        if multi:
+            pend += self._choose_gated(multi)
+        if not pend:
             return
-        ok = self._update(recs, zs, ts, vs, self.cfg.gate_ident_chi2)
-        if ok.all() and all(r.confirmed for r in recs):
-            return
-        for uav, rec, t, z, v, good in zip(uavs, recs, ts, zs, vs, ok):
+        ok = self._update([e[1] for e in pend], [e[2][1] for e in pend], [e[2][0] for e in pend],
+                          [e[2][2] for e in pend], self.cfg.gate_ident_chi2)
+        for (uav, rec, cur, n_sup), good in zip(pend, ok):
+            self.stats["superseded"] += n_sup
             if not good:
-                self._reject(rec, t, z, "chi2")
-                self._reacquire(uav, rec, v)
+                self._reject(rec, cur[0], cur[1], "chi2")
+                self._reacquire(uav, rec, cur[2])
             elif not rec.confirmed:
                 self._confirm_ident(uav, rec)
+
+    def _choose_gated(self, multi) -> list:
+        """Tracks with several reports this tick: every report checked for plausibility and gated
+        against the track's prediction at its time (one vectorised bank.estimate), and the newest
+        inside the gate chosen; newer ones are rejected, older ones superseded. A spoofer's newer
+        frames cannot hide the genuine report behind them."""
+        cfg = self.cfg
+        recs = [rec for _, rec, fresh in multi for _ in fresh]
+        items = [it for _, _, fresh in multi for it in fresh]
+        why = self._implausible(recs, items)
+        pv, C = self.bank.estimate([r.slot for r in recs], [(it[0] - r.last_ns) * 1e-9 for r, it in zip(recs, items)])
+        z = np.array([it[1] for it in items])
+        Sh = C[:, :2, :2] + cfg.sigma_m ** 2 * np.eye(2)
+        yh = z[:, :2] - pv[:, :2]
+        d2 = np.einsum("ni,nij,nj->n", yh, np.linalg.inv(Sh), yh) + (z[:, 2] - pv[:, 2]) ** 2 / (C[:, 2, 2] + cfg.sigma_m ** 2)
+        gate = np.inf if cfg.gate_ident_chi2 is None else cfg.gate_ident_chi2
+        out, i = [], 0
+        for uav, rec, fresh in multi:
+            n = len(fresh)
+            chosen = None
+            for j in range(n - 1, -1, -1):               # newest first
+                w = why[i + j] or ("chi2" if d2[i + j] > gate else None)
+                if w is None:
+                    chosen = j
+                    break
+                self._reject(rec, fresh[j][0], fresh[j][1], w)
+            if chosen is None:
+                self._reacquire(uav, rec, fresh[-1][2])
+            else:
+                out.append((uav, rec, fresh[chosen], chosen))
+            i += n
+        return out
 
     def _confirm_ident(self, uav: int, rec: _TrackRec) -> None:
         cfg = self.cfg

@@ -41,6 +41,27 @@ def test_a_spoofer_3km_away_is_rejected_not_fused(scene_small):
     assert tr.stats["reacquired"] == 0
 
 
+def test_a_close_spoofer_cannot_starve_the_track(scene_small):
+    """A spoofer 40 m off (flyable, outside the chi^2 gate) sends 5 frames per tick, all newer than
+    the genuine one: each is rejected, the genuine report behind them still updates the track, and
+    the spoofer never re-acquires it."""
+    p, _ = scene_small
+    tr = KalmanTracker()
+    worst = 0.0
+    for k in range(120):
+        t = k * DT_NS
+        reps = truth_reports(t, p[0, k])
+        if k >= 40:
+            spoof = truth_reports(t, p[0, k, 1:2] + [40.0, 0.0, 0.0], sysids=[2])[0]
+            reps += [replace(spoof, t_ns=t + j * 2_000_000) for j in range(1, 6)]
+        ts = tr.step(t + 20_000_000, reps)
+        if k >= 40:
+            worst = max(worst, _err(ts, p[0, k] + 0.02 * (p[0, k + 1] - p[0, k]) / 0.1, 2))
+            assert [x.last_update_ns for x in ts.tracks if x.uav == 2] == [t]
+    assert worst < 5.0
+    assert tr.stats["reacquired"] == 0 and tr.stats["rejected_chi2"] >= 80 * 3
+
+
 def test_a_close_jump_is_gated_by_chi2(scene_small):
     """A report 40 m off (a UAV could get there, not from where its track says it is): the chi^2
     gate rejects it, counted under its reason."""
