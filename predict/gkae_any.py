@@ -176,16 +176,16 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         import pickle
         from pathlib import Path
         if Path(data_cache).is_file():
-            with open(data_cache, "rb") as f:
-                cached = pickle.load(f)
+            with open(data_cache, "rb") as fin:
+                cached = pickle.load(fin)
             if cached.get("key") != key:
                 raise ValueError(f"data cache {data_cache} was made for other arguments; delete it")
     if cached is None:
         sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train")
         val = validation_sets(sigma_m, H, val_runs)
         if data_cache is not None:
-            with open(data_cache, "wb") as f:
-                pickle.dump({"key": key, "sets": sets, "val": val}, f)
+            with open(data_cache, "wb") as fout:
+                pickle.dump({"key": key, "sets": sets, "val": val}, fout)
     else:
         sets, val = cached["sets"], cached["val"]
     log(f"data: {len(sets)} groups, {sum(len(s) * s.hist_p.shape[2] for s in sets)} node windows, "

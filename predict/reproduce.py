@@ -163,7 +163,7 @@ def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, se
         _, p, _ = family_batch(fam, seeds, n_uavs, seconds, 0.1, dims)
         tr = track_runs(p, 0.1, sigma, int(seeds[0]) * 31 + 11)
         r = replay_runs(guarded(model, dims=dims), p, tr.p_enu_m, tr.v_enu_m_s, 0.1, 100, eval_from_s)
-        row = {}
+        row: dict = {}
         for name, e in r["eps"].items():
             per_run = np.asarray(eps_mean_m2(e, 0.1)).reshape(runs, -1).mean(1)
             row[name] = {"eps_mean_m2": float(per_run.mean()),

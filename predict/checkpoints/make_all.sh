@@ -4,8 +4,14 @@
 set -euo pipefail
 D=predict/checkpoints
 T="nice -n 10 covert train --threads 1 --sigma 5 --seed 0 --train-runs 3000 --windows-per-run 12 --val-runs 400 --augment"
-$T --method gkae           --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/gkae_L4_3d.pt
-$T --method gkae           --dims 2 --uavs 4 --minutes 10 --epochs 400 --out $D/gkae_L4_2d.pt
+# the default gkae: one any-L model for L = 1..64, 2D and 3D (predict.gkae_any; its own data mixture).
+# Wall time 35 min on the shared 2-core machine (--minutes counts the data): 6 min simulating + tracking
+# the mixture, 29 min training (the shipped file: data cached from a first try, then 29 min, 39 epochs).
+nice -n 10 covert train --threads 1 --method gkae --sigma 5 --seed 0 --train-runs 2400 --windows-per-run 8 \
+  --val-runs 64 --minutes 35 --epochs 1000 --out $D/gkae_any.pt
+# gkae_l4: the fixed-L GKAE that was the default before (the same weights, renamed from gkae_L4_*d.pt)
+$T --method gkae_l4        --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/gkae_l4_L4_3d.pt
+$T --method gkae_l4        --dims 2 --uavs 4 --minutes 10 --epochs 400 --out $D/gkae_l4_L4_2d.pt
 $T --method gkae_paper     --dims 3 --uavs 4 --minutes 8  --epochs 400 --out $D/gkae_paper_L4_3d.pt
 $T --method gkae_positions --dims 3 --uavs 4 --minutes 5  --epochs 400 --out $D/gkae_positions_L4_3d.pt
 $T --method lstm_ae        --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/lstm_ae_L4_3d.pt
