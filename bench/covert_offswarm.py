@@ -152,7 +152,7 @@ def plot(path: Path, rows, title: str) -> None:
     ax[0].set_ylabel("online α (margin scale)")
     ax[0].set_title(title)
     ax[1].plot(t, np.cumsum(det) / np.arange(1, len(det) + 1), label="running P_det vs true paths")
-    ax[1].plot(t, own, label="learner's own miss rate (vs later tracks)")
+    ax[1].plot(t, own, label="learner's own miss rate (vs later reports)")
     ax[1].axhline(0.01, color="k", ls="--", lw=0.8, label="target 1%")
     ax[1].set_ylim(0, 0.1)
     ax[1].set_xlabel("time (s)")

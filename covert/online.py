@@ -1,17 +1,18 @@
 """Margins that learn online: the adaptive allocator's cylinders follow the stream's own errors.
 
-The CU sees, Δt later, where each UAV really went (its later fresh tracks). `OnlineMargin` keeps
-every plan it was asked to remember (the forecast, the nodes, the margin it was made with) and,
-tick by tick (`observe(t_ns, tracks)`), scores the steps that have come due:
+The CU sees, Δt later, where each UAV really went (its later position reports, or its later fresh
+tracks). `OnlineMargin` keeps every plan it was asked to remember (the forecast, the nodes, the
+margin shape it was made with; only plans made from confirmed, fresh tracks) and, tick by tick
+(`observe(t_ns, tracks, reports=None)`), scores the steps that have come due:
 
 - the shape, per horizon step k and shared by the swarm: s_h,k and s_z,k track the q-quantile of
   the horizontal / vertical forecast error at step k by online quantile tracking (the P part of a
   conformal PID controller, Angelopoulos et al. 2023):  log s_k += η_s · (1{e_k > s_k} − (1 − q));
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
-  which none of its nodes is detected (covert.calibration's exact bound, here against the tracks
-  of the steps seen so far). When a plan's score is known to exceed the current α (a detection,
-  known as soon as its step comes due) or the plan has come due in full without one (H steps
+  which none of its nodes is detected (covert.calibration's exact bound, here against the
+  positions of the steps seen so far). When a plan's score is known to exceed the current α (a
+  detection, known as soon as its step comes due) or the plan has come due in full without one (H steps
   later), log α += η · (err − target), err = 1{α* > α}.
 
 With bounded scores this keeps the long-run share of scored plans detected at the target on any
@@ -22,8 +23,10 @@ from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q 
 
 `OnlineAdaptiveAllocator` is the AdaptiveAllocator with such a margin: `observe` feeds it,
 `allocate` uses the current margin and remembers the plan, `margin_record(t_ns)` is the `/margin`
-record of the tick. Truth here is the tracker's estimate (σ ≈ 2 m at σ = 5 m radar noise), not
-the vehicles' true positions; the benches (bench/covert_offswarm.py) score against the truth.
+record of the tick. The learner's truth is what the CU sees (reports with their noise, tracks
+with their lag, both corrected as `_truth` says), not the vehicles' true positions; the bench
+(bench/covert_offswarm.py) scores against the true paths. The guarantee is on the learner's own
+count; against the truth it holds as far as what the CU sees is right.
 """
 from __future__ import annotations
 
