@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -217,7 +218,14 @@ class NodeGKAE(nn.Module):
         K_self), so a swarm in consensus moves by K_self alone and K_self ~ I (the init) keeps
         the 100-step power bounded without damping it."""
         ks = [self.K_self, self.K_nbr] + ([self.K_pool] if self.K_pool is not None else [])
-        return [k / torch.clamp(torch.linalg.matrix_norm(k, 2), min=1.0) for k in ks]
+        if torch.is_grad_enabled():
+            return [k / torch.clamp(torch.linalg.matrix_norm(k, 2), min=1.0) for k in ks]
+        key = tuple((k._version, k.data_ptr()) for k in ks)  # inference: cached until a block changes
+        cache = getattr(self, "_blocks_cache", None)
+        if cache is None or cache[0] != key:
+            cache = (key, [k / torch.clamp(torch.linalg.matrix_norm(k, 2), min=1.0) for k in ks])
+            self._blocks_cache = cache
+        return cache[1]
 
     def advance(self, z, a, n_steps: int, steps=None):
         """z (B, L, M), a (B, L, L) -> (B, n_steps + 1, L, M): the graph Koopman operator applied
@@ -242,7 +250,7 @@ class NodeGKAE(nn.Module):
             return out if steps is None else out[:, torch.as_tensor(steps)]
         Kst, Knt = (ks[0] - ks[1] - (ks[2] if len(ks) > 2 else 0.0)).t(), ks[1].t()
         Kpt = ks[2].t() if len(ks) > 2 else None
-        keep = None if steps is None else set(int(k) for k in steps)
+        keep = None if steps is None else set(steps.tolist())
         zk, zs = z, [z] if keep is None or 0 in keep else []
         for k in range(1, n_steps + 1):
             if L <= 8:  # many tiny graphs: a broadcast sum beats bmm's per-matrix loop
@@ -261,6 +269,8 @@ class NodeGKAE(nn.Module):
         """Outputs y (B, len(steps), L, out_dims) at the given steps (default 0..n_steps)."""
         z = self.koopman_encoder(self.embed(x, a, r))
         if steps is not None:
-            steps = sorted(set(int(k) for k in steps))
+            steps = np.unique(np.asarray(steps, dtype=np.int64))
+            if len(steps) == n_steps + 1:  # every step: no selection
+                steps = None
         zs = self.advance(z, a, n_steps, steps)
         return self.graph_decoder(self.koopman_decoder(zs))

@@ -67,8 +67,10 @@ class AnyLGkaePredictor(BatchPredictor):
         self.fallbacks = 0
 
     def model_outputs(self, inputs, horizon_steps: int, steps=None):
-        steps = np.arange(1, horizon_steps + 1) if steps is None else np.asarray(steps)
-        return self.model(*inputs, int(steps.max()), steps=torch.as_tensor(steps))
+        if steps is None:  # 1..H: every step but k = 0
+            return self.model(*inputs, int(horizon_steps))[:, 1:]
+        steps = np.asarray(steps)
+        return self.model(*inputs, int(steps.max()), steps=steps)
 
     def assemble(self, hist_p, hist_v, y: np.ndarray, horizon_steps: int) -> np.ndarray:
         base = base_forecast(hist_p, hist_v, horizon_steps, float(self.dt_s or 0.1), True)[:, :, 1:]
