@@ -16,7 +16,7 @@ import tomllib
 from link.geodesy import Origin
 from link.signing import key_file_warning, key_from_passphrase, load_key_file
 
-ALLOCATORS = ("fixed", "adaptive")
+ALLOCATORS = ("fixed", "adaptive", "adaptive-online")
 ON_ERROR = ("continue", "stop")
 
 
@@ -36,7 +36,10 @@ class CUConfig:
     origin is known: covert.cu.geonodes). checkpoints: extra checkpoint files of
     `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
     (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
-    which `predictor` has no checkpoint.
+    which `predictor` has no checkpoint. adaptive-online: the adaptive allocator whose margin learns
+    online (covert.online), warm-started from margin_file. failsafe (default on): covert.failsafe
+    wraps the allocator (UAVs no longer heard are balls growing at >= vmax_m_s, dropped after
+    forget_s, loudly; the safe minimum 0 W at start-up, until expect_uavs UAVs are known, and blind).
     on_sink_error: a sink (the MCAP log) fails mid-run (disk full, I/O error): "stop" (default:
     finish cleanly, exit status 2) or "continue" (warn loudly, drop that sink, count it in
     /cu/stats and the summary). publish_on_error: sending power limits fails (destination
@@ -62,6 +65,10 @@ class CUConfig:
     allocator: str = "fixed"
     lambda_: float = 0.5
     margin_file: str | None = None
+    failsafe: bool = True
+    vmax_m_s: float = 30.0
+    forget_s: float = 300.0
+    expect_uavs: int | None = None
     p_max_w: float = 20.0
     p_det_w: float = 1e-6
     eta: float = 1.0
@@ -102,6 +109,9 @@ class CUConfig:
             (self.p_max_w > 0 and self.p_det_w > 0 and self.eta > 0,
              f"p_max_w, p_det_w and eta must be > 0, got {self.p_max_w}, {self.p_det_w}, {self.eta}"),
             (not (self.key and self.passphrase), "give a signing key file or a passphrase, not both"),
+            (self.vmax_m_s > 0 and self.forget_s > 0, f"vmax and forget_s must be > 0, got {self.vmax_m_s}, "
+                                                      f"{self.forget_s}"),
+            (self.expect_uavs is None or self.expect_uavs >= 1, f"expect_uavs must be >= 1, got {self.expect_uavs}"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -49,6 +49,8 @@ from covert.cu.config import CUConfig
 from covert.cu.geonodes import GeoNodes
 from covert.cu.publish import PowerPublisher, PublishError
 from covert.cu.sinks import LogRec, tick_records
+from covert.failsafe import FailSafeAllocator
+from covert.online import OnlineAdaptiveAllocator
 from covert.power import FixedLambdaAllocator
 from covert.types import Nodes, PowerPlan
 from link.codec import Decoder
@@ -213,7 +215,12 @@ class CentralUnit:
                 allocator = FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
             else:
                 margin = Margin.load(cfg.margin_file) if cfg.margin_file else None
-                allocator = AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
+                kind = OnlineAdaptiveAllocator if cfg.allocator == "adaptive-online" else AdaptiveAllocator
+                allocator = kind(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
+            if cfg.failsafe:
+                allocator = FailSafeAllocator(allocator, vmax_m_s=cfg.vmax_m_s, forget_s=cfg.forget_s,
+                                              expect_uavs=cfg.expect_uavs, horizon_steps=cfg.horizon_steps,
+                                              dt_s=cfg.dt_s)
         if publisher is None and cfg.publish:
             key = cfg.signing_key()
             on_error = "raise" if cfg.publish_on_error == "stop" else "continue"
@@ -384,7 +391,9 @@ class CentralUnit:
         if a is None or self.nodes is None:
             return None
         observe = getattr(a, "observe", None)
-        if observe is not None:
+        if observe is not None and getattr(a, "observes_reports", False):  # covert.online: reports are its truth
+            observe(tr.t_ns, tr.tracks, tr.observed)
+        elif observe is not None:
             observe(tr.t_ns, tr.tracks)
         allocate_tick = getattr(a, "allocate_tick", None)
         if allocate_tick is not None:
@@ -430,6 +439,12 @@ class CentralUnit:
         }
         if batched > 1:
             stats["batched"] = int(batched)
+        if getattr(self.allocator, "tick_stats", None):  # covert.failsafe: the mode and why
+            stats["failsafe"] = self.allocator.tick_stats  # type: ignore[union-attr]
+            stats["counters"].update({f"failsafe_{k_}": int(v) for k_, v in self.allocator.stats.items()})  # type: ignore[union-attr]
+        margin_record = getattr(self.allocator, "margin_record", None)  # covert.online: `/margin` (covert.cu.sinks)
+        if margin_record is not None and (m := margin_record(tr.t_ns)) is not None:
+            stats["margin"] = m
         tick = Tick(tr.t_ns, k, tr.datagrams, tr.reports, tr.observed, tr.truth, tr.tracks, forecast, plan, out,
                     stats, label, self.origin, self.origin_source, notices)
         return tick, stop

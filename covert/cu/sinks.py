@@ -94,7 +94,13 @@ def tick_records(tick) -> list[LogRec]:
         p = tick.plan
         out.append(LogRec(p.topic, tick.t_ns, plan_payload(p), p.schema_name, p.json_schema))
     out += [LogRec("/mavlink/out", tick.t_ns, bytes(f)) for f in tick.out_frames]
-    out.append(LogRec("/cu/stats", tick.t_ns, tick.stats, "covert.CuStats", STATS_SCHEMA))
+    stats = tick.stats
+    if stats.get("margin") is not None:  # covert.online's margin in force: its own topic, not in /cu/stats
+        from covert.online import MARGIN_SCHEMA
+        out.append(LogRec("/margin", tick.t_ns, stats["margin"], "covert.Margin", MARGIN_SCHEMA))
+    if "margin" in stats:
+        stats = {k: v for k, v in stats.items() if k != "margin"}
+    out.append(LogRec("/cu/stats", tick.t_ns, stats, "covert.CuStats", STATS_SCHEMA))
     return out
 
 

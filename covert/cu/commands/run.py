@@ -28,7 +28,8 @@ _FLAG_FIELDS = {
     "radar_seed": "radar_seed", "predictor": "predictor", "checkpoints": "checkpoints", "fallback_predictor": "fallback_predictor",
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
-    "passphrase": "passphrase",
+    "passphrase": "passphrase", "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
+    "expect_uavs": "expect_uavs",
     "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
 
@@ -51,6 +52,14 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--allocator", choices=ALLOCATORS, default=None, help=f"power allocator (default {d.allocator})")
     g.add_argument("--margin", default=None, metavar="JSON",
                    help="calibrated margin of the adaptive allocator (covert.adaptive.Margin; default its linear margin)")
+    g.add_argument("--vmax", type=float, default=None, metavar="M/S",
+                   help=f"fail-safe: least top speed of a UAV no longer heard (default {d.vmax_m_s:g})")
+    g.add_argument("--forget-s", type=float, default=None, metavar="S",
+                   help=f"fail-safe: drop a UAV not heard for this long, loudly (default {d.forget_s:g})")
+    g.add_argument("--expect-uavs", type=int, default=None, metavar="N",
+                   help="fail-safe: every node gets its safe minimum (0 W) until N UAVs are known")
+    g.add_argument("--no-failsafe", dest="failsafe", action="store_const", const=False, default=None,
+                   help="no fail-safe wrapper: plans ignore UAVs no longer heard and the CU's blindness")
     nodes = g.add_mutually_exclusive_group()
     nodes.add_argument("--nodes", type=int, default=None, metavar="N",
                        help=f"N ground nodes uniform over the area (default {d.nodes_n})")
