@@ -6,8 +6,9 @@ Sweep: the held-out scene making of `covert reproduce covert` (predict.data.make
 test seeds, L = 4, 3D, σ = 5 m, H = 100), one task per block of seeds, merged in seed order.
 Each engine's result is checked equal to the serial one. Printed per engine: wall time (with and
 without starting Ray), speedup over serial, task count, mean per-task time (serial wall / tasks),
-and the data a task moves (pickled inputs and result), plus the load average of the machine
-(a loaded machine shares its cores with other work: say so beside any speedup).
+and the data a task moves (pickled inputs and result), plus the load average of the machine and
+the speedup it gives plain processes right now (a loaded machine shares its cores with other
+work: that ceiling bounds any engine, so say it beside any speedup).
 --headline also times `covert reproduce covert --figures headline` end to end (the per-predictor
 tasks too) at --runs test and --runs validation runs, serially and with --workers.
 Goal: >= 1.6x with 2 workers on 2 idle cores.
@@ -73,6 +74,28 @@ def time_scenes(runs: int, workers: int, block_runs: int) -> dict:
             "bytes_out_per_task": moved_out}
 
 
+_BLOCK_CODE = ("import sys; sys.path.insert(0, sys.argv[1]); from link.swarm import SwarmConfig; "
+               "from predict.data import make_eval_set, split_seeds; "
+               "make_eval_set(SwarmConfig(n_uavs=4, dims=3), split_seeds('test', int(sys.argv[2]), int(sys.argv[3])))")
+
+
+def machine_ceiling(block_runs: int, workers: int) -> float:
+    """The speedup the machine gives right now to `workers` plain processes (no Ray), each making one
+    block, over one process making them one after the other: the ceiling of any engine here today."""
+    import subprocess
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = lambda s: [sys.executable, "-c", _BLOCK_CODE, str(REPO), str(block_runs), str(s)]
+    t0 = time.perf_counter()
+    for s in range(workers):
+        subprocess.run(cmd(s), env=env, check=True)
+    t1 = time.perf_counter()
+    procs = [subprocess.Popen(cmd(s), env=env) for s in range(workers)]
+    if any(p.wait() for p in procs):
+        raise RuntimeError("a block process failed")
+    return (t1 - t0) / (time.perf_counter() - t1)
+
+
 def time_headline(runs: int, workers: int, block_runs: int) -> list:
     from covert.cu.cli import main
 
@@ -120,6 +143,8 @@ def main() -> int:
               f"{r['speedup_incl_start']:>14.2f}{'yes' if r['same_as_serial'] else 'NO':>6}")
     print(f"per task: {s['per_task_s']:.2f} s serial; moves {s['bytes_in_per_task'] / 1e3:.1f} kB in, "
           f"{s['bytes_out_per_task'] / 1e6:.2f} MB out")
+    print(f"machine ceiling now: {machine_ceiling(a.block_runs, a.workers):.2f}x for {a.workers} plain processes "
+          f"(one block each, no Ray) over one process making them in turn")
     ok = all(r["same_as_serial"] for r in s["rows"])
     if a.headline:
         load1 = os.getloadavg()[0]
