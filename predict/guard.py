@@ -11,7 +11,10 @@ the paper measured on that UAV's own recent past.
 
 Per UAV the guard serves the candidate with the lowest score; it changes only when another is
 below `switch_ratio` × the current one's (hysteresis against flapping), and serves `default`
-(the first candidate) until `min_evidence_s` of 1 s leads have matured for that UAV. The Forecast
+(the first candidate) until `min_evidence_s` of 1 s leads have matured for that UAV. The defaults
+(tau_s 30 s, switch_ratio 0.9) were chosen on validation seeds (link.families 1000+, swarm 5000+)
+among tau 10/30/60 s and ratios 0.7/0.8/0.9: at tau 10 s the hover family was served 1.07x the
+better trivial forecast, at 30 s 1.00x. The Forecast
 says which served each UAV (`served`); its `predictor` is the guard's name. `spread_m` is the
 served candidate's realised RMS error per lead (interpolated over the steps; 0 at t), where
 every lead has been seen, else the candidate's own spread, else None.
@@ -47,7 +50,7 @@ class GuardPredictor:
     """See the module docstring. candidates: {name: predictor with `forecast(tracks, H, dt)`}."""
 
     def __init__(self, candidates: dict, name: str = "guard", default: str | None = None, dims: int = 3,
-                 tau_s: float = 10.0, switch_ratio: float = 0.9, min_evidence_s: float = 1.0) -> None:
+                 tau_s: float = 30.0, switch_ratio: float = 0.9, min_evidence_s: float = 1.0) -> None:
         if not candidates:
             raise ValueError("the guard needs at least one candidate predictor")
         if dims not in (2, 3):
