@@ -22,13 +22,15 @@ def _tracks(k, p, v, uavs):
 def test_guard_serves_each_uav_the_candidate_that_was_right_for_it():
     """UAV 3 flies a straight line (cv exact), UAV 7 hovers and jitters in place (hold best)."""
     rng = np.random.default_rng(0)
-    g = GuardPredictor({"cv": ConstantVelocityPredictor(), "hold": HoldPredictor()}, default="cv")
+    g = GuardPredictor({"cv": ConstantVelocityPredictor(), "hold": HoldPredictor()}, default="cv", mode="best")
+    mix = GuardPredictor({"cv": ConstantVelocityPredictor(), "hold": HoldPredictor()}, default="cv")
     uavs = (3, 7)
     served = []
     for k in range(60):
         p = np.array([[10.0 * k * DT, 0.0, 100.0], [200.0, 200.0, 80.0] + rng.normal(0, 0.5, 3)])
         v = np.array([[10.0, 0.0, 0.0], rng.normal(0, 3.0, 3)])  # the hover's noisy velocity misleads cv
         fc = g.forecast(_tracks(k, p, v, uavs), horizon_steps=30, dt_s=DT)
+        fm = mix.forecast(_tracks(k, p, v, uavs), horizon_steps=30, dt_s=DT)
         served.append(fc.served)
     assert served[0] == ("cv", "cv")  # no evidence yet: the default
     assert served[-1] == ("cv", "hold")
@@ -40,6 +42,12 @@ def test_guard_serves_each_uav_the_candidate_that_was_right_for_it():
     assert s["hold"] < 0.1 * s["cv"]
     assert fc.spread_m is not None and fc.spread_m.shape == (2, 30)  # 3 s horizon: every lead seen
     assert fc.spread_m[0, -1] < 1e-6 < fc.spread_m[1, -1]
+    # the mix weights 1/score²: the exact cv dominates UAV 3; UAV 7 sits close to hold, far from cv
+    assert fm.served == ("cv", "hold")
+    np.testing.assert_allclose(fm.p_enu_m[0], fc.p_enu_m[0], atol=1e-6)
+    d_hold = np.abs(fm.p_enu_m[1, -1] - p[1]).max()
+    d_cv = np.abs(fm.p_enu_m[1, -1] - (p[1] + 30 * DT * v[1])).max()
+    assert d_hold < 0.2 * d_cv
 
 
 def test_served_survives_json_and_old_records_read_back():
@@ -58,6 +66,8 @@ def test_guard_refuses_bad_set_up():
         GuardPredictor({})
     with pytest.raises(ValueError, match="not a candidate"):
         GuardPredictor({"cv": ConstantVelocityPredictor()}, default="gkae")
+    with pytest.raises(ValueError, match="mode must be"):
+        GuardPredictor({"cv": ConstantVelocityPredictor()}, mode="vote")
 
 
 def test_guard_tracks_a_changing_set_of_uavs():
