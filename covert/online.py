@@ -11,14 +11,15 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
-  positions of the steps seen so far). When a plan's score is known to exceed the current α (a
-  detection, known as soon as its step comes due) or the plan has come due in full without one (H steps
-  later), log α += η · (err − target), err = 1{α* > α}.
+  positions of the steps seen so far). When a plan's score is known to exceed the α it was made
+  with (a detection, known as soon as its step comes due) or the plan has come due in full
+  without one (H steps later), log α += η · (err − target), err = 1{α* > α_issued}.
 
 With bounded scores this keeps the long-run share of scored plans detected at the target on any
-stream (the quantile-tracking argument: |mean err − target| ≤ (log-range of α + η) / (η · T));
-comparing with the current α, not the one a plan was issued with, keeps a burst of overlapping
-plans that all see one surprise from counting many times. Radii are r_k = α · s_k; warm-started
+stream (the quantile-tracking argument: |mean err − target| ≤ (log-range of α + η) / (η · T),
+plus a term for the feedback delay of up to H plans);
+(count="current" compares with the α in force instead: a burst of overlapping plans then counts
+once, which holds a weaker rate.) Radii are r_k = α · s_k; warm-started
 from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound).
 
 `OnlineAdaptiveAllocator` is the AdaptiveAllocator with such a margin: `observe` feeds it,
@@ -59,6 +60,7 @@ class _Pending:
     s_h: np.ndarray  # (H,) the shape the plan was made with
     s_z: np.ndarray
     score: float = 0.0
+    alpha: float = 0.0  # the α the plan was made with
     done: set = field(default_factory=set)
 
 
@@ -100,11 +102,15 @@ class OnlineMargin:
     detection rate to hold; lr: η of log α; lr_shape: η_s of the per-step shape (0: shape fixed);
     quantile: q of the shape (default the base's, at most 0.995, else 0.99); alpha_range: (lo, hi)
     factors on the base α that α stays within; bias_ewma: weight of the newest (report − track)
-    offset in its running mean (1: the report itself is the truth)."""
+    offset in its running mean (1: the report itself is the truth); count: a plan is a detection
+    when its score exceeds the α it was made with ("issued": the plans' own detection rate is
+    held) or the α in force when the score is seen ("current": a burst of overlapping plans that
+    all see one surprise counts once; more power, more detections)."""
 
-    def __init__(self, base: Margin, target: float | None = None, lr: float = 0.1, lr_shape: float = 0.02,
+    def __init__(self, base: Margin, target: float | None = None, lr: float = 0.03, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
-                 stale_after_s: float = 0.5, bias_ewma: float = 0.2, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+                 stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
+                 p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -114,7 +120,8 @@ class OnlineMargin:
                   (lr > 0 and lr_shape >= 0, f"lr must be > 0 and lr_shape >= 0, got {lr}, {lr_shape}"),
                   (0 < q < 1, f"quantile must be in (0, 1), got {q}"),
                   (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}"),
-                  (0 < bias_ewma <= 1, f"bias_ewma must be in (0, 1], got {bias_ewma}")]
+                  (0 < bias_ewma <= 1, f"bias_ewma must be in (0, 1], got {bias_ewma}"),
+                  (count in ("issued", "current"), f"count must be 'issued' or 'current', got {count!r}")]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -133,6 +140,7 @@ class OnlineMargin:
         self._trusted: set[int] = set()
         self._bias: dict[int, np.ndarray] = {}
         self.bias_ewma = float(bias_ewma)
+        self.count = count
 
     @property
     def alpha(self) -> float:
@@ -159,7 +167,8 @@ class OnlineMargin:
             self.skipped += 1
             return
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
-                                     np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy()))
+                                     np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy(),
+                                     alpha=self.alpha))
 
     def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
         """Per plan (all with the same UAVs and nodes), the smallest α of its shape at which none of
@@ -249,7 +258,7 @@ class OnlineMargin:
                 p.score = max(p.score, float(s))
         keep = []
         for p in sorted(self.pending, key=lambda x: x.t_ns):
-            if p.score > self.alpha:  # known detected now (under the current α)
+            if p.score > (p.alpha if self.count == "issued" else self.alpha):  # known detected now
                 self._update(True)
                 continue
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
@@ -277,7 +286,7 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
     online: OnlineMargin | None = None
     name: str = "adaptive-online"
     target: float | None = None
-    lr: float = 0.1
+    lr: float = 0.03
     lr_shape: float = 0.02
 
     def __post_init__(self) -> None:
