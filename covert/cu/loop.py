@@ -193,7 +193,7 @@ class CentralUnit:
         self.radar, self.tracker, self.predictors = radar, tracker, predictors
         self.allocator, self.publisher = allocator, publisher
         self.counters: Counter = Counter(ticks=0, datagrams=0, positions=0, observed=0, forecasts=0, plans=0,
-                                         out_frames=0, predict_errors=0, fallbacks=0, publish_errors=0,
+                                         out_frames=0, predict_errors=0, fallbacks=0, publish_errors=0, publish_dropped=0,
                                          sink_errors=0)
         self.predictor_ticks: Counter = Counter()
         self._k = 0
@@ -416,7 +416,10 @@ class CentralUnit:
                 out = tuple(self.publisher.publish(plan))
             except PublishError as e:  # publish_on_error "stop": this tick is still recorded, then the run stops
                 stop = f"stopped: {e} (--on-publish-error stop)"
-            self.counters["publish_errors"] = int(self.publisher.stats.get("send_errors", 0))
+            ps = self.publisher.stats
+            self.counters["publish_errors"] = int(ps.get("send_errors", 0))
+            # a slow subscriber costs itself, not the CU: what its bounded queue dropped (covert.cu.publish)
+            self.counters["publish_dropped"] = int(ps.get("queue_dropped", 0) + ps.get("would_block", 0))
         lat["publish_ms"] = round((time.perf_counter() - c) * 1e3, 4)
         lat["total_ms"] = round((tr.track_s + time.perf_counter() - t_start) * 1e3 + lat["predict_ms"], 4)
 

@@ -73,6 +73,8 @@ def forecast_payload(fc) -> dict:
     d = {"t_ns": int(fc.t_ns), "predictor": fc.predictor, "dt_s": float(fc.dt_s), "uav": [int(u) for u in fc.uav],
          "p_enu_m": np.round(np.asarray(fc.p_enu_m, float), 4),
          "spread_m": None if fc.spread_m is None else np.round(np.asarray(fc.spread_m, float), 4)}
+    if getattr(fc, "served", None) is not None:  # a guarded forecast: which candidate served each UAV
+        d["served"] = list(fc.served)
     return d
 
 

@@ -88,3 +88,7 @@ def test_an_mcap_from_another_tool_is_refused_by_run_and_replay(tmp_path, capsys
     rc = main(["replay", str(p), "--log", str(tmp_path / "r.mcap"), "--no-plot", "--quiet"])
     out, err = capsys.readouterr()
     assert rc == 2 and "another tool" in err and len(err.strip().splitlines()) == 1, err
+    rc = main(["evaluate", str(p)])
+    out, err = capsys.readouterr()
+    assert rc == 2 and "not a covert log" in err and len(err.strip().splitlines()) == 1, err
+    assert "summary" not in out

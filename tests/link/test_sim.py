@@ -69,9 +69,11 @@ def test_64_uavs_10hz_30s_over_udp_loopback_lose_nothing(truth_sock):
         finally:
             if sim.poll() is None:
                 sim.kill()
-    assert done is not None and done["sent"] == 300 * 64 + 30 * 64
+    # positions at 10 Hz, HEARTBEAT and HOME_POSITION (the area centre) at 1 Hz, per vehicle
+    assert done is not None and done["sent"] == 300 * 64 + 30 * 64 + 30 * 64
     assert dec.stats["frames"] == done["sent"]
     assert dec.stats["positions"] == 300 * 64 and dec.stats["heartbeats"] == 30 * 64
+    assert dec.stats["home_positions"] == 30 * 64
     assert dec.stats["rejected"] == dec.stats["unknown"] == 0
     assert sorted({r.sysid for r in reports}) == list(range(1, 65))
     per = {s: [r.time_boot_ms for r in reports if r.sysid == s] for s in range(1, 65)}
@@ -91,10 +93,11 @@ def test_run_swarm_frames_match_the_swarm_and_heartbeat_at_1hz(truth_sock):
                       truth_out=f"127.0.0.1:{truth_sock.getsockname()[1]}")
         dec = Decoder(Origin())
         reports, truth, done = _receive_run(rx, truth_sock, dec, deadline_s=5)
-    assert c["steps"] == 25 and c["positions"] == 75 and c["heartbeats"] == 9 and c["frames"] == 84
-    assert done == {"done": True, "sent": 84}
+    assert c["steps"] == 25 and c["positions"] == 75 and c["heartbeats"] == 9 and c["homes"] == 9
+    assert c["frames"] == 93
+    assert done == {"done": True, "sent": 93}
     assert set(truth[0]) == {"t_s", "time_boot_ms", "uav", "p_enu_m", "v_enu_m_s", "sent"}
-    assert truth[0]["uav"] == [1, 2, 3] and truth[-1]["sent"] == 84
+    assert truth[0]["uav"] == [1, 2, 3] and truth[-1]["sent"] == 93
     ref = Swarm(cfg, 5)
     for k in range(25):
         got = sorted((r for r in reports if r.time_boot_ms == 100 * k), key=lambda r: r.sysid)
