@@ -129,7 +129,7 @@ class Engine:
                     ray.init(address=self.address, include_dashboard=False, log_to_driver=True)
                 else:  # workers at the driver's priority (Ray's default nice 15 starves them on a busy machine)
                     os.environ.setdefault("RAY_worker_niceness", "0")
-                    ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=True)
+                    ray.init(address="local", num_cpus=self.workers, include_dashboard=False, log_to_driver=True)
             except Exception as e:  # ray raises ConnectionError, RuntimeError, ValueError, ...: all one line
                 where = f"the Ray cluster at {self.address!r}" if self.address else "a local Ray"
                 msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
