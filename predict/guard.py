@@ -198,10 +198,13 @@ class GuardPredictor:
         return Forecast(t_ns, self.name, float(dt_s), uavs, out, spread, tuple(self.names[c] for c in choice))
 
 
-def guarded(model, n_uavs: int | None = None, dims: int = 3, name: str = "guard", **kw) -> GuardPredictor:
-    """The default guard: `model` (e.g. the GKAE; None: none) first, then ct, cv and hold."""
+def guarded(model, n_uavs: int | None = None, dims: int = 3, name: str = "guard", extra=(), **kw) -> GuardPredictor:
+    """The default guard: `model` (e.g. the GKAE; None: none) first, then the `extra` learned
+    models (e.g. a fixed-L GKAE trained for this L), then ct, cv and hold."""
     from predict.physical import ConstantTurnPredictor, ConstantVelocityPredictor
     cands = {} if model is None else {getattr(model, "name", "model"): model}
+    for m in extra:
+        cands.setdefault(getattr(m, "name", f"model{len(cands)}"), m)
     cands.update(ct=ConstantTurnPredictor(), cv=ConstantVelocityPredictor(), hold=HoldPredictor())
     return GuardPredictor(cands, name=name, dims=dims, **kw)
 

@@ -52,7 +52,10 @@ def get_predictor(name: str, n_uavs: int = 4, dims: int = 3, checkpoint=None, sw
     if name == "guard":
         from predict.guard import guarded
         has = checkpoint is not None or default_checkpoint("gkae", n_uavs, dims).is_file()
-        return guarded(get_predictor("gkae", n_uavs, dims, checkpoint) if has else None, dims=dims)
+        # a fixed-L GKAE made for exactly this L (gkae_l4 at L = 4) is one more candidate: on its own
+        # swarm it is the most accurate, and the guard stops serving it where it is not
+        extra = [get_predictor("gkae_l4", n_uavs, dims)] if default_checkpoint("gkae_l4", n_uavs, dims).is_file() else []
+        return guarded(get_predictor("gkae", n_uavs, dims, checkpoint) if has else None, dims=dims, extra=extra)
     if name == "oracle":
         from predict.oracle import OraclePredictor
         return OraclePredictor(swarm_cfg or SwarmConfig(n_uavs=n_uavs, dims=dims))

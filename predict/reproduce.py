@@ -162,7 +162,8 @@ def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, se
         seeds = family_seeds("test", runs)
         _, p, _ = family_batch(fam, seeds, n_uavs, seconds, 0.1, dims)
         tr = track_runs(p, 0.1, sigma, int(seeds[0]) * 31 + 11)
-        r = replay_runs(guarded(model, dims=dims), p, tr.p_enu_m, tr.v_enu_m_s, 0.1, 100, eval_from_s)
+        guard = get_predictor("guard", n_uavs, dims) if model is not None else guarded(None, dims=dims)  # as the CU serves
+        r = replay_runs(guard, p, tr.p_enu_m, tr.v_enu_m_s, 0.1, 100, eval_from_s)
         row: dict = {}
         for name, e in r["eps"].items():
             per_run = np.asarray(eps_mean_m2(e, 0.1)).reshape(runs, -1).mean(1)
@@ -177,7 +178,7 @@ def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, se
 def print_families(tab: dict, n_uavs: int, dims: int, runs: int) -> None:
     print(f"\nOff-swarm families: L={n_uavs}, {dims}D, tracked sigma=5 m, {runs} held-out runs each, "
           "forecasts at t0 = 20, 21, ... s, eps_mean m2 (served: the guard)")
-    cols = [c for c in ("gkae", "ct", "cv", "hold", "served") if any(c in r for r in tab.values())]
+    cols = [c for c in ("gkae", "gkae_l4", "ct", "cv", "hold", "served") if any(c in r for r in tab.values())]
     print(f"{'family':<15}" + "".join(f"{c:>9}" for c in cols) + f"{'served/best trivial':>21}  served share")
     for fam, r in tab.items():
         triv = min(r["cv"]["eps_mean_m2"], r["hold"]["eps_mean_m2"])

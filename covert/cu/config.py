@@ -58,7 +58,7 @@ class CUConfig:
     radar_sigma_m: float = 5.0
     radar_p_detect: float = 1.0
     radar_seed: int = 0
-    predictor: str = "gkae"
+    predictor: str = "guard"
     checkpoints: tuple = ()
     fallback_predictor: str = "ct"
     torch_threads: int = 1

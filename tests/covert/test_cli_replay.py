@@ -56,16 +56,17 @@ def _raw_log(path, n_ticks=120, uavs=(1, 2, 3, 4)):
     return path
 
 
-def test_pipelined_batched_replay_gives_the_tick_by_tick_replay(tmp_path):
+@pytest.mark.parametrize("predictor", ["gkae", "guard"])  # a batched model; the stateful one-tick guard
+def test_pipelined_batched_replay_gives_the_tick_by_tick_replay(tmp_path, predictor):
     """--batch 50 (tracking and forecasts in a forked process, one model call per 50 ticks) and
     --batch 1 (one process, tick by tick, as live) write the same tracks, forecasts and plans."""
     import numpy as np
     src = _raw_log(tmp_path / "raw.mcap")
     a, b = tmp_path / "one.mcap", tmp_path / "many.mcap"
-    sa = replay(src, a, plot=False, printer=lambda *a: None, batch=1)
-    sb = replay(src, b, plot=False, printer=lambda *a: None, batch=50)
+    sa = replay(src, a, predictor=predictor, plot=False, printer=lambda *a: None, batch=1)
+    sb = replay(src, b, predictor=predictor, plot=False, printer=lambda *a: None, batch=50)
     assert sa["ticks"] == sb["ticks"] > 100 and sa["frames_in"] == sb["frames_in"] == 480
-    assert sa["predictor_ticks"] == sb["predictor_ticks"] and "gkae" in sb["predictor_ticks"]
+    assert sa["predictor_ticks"] == sb["predictor_ticks"] and predictor in sb["predictor_ticks"]
     ra = {t: [m.data for m in read_log(a, topics=[t])] for t in ("/tracks", "/forecast", "/power", "/cu/stats")}
     rb = {t: [m.data for m in read_log(b, topics=[t])] for t in ("/tracks", "/forecast", "/power", "/cu/stats")}
     assert ra["/tracks"] == rb["/tracks"]  # the tracker is not batched: identical

@@ -39,7 +39,7 @@ def test_demo_prints_the_summary_and_writes_the_log_and_the_png(demo):
     png = log.with_suffix(".png")
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     meta = read_metadata(log)
-    assert meta["cu"]["predictor"] == "gkae" and meta["run"]["command"] == "demo"
+    assert meta["cu"]["predictor"] == "guard" and meta["run"]["command"] == "demo"
     assert live["uav_ids"] == [1, 2, 3, 4] and live["uavs_tracked"] == 4
     assert live["tracking_rmse_m"] < 8.0  # better than the raw radar (8.7 m 3D RMS at sigma 5 m); see test_loop
     assert live["forecast_ticks"] > 20 and live["pdet_ticks"] > 20

@@ -41,7 +41,8 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--log", default=None, metavar="PATH",
                    help="the MCAP log to write (default logs/<command>-<UTC time>.mcap); a PNG goes next to it")
     g.add_argument("--config", default=None, metavar="TOML", help="configuration file ([cu] table; flags win)")
-    g.add_argument("--predictor", default=None, help=f"forecaster (default {d.predictor}); gkae, gkae_paper, "
+    g.add_argument("--predictor", default=None, help=f"forecaster (default {d.predictor}: per UAV the best of gkae, "
+                   "gkae_l4 (L = 4), ct, cv and hold on its realised error); gkae (any L), gkae_l4, gkae_paper, "
                    "gkae_positions, rnn, gru, lstm, bilstm, lstm_ae, cv, ct, oracle")
     g.add_argument("--checkpoint", dest="checkpoints", action="append", default=None, metavar="PT",
                    help="a checkpoint of the predictor for its L (repeatable; before the shipped ones)")
