@@ -15,6 +15,10 @@ The UDP and TCP code uses its own sockets (not pymavlink's), so every datagram c
 was received, with its sender's address and the CU's receive time: that is what the CU records on
 /mavlink/in and what `link.codec.Decoder` parses. TCP and tlog streams are cut at frame
 boundaries (`link.codec.complete_prefix`) so a frame split across reads is never lost.
+
+~500 lines, over the ~400 guide: the receivers and the sender (with its bounded per-subscriber
+queues) share the connection-string parsing and socket set-up; split, each half would import the
+other's internals.
 """
 from __future__ import annotations
 

@@ -7,8 +7,8 @@ import os
 
 os.environ["MAVLINK20"] = "1"
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
 # The CU is a ground station (DESIGN.md conventions).
 GCS_SYSID = 255

@@ -72,7 +72,7 @@ class EvalSet:
         return int(self.hist_p.shape[0])
 
     def subset(self, idx) -> EvalSet:
-        f = lambda a: None if a is None else a[idx]  # noqa: E731
+        f = lambda a: None if a is None else a[idx]
         return EvalSet(self.hist_p[idx], self.hist_v[idx], self.true_p0[idx], self.true_v0[idx],
                        self.future_p[idx], self.seeds[idx], self.t0_s[idx], self.dt_s, self.sigma_m,
                        self.swarm_cfg, self.tracker, f(self.track_future_p), f(self.track_future_v),

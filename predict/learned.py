@@ -2,6 +2,8 @@
 that turns a trained model plus its normalisation into `predict_batch` / `forecast`."""
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -12,7 +14,7 @@ from predict.features import Normaliser, adjacency, base_forecast, node_features
 from predict.gkae import GKAE, PAPER_SIZES, GkaeConfig
 
 # method -> how its inputs are built. feat_steps: ticks in each node's features; window: ticks read.
-RECIPES = {
+RECIPES: dict[str, dict[str, Any]] = {
     "gkae": dict(kind="gkae_node", feat_steps=8, use_velocity=True, sizes={}),  # any L: predict.gkae_any
     "gkae_l4": dict(kind="gkae", feat_steps=8, use_velocity=True, sizes={}),  # the fixed-L GKAE (was `gkae`)
     "gkae_paper": dict(kind="gkae", feat_steps=8, use_velocity=True, sizes=PAPER_SIZES),

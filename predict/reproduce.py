@@ -117,7 +117,7 @@ def _plots(res, by_L, test, preds, dims, outdir):
         ax.fill_between(t, np.maximum(e - c, 1e-3), e + c, alpha=0.2, color=col)
     ax.set(xlabel="Δt (s)", ylabel="ε_pred (m²)", yscale="log", title="Prediction error against Δt (95% CI)")
     ax.legend(fontsize=8, ncol=2)
-    fig.tight_layout(); fig.savefig(outdir / "fig4b_error_vs_dt.png", dpi=120); plt.close(fig)  # noqa: E702
+    fig.tight_layout(); fig.savefig(outdir / "fig4b_error_vs_dt.png", dpi=120); plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 4))
     for name in ("gkae", "cv", "oracle"):
         Ls = [L for L in sorted(by_L) if name in by_L[L]]
@@ -126,7 +126,7 @@ def _plots(res, by_L, test, preds, dims, outdir):
                         marker="o", capsize=3, label=name)
     ax.set(xlabel="number of UAVs L", ylabel="ε_mean (m²)", title="Prediction error against L")
     ax.legend()
-    fig.tight_layout(); fig.savefig(outdir / "fig4c_error_vs_L.png", dpi=120); plt.close(fig)  # noqa: E702
+    fig.tight_layout(); fig.savefig(outdir / "fig4c_error_vs_L.png", dpi=120); plt.close(fig)
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
     b = 0
@@ -139,7 +139,7 @@ def _plots(res, by_L, test, preds, dims, outdir):
                 ax.plot(pp[:, 0], pp[:, 1], pp[:, 2], style, lw=1.2, label=name if i == 0 else None)
     ax.set(xlabel="E (m)", ylabel="N (m)", zlabel="U (m)", title=f"10 s forecasts vs truth (test seed {int(test.seeds[b])})")
     ax.legend()
-    fig.tight_layout(); fig.savefig(outdir / "trajectories_3d.png", dpi=120); plt.close(fig)  # noqa: E702
+    fig.tight_layout(); fig.savefig(outdir / "trajectories_3d.png", dpi=120); plt.close(fig)
 
 
 def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, seconds: float = 80.0,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,7 +46,8 @@ def _val_eps(pred: LearnedPredictor, val) -> tuple[float, np.ndarray]:
     """Validation ε_mean (m², whole-second steps) and RMS error per step (m)."""
     p = pred.predict_batch(val.hist_p, val.hist_v, pred.horizon_steps)
     e = eps_by_step_m2(p, val.future_p, pred.dims)
-    return float(e[:, whole_second_steps(e.shape[1], pred.dt_s)].mean()), np.sqrt(e.mean(0))
+    steps = whole_second_steps(e.shape[1], pred.dt_s if pred.dt_s is not None else 0.1)
+    return float(np.asarray(e)[:, steps].mean()), np.sqrt(e.mean(0))
 
 
 class _Augmenter:
@@ -141,7 +143,7 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
     norm = Normaliser.fit(feats, residual, isotropic_dims=dims if augment else 0)
     del base, truth
     kind, mcfg = _model_config(method, n_uavs, dims, feats.shape[-1], horizon_steps)
-    model = build_model(kind, mcfg)
+    model: Any = build_model(kind, mcfg)  # a GKAE or a recurrent model: its own submodules
     pred = LearnedPredictor(method, model, norm, dims, n_uavs, horizon_steps, dt)
     pred.centroid = augment
     aug = _Augmenter(dims, n_uavs, seed) if augment else None
@@ -155,7 +157,7 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
     remaining = minutes * 60.0 - (time.monotonic() - t_start)
     fr = PHASES if is_gkae else (0.0, 0.0, 1.0)
     ep_by_phase = [0, 0, 0]
-    best = {"eps": float("inf"), "state": None, "rmse": None}
+    best: dict[str, Any] = {"eps": float("inf"), "state": None, "rmse": None}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -186,10 +188,10 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
                     (x, a), yt = aug((x, a), yt, "gkae")
                 out0 = model.graph_decoder(model.graph_encoder(x, a))  # (b, L, d)
                 loss = torch.mean((out0 - yt) ** 2)
-                opt.zero_grad(); loss.backward(); opt.step()  # noqa: E702
+                opt.zero_grad(); loss.backward(); opt.step()
             ep_by_phase[0] += 1
             if bar:
-                bar.update(1); bar.set_postfix(phase="1 L_grec", loss=f"{loss.item():.4f}")  # noqa: E702
+                bar.update(1); bar.set_postfix(phase="1 L_grec", loss=f"{loss.item():.4f}")
         # --- phase 2: KAE on frozen embeddings (L_rec + L_pred over tau)
         seq_p = np.concatenate([train_set.hist_p, train_set.track_future_p], 1)  # (N, W+tau, L, 3)
         seq_v = np.concatenate([train_set.hist_v, train_set.track_future_v], 1)
@@ -218,10 +220,10 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
                 l_rec = torch.mean((hhat[:, 0] - hs[:, 0]) ** 2)
                 l_pred = torch.mean((hhat[:, 1:] - hs[:, 1:]) ** 2)
                 loss = 1.0 * l_rec + 1.0 * l_pred  # α1 = α2 = 1
-                opt.zero_grad(); loss.backward(); opt.step()  # noqa: E702
+                opt.zero_grad(); loss.backward(); opt.step()
             ep_by_phase[1] += 1
             if bar:
-                bar.update(1); bar.set_postfix(phase="2 L_rec+L_pred", loss=f"{loss.item():.4f}")  # noqa: E702
+                bar.update(1); bar.set_postfix(phase="2 L_rec+L_pred", loss=f"{loss.item():.4f}")
         del fut_x, fut_a
     # --- phase 3 (GKAE) / the only phase (baselines): forecast error over the horizon
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -244,13 +246,13 @@ def train(method: str, dims: int = 3, n_uavs: int = 4, sigma_m: float = 5.0, min
             tgt = tgt.transpose(1, 2)  # (b, S, L, d)
             w = w_step[steps][None, :, None, None]
             loss = torch.mean(((y - tgt) * w) ** 2)
-            opt.zero_grad(); loss.backward()  # noqa: E702
+            opt.zero_grad(); loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
         ep_by_phase[2] += 1
         v = evaluate()
         if bar:
-            bar.update(1); bar.set_postfix(phase="3 forecast", loss=f"{loss.item():.4f}", val_m2=f"{v:.0f}")  # noqa: E702
+            bar.update(1); bar.set_postfix(phase="3 forecast", loss=f"{loss.item():.4f}", val_m2=f"{v:.0f}")
     if bar:
         bar.close()
     model.load_state_dict(best["state"])

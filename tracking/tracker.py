@@ -32,6 +32,10 @@ object: NumpyBank (the default, every track in one vectorised step) or FilterpyB
 objects, the slow reference).
 Status: 'tentative' (start-up CV phase, or unconfirmed anonymous), 'confirmed', 'coasting'
 (silent longer than `coast_after_s`).
+
+~410 lines, a little over the ~400 guide: the tracker's bookkeeping (identities, gating
+of several reports per sysid, confirmation, re-acquisition, deletion) reads best next to the step
+it wraps; the filter maths is in tracking/filters.py.
 """
 from __future__ import annotations
 

@@ -228,7 +228,7 @@ class FoxgloveSink:
         self._fx, self._dumps = foxglove, dumps_json
         try:
             self.server = foxglove.start_server(name="covert-cu", host=host, port=int(port))
-        except Exception as e:  # noqa: BLE001 -- the SDK raises its own error types for a busy port
+        except Exception as e:
             raise ValueError(f"cannot serve Foxglove WebSocket on {host}:{port}: {e}") from None
         self.port = self.server.port
         self._channels: dict[str, Any] = {}
