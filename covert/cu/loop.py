@@ -197,6 +197,7 @@ class CentralUnit:
                                          sink_errors=0)
         self.predictor_ticks: Counter = Counter()
         self._k = 0
+        self._last_start: float | None = None
 
     @classmethod
     def from_config(cls, cfg: CUConfig, nodes: Nodes | GeoNodes | None = None,
@@ -257,6 +258,9 @@ class CentralUnit:
         """Decode, radar model, tracker step; with the stages' counters as they are after it."""
         lat: dict[str, float] = {}
         t_start = c = time.perf_counter()
+        if self._last_start is not None:  # wall time since the last tick began: receive, record, everything
+            lat["gap_ms"] = round((t_start - self._last_start) * 1e3, 4)
+        self._last_start = t_start
 
         def lap(name: str) -> None:
             nonlocal c

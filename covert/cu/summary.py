@@ -103,6 +103,7 @@ class SummaryAccumulator:
         self.tick_first: int | None = None
         self.tick_last: int | None = None
         self.latency = array("d")
+        self.gaps = array("d")  # wall time between tick starts (ms): what input and recording cost the tick rate
         self.last_counters: dict = {}
         self.predictor_ticks: Counter = Counter()
         self.uavs_ever: set[int] = set()
@@ -182,6 +183,8 @@ class SummaryAccumulator:
         self.tick_first = t_ns if self.tick_first is None else self.tick_first
         self.tick_last = t_ns
         self.latency.append(float(payload["latency_ms"]["total_ms"]))
+        if payload["latency_ms"].get("gap_ms") is not None:
+            self.gaps.append(float(payload["latency_ms"]["gap_ms"]))
         self.last_counters = payload["counters"]
         if payload.get("positions_tick", 0) > 0:  # the end = the last tick the stream was alive
             self.uavs_last = self._uavs_now
@@ -308,6 +311,8 @@ class SummaryAccumulator:
             **sc,
             "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+            "tick_gap_p99_ms": float(np.percentile(self.gaps, 99)) if self.gaps else None,
+            "tick_gap_max_ms": float(np.max(self.gaps)) if self.gaps else None,
             "predictor": self.cfg.get("predictor"),
             "predictor_ticks": dict(sorted(self.predictor_ticks.items())),
             "ticks_with": {t: self.counts[t] for t in ("/tracks", "/forecast", "/power", "/cu/stats")},
@@ -372,6 +377,7 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
         ("tick latency p50 / p99", f"{_fmt(s.get('latency_p50_ms'), '.2f')} / {_fmt(s.get('latency_p99_ms'), '.2f')} ms"
          + (f" ({s['source_stats']['late_ticks']} late ticks)" if (s.get("source_stats") or {}).get("late_ticks")
             else "")),
+        ("tick gap p99 / max (wall)", f"{_fmt(s.get('tick_gap_p99_ms'), '.1f')} / {_fmt(s.get('tick_gap_max_ms'), '.1f')} ms"),
         ("predictor per tick", ", ".join(
             f"{k}: {v}" + (f" (fallback: no {s['predictor']} for that L)" if s.get("predictor") and
                             k != s["predictor"] and not k.startswith(s["predictor"] + ":") else "")

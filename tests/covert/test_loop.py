@@ -374,3 +374,26 @@ def test_batched_ticks_serve_a_one_tick_predictor_and_its_refusals_like_tick():
     n = sum(bool(t.tracks.tracks) for t in one)  # every tick with tracks (confirmed after a few reports)
     assert n >= 5 and all(t.predictor == "ct" for t in one + many) and errors == {"one": n, "many": n}
     _compare_ticks(one, many, tol=0)
+
+
+def test_the_tick_gap_is_the_wall_time_between_ticks_and_the_summary_reports_it():
+    """`/cu/stats` latency_ms.gap_ms: wall time since the previous tick began (receive, record and
+    everything between ticks); the summary's tick gap p99 / max come from it."""
+    import dataclasses
+    import time as _time
+
+    from covert.cu.summary import SummaryAccumulator
+
+    cu, cfg = _cu()
+    acc = SummaryAccumulator(dataclasses.asdict(cfg))
+    ticks = []
+    for k, st in enumerate(_scene(6, lambda k: [1, 2])):
+        if k == 4:
+            _time.sleep(0.2)  # a stalled receive before tick 4
+        ticks.append(cu.tick(st.t_ns, st.datagrams, st.truth))
+        acc.add("/cu/stats", ticks[-1].t_ns, ticks[-1].stats)
+    assert "gap_ms" not in ticks[0].stats["latency_ms"]
+    gaps = [t.stats["latency_ms"]["gap_ms"] for t in ticks[1:]]
+    assert gaps[3] >= 200.0 and max(gaps[:3] + gaps[4:]) < 200.0
+    res = acc.result()
+    assert res["tick_gap_max_ms"] == max(gaps) and res["tick_gap_p99_ms"] <= max(gaps)
