@@ -102,24 +102,32 @@ class AnyLGkaePredictor(BatchPredictor):
 # SWARM_SPEEDS_M_S and 2-D / 3-D half and half. figure_eights is held out: never trained on.
 MIX = (("swarm", (1, 16), 0.70), ("circles", (1, 8), 0.075), ("waypoints", (1, 8), 0.075),
        ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075))
+# The same families with more weight on small L (a second swarm entry at L = 1..3): the L = 2 row
+# of Table IV was the one above 0.3x cv; used for the fine-tune of the shipped file (mix="small_l").
+MIX_SMALL_L = (("swarm", (1, 16), 0.55), ("swarm", (1, 3), 0.15), ("circles", (1, 8), 0.075),
+               ("waypoints", (1, 8), 0.075), ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075))
+MIXES = {"default": MIX, "small_l": MIX_SMALL_L}
 HELD_OUT_FAMILIES = ("figure_eights",)
 SWARM_SPEEDS_M_S = (10.0, 30.0)
 _GROUP_RUNS = 32  # runs per (family, L, speed, dims) group
 
 
 def mixture_sets(n_runs: int, sigma_m: float, horizon_steps: int, windows_per_run: int, seed: int = 0,
-                 split: str = "train") -> list:
-    """EvalSets of the mixture: groups of _GROUP_RUNS runs, each one family, L, speed and dims."""
+                 split: str = "train", mix=MIX) -> list:
+    """EvalSets of the mixture `mix` (MIX unless given): groups of _GROUP_RUNS runs, each one
+    family, L, speed and dims."""
+    if any(m[0] in HELD_OUT_FAMILIES for m in mix):
+        raise ValueError(f"the mixture must not hold the held-out families {HELD_OUT_FAMILIES}")
     from link.swarm import SwarmConfig
     from predict.data import SEED_STRIDE, family_seeds, make_eval_set, make_family_set, split_seeds
     rng = np.random.default_rng([seed, 4242, 0 if split == "train" else 1])
     sets: list = []
     used: dict[str, int] = {}
     n_groups = max(1, n_runs // _GROUP_RUNS)
-    shares = np.array([m[2] for m in MIX])
-    fam_idx = rng.choice(len(MIX), size=n_groups, p=shares / shares.sum())
+    shares = np.array([m[2] for m in mix])
+    fam_idx = rng.choice(len(mix), size=n_groups, p=shares / shares.sum())
     for fi in fam_idx:
-        fam, (l_lo, l_hi), _ = MIX[fi]
+        fam, (l_lo, l_hi), _ = mix[fi]
         L = int(rng.integers(l_lo, l_hi + 1))
         dims = int(rng.choice([2, 3]))
         off = used.get(fam, 0)
@@ -160,19 +168,32 @@ def _targets(es, horizon_steps: int, dt: float) -> np.ndarray:
 def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, seed: int = 0,
               train_runs: int = 3000, windows_per_run: int = 8, sigma_m: float = 5.0, horizon_steps: int = 100,
               nodes_per_batch: int = 512, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
-              progress: bool = True, log=print, data_cache=None) -> dict:
+              progress: bool = True, log=print, data_cache=None, init_from=None, mix: str = "default") -> dict:
     """Train the any-L GKAE; return its checkpoint dict (predict.checkpoint). Stops at `epochs` or
     `minutes` (data generation included). data_cache: a pickle file for the simulated and
     tracked data of these arguments (written when missing, read when present; the data are a
-    function of the arguments, so this only saves the simulation time on a rerun)."""
-    from predict.checkpoint import FORMAT_VERSION
+    function of the arguments, so this only saves the simulation time on a rerun).
+    init_from: an any-L checkpoint (path) to fine-tune: its model config, weights and feature
+    normalisation are kept (the weights are only valid with the statistics they were trained
+    on), and its validation score before any step is the one to beat (epoch 0), so the weights
+    returned are never worse than the start on validation. mix: a key of MIXES."""
+    from predict.checkpoint import FORMAT_VERSION, read_checkpoint
     if minutes <= 0 or epochs < 1:
         raise ValueError(f"minutes must be > 0 and epochs >= 1, got {minutes} and {epochs}")
+    if mix not in MIXES:
+        raise ValueError(f"mix must be one of {sorted(MIXES)}, got {mix!r}")
+    init = None
+    if init_from is not None:
+        init = read_checkpoint(init_from)
+        if init.get("model_kind") != KIND or int(init.get("horizon_steps", -1)) != horizon_steps:
+            raise ValueError(f"init_from {init_from} is not an any-L GKAE checkpoint ({KIND}) with horizon "
+                             f"{horizon_steps}; expected e.g. predict/checkpoints/gkae_any.pt")
+    mix_t = MIXES[mix]
     t_start = time.monotonic()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     dt, H = 0.1, horizon_steps
-    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, MIX, SWARM_SPEEDS_M_S, _GROUP_RUNS)
+    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, mix_t, SWARM_SPEEDS_M_S, _GROUP_RUNS)
     cached = None
     if data_cache is not None:
         import pickle
@@ -183,7 +204,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
             if cached.get("key") != key:
                 raise ValueError(f"data cache {data_cache} was made for other arguments; delete it")
     if cached is None:
-        sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train")
+        sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train", mix_t)
         val = validation_sets(sigma_m, H, val_runs)
         if data_cache is not None:
             with open(data_cache, "wb") as fout:
@@ -194,10 +215,16 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         f"{time.monotonic() - t_start:.0f} s")
     feats = np.concatenate([features(s.hist_p, s.hist_v).reshape(-1, 45) for s in sets])
     res = np.concatenate([_targets(s, H, dt).reshape(-1, H + 1, 3) for s in sets])
-    norm = Normaliser.fit(feats[:, None], res[:, None], isotropic_dims=3)
+    if init is None:
+        norm = Normaliser.fit(feats[:, None], res[:, None], isotropic_dims=3)
+        cfg = NodeGkaeConfig(**(sizes or {}))
+    else:
+        norm = Normaliser.from_state(init["normalisation"])
+        cfg = NodeGkaeConfig(**dict(init["model_config"]))
     del feats, res
-    cfg = NodeGkaeConfig(**(sizes or {}))
     model = NodeGKAE(cfg)
+    if init is not None:
+        model.load_state_dict(init["state_dict"])
     pred = AnyLGkaePredictor(method, model, norm, 3, H, dt)
     s_k = norm.res_std.astype(np.float32)
     groups = []
@@ -232,6 +259,10 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     other = [p for n, p in model.named_parameters() if not n.startswith("K_")]
     opt = torch.optim.Adam([{"params": other, "lr": lr, "scale": 1.0}, {"params": k_params, "lr": lr * K_LR_SCALE,
                                                                        "scale": K_LR_SCALE}])
+    if init is not None:
+        score0, out0 = evaluate()  # epoch 0: the weights to beat
+        if progress:
+            log(f"epoch 0 (init_from {init_from}) val x cv {score0:.3f} " + " ".join(f"{k} {v:.0f}" for k, v in out0.items()))
     secs = max(1.0, minutes * 60.0 - (time.monotonic() - t_start) - 5.0)
     t0, ep, stride = time.monotonic(), 0, 5
     g_rot = torch.Generator().manual_seed(seed + 99)
@@ -274,7 +305,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         "format_version": FORMAT_VERSION, "method": method, "model_kind": KIND, "model_config": cfg.to_dict(),
         "state_dict": model.state_dict(), "normalisation": norm.to_state(),
         "data": {"dims": "any", "n_uavs": "any", "sigma_m": float(sigma_m), "seed": int(seed),
-                 "mix": [list(m[:1]) + [list(m[1]), m[2]] for m in MIX], "swarm_speeds_m_s": list(SWARM_SPEEDS_M_S),
+                 "mix": [list(m[:1]) + [list(m[1]), m[2]] for m in mix_t], "swarm_speeds_m_s": list(SWARM_SPEEDS_M_S),
                  "held_out_families": list(HELD_OUT_FAMILIES), "train_runs": int(train_runs),
                  "windows_per_run": int(windows_per_run), "window_steps": WINDOW_STEPS, "t0_range_s": [5.0, 50.0],
                  "tracker": "tracking.batch.track_runs", "n_train_groups": len(groups),
@@ -282,6 +313,8 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         "horizon_steps": int(H), "dt_s": float(dt), "epochs": int(ep), "epochs_by_phase": [0, 0, int(ep)],
         "best_val_eps_m2": float(best["eps"]["swarm_L4"]), "best_val": best["eps"],
         "best_val_score_x_cv": float(best["score"]),
+        "init_from": None if init is None else {"path": str(init_from), "epochs": int(init.get("epochs", 0) or 0),
+                                                 "best_val_score_x_cv": init.get("best_val_score_x_cv")},
         "val_rmse_by_step": torch.as_tensor(best["rmse"], dtype=torch.float32),
         "train_seconds": float(time.monotonic() - t_start),
         "params": int(sum(p.numel() for p in model.parameters())),

@@ -77,3 +77,44 @@ def test_tiny_training_round_trips_and_serves_any_l_and_dims(tmp_path, monkeypat
         load_predictor(path, dims=4)
     with pytest.raises(ValueError, match="horizon_steps must be in 1..20"):
         pred.predict_batch(hp, hv, 50)
+
+
+def test_fine_tune_from_a_checkpoint_starts_from_its_weights_and_never_ends_worse(tmp_path, monkeypatch):
+    monkeypatch.setattr(ga, "_GROUP_RUNS", 4)
+    kw = dict(train_runs=12, windows_per_run=2, horizon_steps=20, val_runs=8, progress=False)
+    ck = ga.train_any(minutes=0.3, epochs=1, **kw)
+    path = save_checkpoint(ck, tmp_path / "gkae_any.pt")
+    # a learning rate of ~0: the weights returned are the loaded ones (a fresh init would differ)
+    still = ga.train_any(minutes=0.3, epochs=1, lr=1e-12, seed=3, init_from=path, mix="small_l", **kw)
+    for k, v in ck["state_dict"].items():
+        torch.testing.assert_close(still["state_dict"][k], v, rtol=0, atol=1e-6)
+    for k, v in ck["normalisation"].items():
+        np.testing.assert_array_equal(np.asarray(still["normalisation"][k]), np.asarray(v))
+    assert still["init_from"]["path"] == str(path)
+    assert any(m[0] == "swarm" and m[1] == [1, 3] for m in still["data"]["mix"])
+    # the start is epoch 0 of the selection: on the same validation sets the result is no worse
+    tuned = ga.train_any(minutes=0.3, epochs=1, seed=4, init_from=path, **kw)
+    assert tuned["best_val_score_x_cv"] <= ck["best_val_score_x_cv"] + 1e-9
+    with pytest.raises(ValueError, match="mix must be one of"):
+        ga.train_any(minutes=0.3, epochs=1, mix="bogus", **kw)
+    with pytest.raises(FileNotFoundError):
+        ga.train_any(minutes=0.3, epochs=1, init_from=tmp_path / "missing.pt", **kw)
+    with pytest.raises(ValueError, match="held-out"):
+        ga.mixture_sets(8, 5.0, 20, 2, mix=(("figure_eights", (1, 4), 1.0),))
+
+
+def test_covert_train_init_from_reaches_the_fine_tune_and_refuses_what_it_cannot_tune(tmp_path, monkeypatch, capsys):
+    from covert.cu.cli import main
+    monkeypatch.setattr(ga, "_GROUP_RUNS", 4)
+    ck = ga.train_any(minutes=0.3, epochs=1, train_runs=8, windows_per_run=2, horizon_steps=20, val_runs=8,
+                      progress=False)
+    path = save_checkpoint(ck, tmp_path / "gkae_any.pt")
+    base = ["train", "--init-from", str(path), "--minutes", "0.3", "--epochs", "1", "--train-runs", "8",
+            "--windows-per-run", "2", "--val-runs", "8", "--out", str(tmp_path / "ft.pt")]
+    assert main([*base, "--method", "rnn"]) == 2
+    assert "apply to the any-L gkae only, not rnn" in capsys.readouterr().err
+    # the CLI trains for horizon 100: a horizon-20 checkpoint is refused by train_any itself
+    assert main([*base, "--method", "gkae"]) == 2
+    assert "is not an any-L GKAE checkpoint" in capsys.readouterr().err
+    assert main([*base, "--method", "gkae", "--seeds", "0,1"]) == 2
+    assert not (tmp_path / "ft.pt").exists()

@@ -28,6 +28,9 @@ def add_arguments(parser) -> None:
                         help="centroid-relative inputs, random rotations about z and UAV orders (symmetries of the dynamics)")
     parser.add_argument("--from-log", action="append", default=[], metavar="MCAP",
                         help="add the windows of a recorded CU log (/tracks + /truth) to the training data (repeatable)")
+    parser.add_argument("--init-from", default=None, metavar="PT",
+                        help="any-L gkae only: fine-tune this checkpoint (its weights and normalisation)")
+    parser.add_argument("--mix", default="default", help="any-L gkae only: training mixture (predict.gkae_any.MIXES)")
     parser.add_argument("--out", required=True, help="checkpoint path (.pt); with --seeds it holds {seed}")
     parser.add_argument("--seeds", default=None, metavar="LIST",
                         help="a sweep of seed blocks (e.g. 0,1,2): one checkpoint per seed, --out with {seed} "
@@ -135,6 +138,8 @@ def run_sweep(args) -> int:
 def run(args) -> int:
     _check_args(args)
     if args.seeds is not None:
+        if args.init_from is not None or args.mix != "default":
+            raise ValueError("--init-from and --mix do not apply to a --seeds sweep")
         return run_sweep(args)
     check_out(args.out)  # before any training: a checkpoint that cannot be written fails now, not in 5 minutes
 
@@ -144,10 +149,20 @@ def run(args) -> int:
     from predict.train import train
 
     torch.set_num_threads(args.threads)
-    ckpt = train(args.method, dims=args.dims, n_uavs=args.uavs, sigma_m=args.sigma, minutes=args.minutes,
-                 epochs=args.epochs, seed=args.seed, train_runs=args.train_runs,
-                 windows_per_run=args.windows_per_run, val_runs=args.val_runs, batch_size=args.batch_size,
-                 lr=args.lr, progress=True, logs=args.from_log, augment=args.augment)
+    if args.init_from is not None or args.mix != "default":  # the any-L GKAE's fine-tune (predict.gkae_any)
+        from predict.gkae_any import train_any
+        from predict.learned import RECIPES
+        if RECIPES[args.method]["kind"] != "gkae_node":
+            raise ValueError(f"--init-from and --mix apply to the any-L gkae only, not {args.method}")
+        ckpt = train_any(args.method, minutes=args.minutes, epochs=args.epochs, seed=args.seed,
+                         train_runs=args.train_runs, windows_per_run=args.windows_per_run, sigma_m=args.sigma,
+                         nodes_per_batch=2 * args.batch_size, lr=args.lr, val_runs=args.val_runs,
+                         init_from=args.init_from, mix=args.mix)
+    else:
+        ckpt = train(args.method, dims=args.dims, n_uavs=args.uavs, sigma_m=args.sigma, minutes=args.minutes,
+                     epochs=args.epochs, seed=args.seed, train_runs=args.train_runs,
+                     windows_per_run=args.windows_per_run, val_runs=args.val_runs, batch_size=args.batch_size,
+                     lr=args.lr, progress=True, logs=args.from_log, augment=args.augment)
     path = save_checkpoint(ckpt, args.out)
     print(f"{args.method}: {ckpt['params']} params, {ckpt['epochs']} epochs {ckpt['epochs_by_phase']}, "
           f"best val eps_mean {ckpt['best_val_eps_m2']:.0f} m2, {ckpt['train_seconds']:.0f} s -> {path}")
