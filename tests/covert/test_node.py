@@ -301,7 +301,8 @@ def test_a_node_clock_behind_the_cu_stays_active_and_clamps_to_max_w(tmp_path):
     modes = [e for e in events if e["event"] in ("active", "fallback") and e["t_ns"] >= first_accept]
     assert [m["event"] for m in modes] == ["fallback", "active", "fallback"]
     assert modes[0]["reason"] == "not_started"  # truthful: the plans begin in its future
-    assert ahead <= (modes[1]["t_ns"] - first_accept) / S < ahead + 0.25  # active once the first plan starts
+    # active once the first plan starts: `ahead` after it was sent, less the delivery time the accept waited for
+    assert ahead - 0.05 <= (modes[1]["t_ns"] - first_accept) / S < ahead + 0.25
     assert modes[1]["power_w"] == 0.5  # clamped: never 3.4e47 W
     assert modes[2]["reason"] == "cu_quiet" and modes[2]["t_ns"] > t_quiet
     assert events[-1]["stats"]["clamped"] == events[-1]["stats"]["accepted"] > 50
