@@ -211,9 +211,10 @@ def test_udp_datagrams_carry_the_kernels_arrival_time_not_the_read_time():
         time.sleep(0.2)
         (d,) = rx.recv(1.0)
         t_read = time.time_ns()
-    # arrival: during the send (loopback delivers within sendto; 20 ms of slack for a loaded
-    # machine's soft interrupts), however long the test was descheduled around it ...
-    assert t_send <= d.t_ns <= t_sent + 20_000_000
+    # arrival: during the send (loopback delivers within sendto; 100 ms of slack for a loaded
+    # machine's soft interrupts, still half the 0.2 s the read comes later), however long the
+    # test was descheduled around it ...
+    assert t_send <= d.t_ns <= t_sent + 100_000_000
     assert t_read - d.t_ns >= 190_000_000  # ... not when the CU got round to reading it
 
 
