@@ -147,14 +147,15 @@ def mixture_sets(n_runs: int, sigma_m: float, horizon_steps: int, windows_per_ru
     return sets
 
 
-def validation_sets(sigma_m: float, horizon_steps: int, runs: int = 64) -> dict:
-    """Named validation sets (validation seeds only): the swarm at L = 4 and 10, and the trained
-    families at L = 4."""
+def validation_sets(sigma_m: float, horizon_steps: int, runs: int = 64, swarm_uavs=(4, 10),
+                    families: bool = True) -> dict:
+    """Named validation sets (validation seeds only): the swarm at L in `swarm_uavs` (4 and 10),
+    and (families) the trained families at L = 4."""
     from link.swarm import SwarmConfig
     from predict.data import family_seeds, make_eval_set, make_family_set, split_seeds
     out = {f"swarm_L{L}": make_eval_set(SwarmConfig(n_uavs=L), split_seeds("val", runs), sigma_m, horizon_steps,
-                                         WINDOW_STEPS) for L in (4, 10)}
-    for fam in ("circles", "waypoints", "near_hover"):
+                                         WINDOW_STEPS) for L in swarm_uavs}
+    for fam in ("circles", "waypoints", "near_hover") if families else ():
         out[fam] = make_family_set(fam, family_seeds("val", runs // 2), 4, 3, sigma_m, horizon_steps, WINDOW_STEPS)
     return out
 
@@ -168,7 +169,8 @@ def _targets(es, horizon_steps: int, dt: float) -> np.ndarray:
 def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, seed: int = 0,
               train_runs: int = 3000, windows_per_run: int = 8, sigma_m: float = 5.0, horizon_steps: int = 100,
               nodes_per_batch: int = 512, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
-              progress: bool = True, log=print, data_cache=None, init_from=None, mix: str = "default") -> dict:
+              progress: bool = True, log=print, data_cache=None, init_from=None, mix: str = "default",
+              val_swarm_uavs=(4, 10), select_exclude=()) -> dict:
     """Train the any-L GKAE; return its checkpoint dict (predict.checkpoint). Stops at `epochs` or
     `minutes` (data generation included). data_cache: a pickle file for the simulated and
     tracked data of these arguments (written when missing, read when present; the data are a
@@ -176,7 +178,9 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     init_from: an any-L checkpoint (path) to fine-tune: its model config, weights and feature
     normalisation are kept (the weights are only valid with the statistics they were trained
     on), and its validation score before any step is the one to beat (epoch 0), so the weights
-    returned are never worse than the start on validation. mix: a key of MIXES."""
+    returned are never worse than the start on validation. mix: a key of MIXES. val_swarm_uavs:
+    the L of the swarm validation sets; select_exclude: validation sets left out of the selection
+    score (still logged), e.g. ("near_hover",), whose ratio to cv is noisy (cv ~ 190 m²)."""
     from predict.checkpoint import FORMAT_VERSION, read_checkpoint
     if minutes <= 0 or epochs < 1:
         raise ValueError(f"minutes must be > 0 and epochs >= 1, got {minutes} and {epochs}")
@@ -205,12 +209,17 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                 raise ValueError(f"data cache {data_cache} was made for other arguments; delete it")
     if cached is None:
         sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train", mix_t)
-        val = validation_sets(sigma_m, H, val_runs)
+        val = validation_sets(sigma_m, H, val_runs, val_swarm_uavs)
         if data_cache is not None:
             with open(data_cache, "wb") as fout:
                 pickle.dump({"key": key, "sets": sets, "val": val}, fout)
     else:
         sets, val = cached["sets"], cached["val"]
+    missing = [L for L in val_swarm_uavs if f"swarm_L{L}" not in val]  # a cache made for other val L
+    val.update(validation_sets(sigma_m, H, val_runs, missing, families=False) if missing else {})
+    val = {k: v for k, v in val.items() if not k.startswith("swarm_L") or int(k[7:]) in val_swarm_uavs}
+    if "swarm_L4" not in val or any(k not in val for k in select_exclude):
+        raise ValueError(f"val_swarm_uavs must hold 4 and select_exclude name validation sets ({sorted(val)})")
     log(f"data: {len(sets)} groups, {sum(len(s) * s.hist_p.shape[2] for s in sets)} node windows, "
         f"{time.monotonic() - t_start:.0f} s")
     feats = np.concatenate([features(s.hist_p, s.hist_v).reshape(-1, 45) for s in sets])
@@ -247,7 +256,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
             if k.startswith("swarm"):
                 sq.append(e.mean(0))
         model.train()
-        score = float(np.mean([out[k] / cv_mean[k] for k in out]))
+        score = float(np.mean([out[k] / cv_mean[k] for k in out if k not in select_exclude]))
         if score < best["score"]:
             best.update(score=score, state={k: v.detach().clone() for k, v in model.state_dict().items()},
                         eps=out, rmse=np.sqrt(np.mean(sq, 0)))
@@ -308,7 +317,8 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                  "mix": [list(m[:1]) + [list(m[1]), m[2]] for m in mix_t], "swarm_speeds_m_s": list(SWARM_SPEEDS_M_S),
                  "held_out_families": list(HELD_OUT_FAMILIES), "train_runs": int(train_runs),
                  "windows_per_run": int(windows_per_run), "window_steps": WINDOW_STEPS, "t0_range_s": [5.0, 50.0],
-                 "tracker": "tracking.batch.track_runs", "n_train_groups": len(groups),
+                 "tracker": "tracking.batch.track_runs", "val_swarm_uavs": [int(L) for L in val_swarm_uavs],
+                 "select_exclude": list(select_exclude), "n_train_groups": len(groups),
                  "n_train_node_windows": int(sum(g[0].shape[0] * g[0].shape[1] for g in groups))},
         "horizon_steps": int(H), "dt_s": float(dt), "epochs": int(ep), "epochs_by_phase": [0, 0, int(ep)],
         "best_val_eps_m2": float(best["eps"]["swarm_L4"]), "best_val": best["eps"],

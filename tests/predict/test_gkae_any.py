@@ -85,18 +85,22 @@ def test_fine_tune_from_a_checkpoint_starts_from_its_weights_and_never_ends_wors
     ck = ga.train_any(minutes=0.3, epochs=1, **kw)
     path = save_checkpoint(ck, tmp_path / "gkae_any.pt")
     # a learning rate of ~0: the weights returned are the loaded ones (a fresh init would differ)
-    still = ga.train_any(minutes=0.3, epochs=1, lr=1e-12, seed=3, init_from=path, mix="small_l", **kw)
+    still = ga.train_any(minutes=0.3, epochs=1, lr=1e-12, seed=3, init_from=path, mix="small_l",
+                         val_swarm_uavs=(2, 4), select_exclude=("near_hover",), **kw)
     for k, v in ck["state_dict"].items():
         torch.testing.assert_close(still["state_dict"][k], v, rtol=0, atol=1e-6)
     for k, v in ck["normalisation"].items():
         np.testing.assert_array_equal(np.asarray(still["normalisation"][k]), np.asarray(v))
     assert still["init_from"]["path"] == str(path)
+    assert sorted(still["best_val"]) == ["circles", "near_hover", "swarm_L2", "swarm_L4", "waypoints"]
     assert any(m[0] == "swarm" and m[1] == [1, 3] for m in still["data"]["mix"])
     # the start is epoch 0 of the selection: on the same validation sets the result is no worse
     tuned = ga.train_any(minutes=0.3, epochs=1, seed=4, init_from=path, **kw)
     assert tuned["best_val_score_x_cv"] <= ck["best_val_score_x_cv"] + 1e-9
     with pytest.raises(ValueError, match="mix must be one of"):
         ga.train_any(minutes=0.3, epochs=1, mix="bogus", **kw)
+    with pytest.raises(ValueError, match="select_exclude name validation sets"):
+        ga.train_any(minutes=0.3, epochs=1, select_exclude=("hover",), **kw)
     with pytest.raises(FileNotFoundError):
         ga.train_any(minutes=0.3, epochs=1, init_from=tmp_path / "missing.pt", **kw)
     with pytest.raises(ValueError, match="held-out"):
