@@ -191,11 +191,11 @@ def main(argv=None) -> int:
     print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log at 10 Hz (`covert replay`: the pipeline, MCAP log and "
           f"summary), x real time, median of {args.repeats}; 'whole' includes reading the log and building the CU")
     print(f"{'predictor':<52} {'--batch':>7} {'whole':>7} {'ticks':>7} {'goal':>6}")
-    for pred in ("gkae", "ct"):
+    for pred in ("guard", "gkae", "ct"):  # guard: the CU default (one tick at a time, stateful)
         res, served = bench_replay(args.replay_s, args.repeats, pred)
         for b, (whole, loop) in res.items():
             mode = f"{b} (pipelined)" if b > 1 else "1 (as live)"
-            goal = ("ok" if whole >= 50 else "MISSED") if pred == "gkae" and b > 1 else ""
+            goal = ("ok" if whole >= 50 else "MISSED") if pred in ("gkae", "guard") and b > 1 else ""
             print(f"{served:<52} {mode:>7} {whole:7.1f} {loop:7.1f} {'>= 50' if goal else '':>6} {goal}")
     return 0
 
