@@ -9,6 +9,20 @@ T="nice -n 10 covert train --threads 1 --sigma 5 --seed 0 --train-runs 3000 --wi
 # the mixture, 29 min training (the shipped file: data cached from a first try, then 29 min, 39 epochs).
 nice -n 10 covert train --threads 1 --method gkae --sigma 5 --seed 0 --train-runs 2400 --windows-per-run 8 \
   --val-runs 64 --minutes 35 --epochs 1000 --out $D/gkae_any.pt
+# then the shipped file: a fine-tune of that one on fresh data (seed block 1, today's tracker) with more
+# small-L swarms (MIX_SMALL_L), selection on the swarm at L = 2, 4, 10 and the trained families (not
+# near_hover); 21 min of training, 74 epochs, best validation at epoch 64 (its data, 4 min to make, were
+# cached by a first 5-min try with lr 1e-3; --minutes counts the data, so without the cache ~60 epochs).
+nice -n 10 python - <<'PY'
+import torch
+from predict.checkpoint import save_checkpoint
+from predict.gkae_any import train_any
+torch.set_num_threads(1)
+ck = train_any("gkae", minutes=21, epochs=1000, seed=1, train_runs=2400, windows_per_run=8, sigma_m=5.0,
+               val_runs=64, lr=5e-4, nodes_per_batch=512, init_from="predict/checkpoints/gkae_any.pt",
+               mix="small_l", val_swarm_uavs=(2, 4, 10), select_exclude=("near_hover",))
+save_checkpoint(ck, "predict/checkpoints/gkae_any.pt")
+PY
 # gkae_l4: the fixed-L GKAE that was the default before (the same weights, renamed from gkae_L4_*d.pt)
 $T --method gkae_l4        --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/gkae_l4_L4_3d.pt
 $T --method gkae_l4        --dims 2 --uavs 4 --minutes 10 --epochs 400 --out $D/gkae_l4_L4_2d.pt
