@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from covert.adaptive import AdaptiveAllocator, Margin  # noqa: E402
 from covert.detection import detected_run, pdet, power_fraction  # noqa: E402
-from covert.failsafe import FailSafeAllocator  # noqa: E402
+from covert.failsafe import FailSafeAllocator, tick_allocator  # noqa: E402
 from covert.online import OnlineAdaptiveAllocator  # noqa: E402
 from covert.power import FixedLambdaAllocator, safe_power_w  # noqa: E402
 from covert.types import Nodes, uniform_nodes_p  # noqa: E402
@@ -109,14 +109,7 @@ def score(ticks, nodes, allocator, reports: bool = True):
     reports: hand the online learner the radar's reports as well as the tracks (as the CU does)."""
     rows = []
     for t_ns, tracks, fc, true_w, observed in ticks:
-        if getattr(allocator, "observes_reports", False) and reports:
-            allocator.observe(t_ns, tracks, observed)
-        elif hasattr(allocator, "observe"):
-            allocator.observe(t_ns, tracks)
-        if hasattr(allocator, "allocate_tick"):
-            plan = allocator.allocate_tick(t_ns, tracks, fc, nodes)
-        else:
-            plan = allocator.allocate(fc, nodes)
+        plan = tick_allocator(allocator, t_ns, tracks, fc, nodes, observed if reports else None)
         det = bool(detected_run(true_w, plan.power_w, DT, 0.1))
         frac = float(power_fraction(plan.power_w, true_w).mean())
         blind = bool(getattr(allocator, "tick_stats", {}).get("blind", False))

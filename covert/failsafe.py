@@ -77,6 +77,22 @@ def safe_minimum_w(nodes: Nodes, min_alt_m: float | None = None, p_max_w: float 
     return power_from_distance_w(d, p_max_w, p_det_w, eta)
 
 
+def tick_allocator(allocator, t_ns: int, tracks, forecast, nodes: Nodes, reports=None) -> PowerPlan | None:
+    """One tick of any allocator, as the CU runs it: `observe` first where it has it (with the tick's
+    position reports where it learns from them, `observes_reports`: covert.online), then
+    `allocate_tick` where it has it (FailSafeAllocator: every tick, forecast or not), else
+    `allocate` (None without a forecast)."""
+    observe = getattr(allocator, "observe", None)
+    if observe is not None:
+        if reports is not None and getattr(allocator, "observes_reports", False):
+            observe(t_ns, tracks, reports)
+        else:
+            observe(t_ns, tracks)
+    if hasattr(allocator, "allocate_tick"):
+        return allocator.allocate_tick(t_ns, tracks, forecast, nodes)
+    return allocator.allocate(forecast, nodes) if forecast is not None else None
+
+
 class FailSafeAllocator:
     """Wraps `inner` (any allocator with `allocate(forecast, nodes)`); see the module docstring.
 

@@ -433,11 +433,12 @@ def log_topics(path) -> set[str]:
     return {c.topic for c in summary.channels.values()}
 
 
-def require_cu_log(path) -> set[str]:
-    """Raise LogReadError (one line) unless `path` is a finished MCAP log recorded by the CU (it has
-    /mavlink/in or /cu/stats); returns its topics. For `covert evaluate` / `replay` up front, so
-    another tool's MCAP is a clear error, not an empty summary."""
-    topics = log_topics(path)
+def require_cu_log(path, topics: set[str] | None = None) -> set[str]:
+    """Raise LogReadError (one line) unless `path` is an MCAP log recorded by the CU (it has
+    /mavlink/in or /cu/stats); returns its topics (`topics`: already read, e.g. by a reader that
+    also scans a torn log; default: from the finished log's summary). For `covert evaluate` /
+    `replay` up front, so another tool's MCAP is a clear error, not an empty summary."""
+    topics = log_topics(path) if topics is None else set(topics)
     if not topics & set(CU_TOPICS):
         profile, library = log_header(path) or ("", "")
         raise LogReadError(f"{os.fspath(path)!r} is an MCAP file written by another tool ({library or 'unnamed'}, "

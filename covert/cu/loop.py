@@ -49,7 +49,7 @@ from covert.cu.config import CUConfig
 from covert.cu.geonodes import GeoNodes
 from covert.cu.publish import PowerPublisher, PublishError
 from covert.cu.sinks import LogRec, tick_records
-from covert.failsafe import FailSafeAllocator
+from covert.failsafe import FailSafeAllocator, tick_allocator
 from covert.online import OnlineAdaptiveAllocator
 from covert.power import FixedLambdaAllocator
 from covert.types import Nodes, PowerPlan
@@ -391,18 +391,9 @@ class CentralUnit:
         return tuple(notes)
 
     def _allocate(self, tr: Tracked, forecast: Forecast | None) -> PowerPlan | None:
-        a = self.allocator
-        if a is None or self.nodes is None:
+        if self.allocator is None or self.nodes is None:
             return None
-        observe = getattr(a, "observe", None)
-        if observe is not None and getattr(a, "observes_reports", False):  # covert.online: reports are its truth
-            observe(tr.t_ns, tr.tracks, tr.observed)
-        elif observe is not None:
-            observe(tr.t_ns, tr.tracks)
-        allocate_tick = getattr(a, "allocate_tick", None)
-        if allocate_tick is not None:
-            return allocate_tick(tr.t_ns, tr.tracks, forecast, self.nodes)
-        return a.allocate(forecast, self.nodes) if forecast is not None else None
+        return tick_allocator(self.allocator, tr.t_ns, tr.tracks, forecast, self.nodes, tr.observed)
 
     def _allocate_publish_one(self, tr: Tracked, forecast: Forecast | None, label: str | None,
                               batched: int = 1) -> tuple[Tick, str | None]:

@@ -11,7 +11,7 @@ import pytest
 
 from covert.adaptive import AdaptiveAllocator, Margin
 from covert.detection import detected_run, power_fraction
-from covert.failsafe import FailSafeAllocator, safe_minimum_w
+from covert.failsafe import FailSafeAllocator, safe_minimum_w, tick_allocator
 from covert.power import FixedLambdaAllocator, safe_power_w
 from covert.types import Nodes
 from link.swarm import SwarmConfig, init_state, rollout
@@ -49,12 +49,7 @@ def run_stream(truth_p, truth_v, allocator, heard=None, predictor="ct", nodes=NO
         reps = truth_reports(t_ns, truth_p[i, ids], truth_v[i, ids], ids + 1)
         tracks = tracker.step(t_ns, radar.observe(t_ns, reps))
         fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)  # as the loop: empty (L = 0) without tracks
-        if hasattr(allocator, "observe"):
-            allocator.observe(t_ns, tracks)
-        if hasattr(allocator, "allocate_tick"):
-            plan = allocator.allocate_tick(t_ns, tracks, fc, nodes)
-        else:
-            plan = allocator.allocate(fc, nodes)
+        plan = tick_allocator(allocator, t_ns, tracks, fc, nodes)
         true = np.swapaxes(truth_p[i + 1:i + 1 + H], 0, 1)  # (L, H, 3) at t + k·dt
         true_w = safe_power_w(nodes.p_enu_m, true)
         det = bool(detected_run(true_w, plan.power_w, DT, 0.1))

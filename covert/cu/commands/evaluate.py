@@ -24,7 +24,7 @@ from pathlib import Path
 
 from covert.cu.commands import CliError
 from covert.cu.summary import SummaryAccumulator, format_table, is_fix_topic
-from link.mcap_io import CU_TOPICS, read_log, read_metadata
+from link.mcap_io import read_log, read_metadata, require_cu_log
 
 NAME = "evaluate"
 HELP = "offline P_det, forecast and tracking error from a log, as a table, JSON and plots"
@@ -52,10 +52,7 @@ def log_topics(path) -> set[str]:
 def evaluate_log(path, warmup_s: float = 5.0) -> tuple[dict, dict | None, SummaryAccumulator]:
     """(summary computed from the log, the live summary recorded in it or None, the accumulator)."""
     meta = read_metadata(path)
-    topics = log_topics(path)
-    if not topics & set(CU_TOPICS):  # another tool's MCAP: a clear error, not an empty summary
-        raise CliError(f"{os.fspath(path)!r} is an MCAP file but not a covert log: it has no "
-                       f"{' or '.join(CU_TOPICS)} (topics: {', '.join(sorted(topics)) or 'none'})")
+    topics = require_cu_log(path, log_topics(path))  # another tool's MCAP: one line, not an empty summary
     reports_from = "fix" if any(is_fix_topic(t) for t in topics) or "/mavlink/in" not in topics else "mavlink"
     acc = SummaryAccumulator(meta.get("cu", {}), warmup_s=warmup_s, reports_from=reports_from)
     live = None
