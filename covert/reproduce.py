@@ -35,6 +35,7 @@ from predict.data import EvalSet
 
 PREDICTORS = ("gkae", "lstm_ae", "cv", "ct", "oracle")
 FRONTIER_PREDICTORS = ("gkae", "cv", "oracle")
+FIG6B_LEARNED = ("gkae",)  # the any-L model (predict.gkae_any): one checkpoint serves every L and speed
 N_SWEEP = (5, 10, 25, 50, 100)
 LAMBDAS_6A = (0.3, 0.5, 0.6, 0.8, 0.9)
 L_SWEEP = (2, 3, 4, 5, 6, 7)
@@ -238,7 +239,7 @@ def fig6b_cell(v: float, L: int, runs: int, seed: int, sigma: float, lam: float,
     from predict.registry import available
 
     cfg = SwarmConfig(n_uavs=L, dims=3, v_max_m_s=v)
-    names = ["oracle"] + (["gkae"] if v == 20.0 and "gkae" in available(L, 3) else [])
+    names = ["oracle"] + [n for n in FIG6B_LEARNED if n in available(L, 3)]
     sc = make_scene(cfg, "test", runs, seed, sigma, n_max=25, engine=Engine(block_runs=block_runs))
     preds, _ = forecasts(names, [sc], L, 3, cfg)
     true_w = safe_power_w(sc.nodes_p, sc.true_p)
@@ -251,7 +252,8 @@ def fig6b_cell(v: float, L: int, runs: int, seed: int, sigma: float, lam: float,
 
 def fig6b_rows(args, lam: float, progress: bool, engine: Engine | None = None) -> list:
     """P_det against L for several V_max with oracle forecasts (re-simulated at each cell's own
-    L and V_max), plus any learned predictor with a checkpoint for that L at the trained 20 m/s.
+    L and V_max) and the any-L GKAE (FIG6B_LEARNED, wherever its checkpoint is present: at every
+    L and speed, including the speeds it was not trained at alone).
     One sweep task per cell, rows in (V_max, L) order."""
     engine = engine or Engine(block_runs=getattr(args, "block_runs", Engine().block_runs))
     cells = [(v, L, min(args.runs, args.fig6b_runs), args.seed, args.sigma, lam, engine.block_runs)
@@ -341,8 +343,8 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
             for v in V_SWEEP:
                 pts = [r for r in f6b if r[1] == v and r[2] == name]
                 if pts:
-                    ax.plot([r[0] for r in pts], [r[4] for r in pts], marker="o" if name == "oracle" else "*",
-                            ms=5 if name == "oracle" else 12, label=f"{name}, V_max={v:g} m/s")
+                    ax.plot([r[0] for r in pts], [r[4] for r in pts], marker="o" if name == "oracle" else "*", ls="-" if name == "oracle" else "--",
+                            ms=5 if name == "oracle" else 9, label=f"{name}, V_max={v:g} m/s")
         ax.set_xlabel("UAVs L")
         ax.set_ylabel("P_det (1 s grid, 10 s)")
         ax.set_title("Fig. 6b: P_det vs L, λ = 0.6, N = 25")

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from covert.cu.cli import main
+from predict.registry import default_checkpoint
 
 
 def test_headline_outputs(tmp_path):
@@ -46,7 +47,11 @@ def test_all_figures(tmp_path):
     d = json.loads((tmp_path / "c.json").read_text())
     f5 = d["figures"]["fig5"]
     assert {r[1] for r in f5} == {5, 10, 25, 50, 100}
-    assert {(r[0], r[1]) for r in d["figures"]["fig6b"]} == {(L, v) for L in range(2, 8) for v in (10.0, 20.0, 30.0)}
+    cells = {(L, v) for L in range(2, 8) for v in (10.0, 20.0, 30.0)}
+    assert {(r[0], r[1]) for r in d["figures"]["fig6b"]} == cells
+    assert {(r[0], r[1]) for r in d["figures"]["fig6b"] if r[2] == "oracle"} == cells
+    if default_checkpoint("gkae", 4, 3).is_file():  # the any-L GKAE serves every L and speed
+        assert {(r[0], r[1]) for r in d["figures"]["fig6b"] if r[2] == "gkae"} == cells
 
 
 @pytest.mark.parametrize("argv, msg", [
