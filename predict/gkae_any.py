@@ -106,7 +106,10 @@ MIX = (("swarm", (1, 16), 0.70), ("circles", (1, 8), 0.075), ("waypoints", (1, 8
 # of Table IV was the one above 0.3x cv; used for the fine-tune of the shipped file (mix="small_l").
 MIX_SMALL_L = (("swarm", (1, 16), 0.55), ("swarm", (1, 3), 0.15), ("circles", (1, 8), 0.075),
                ("waypoints", (1, 8), 0.075), ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075))
-MIXES = {"default": MIX, "small_l": MIX_SMALL_L}
+# More still at L = 2..3 (the second fine-tune: L = 2 was 0.33x cv after the first), mix="l2".
+MIX_L2 = (("swarm", (1, 16), 0.45), ("swarm", (2, 3), 0.25), ("circles", (1, 8), 0.075),
+          ("waypoints", (1, 8), 0.075), ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075))
+MIXES = {"default": MIX, "small_l": MIX_SMALL_L, "l2": MIX_L2}
 HELD_OUT_FAMILIES = ("figure_eights",)
 SWARM_SPEEDS_M_S = (10.0, 30.0)
 _GROUP_RUNS = 32  # runs per (family, L, speed, dims) group
@@ -170,7 +173,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
               train_runs: int = 3000, windows_per_run: int = 8, sigma_m: float = 5.0, horizon_steps: int = 100,
               nodes_per_batch: int = 512, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
               progress: bool = True, log=print, data_cache=None, init_from=None, mix: str = "default",
-              val_swarm_uavs=(4, 10), select_exclude=()) -> dict:
+              val_swarm_uavs=(4, 10), select_exclude=(), select_weights=None) -> dict:
     """Train the any-L GKAE; return its checkpoint dict (predict.checkpoint). Stops at `epochs` or
     `minutes` (data generation included). data_cache: a pickle file for the simulated and
     tracked data of these arguments (written when missing, read when present; the data are a
@@ -180,7 +183,8 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     on), and its validation score before any step is the one to beat (epoch 0), so the weights
     returned are never worse than the start on validation. mix: a key of MIXES. val_swarm_uavs:
     the L of the swarm validation sets; select_exclude: validation sets left out of the selection
-    score (still logged), e.g. ("near_hover",), whose ratio to cv is noisy (cv ~ 190 m²)."""
+    score (still logged), e.g. ("near_hover",), whose ratio to cv is noisy (cv ~ 190 m²);
+    select_weights: {validation set: weight} in that score (a weighted mean; 1 for the others)."""
     from predict.checkpoint import FORMAT_VERSION, read_checkpoint
     if minutes <= 0 or epochs < 1:
         raise ValueError(f"minutes must be > 0 and epochs >= 1, got {minutes} and {epochs}")
@@ -218,8 +222,12 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     missing = [L for L in val_swarm_uavs if f"swarm_L{L}" not in val]  # a cache made for other val L
     val.update(validation_sets(sigma_m, H, val_runs, missing, families=False) if missing else {})
     val = {k: v for k, v in val.items() if not k.startswith("swarm_L") or int(k[7:]) in val_swarm_uavs}
-    if "swarm_L4" not in val or any(k not in val for k in select_exclude):
-        raise ValueError(f"val_swarm_uavs must hold 4 and select_exclude name validation sets ({sorted(val)})")
+    sel_w = dict(select_weights or {})
+    if "swarm_L4" not in val or any(k not in val for k in (*select_exclude, *sel_w)):
+        raise ValueError(f"val_swarm_uavs must hold 4 and select_exclude, select_weights name validation sets "
+                         f"({sorted(val)})")
+    if any(not w > 0 for w in sel_w.values()):
+        raise ValueError(f"select_weights must be > 0, got {sel_w}")
     log(f"data: {len(sets)} groups, {sum(len(s) * s.hist_p.shape[2] for s in sets)} node windows, "
         f"{time.monotonic() - t_start:.0f} s")
     feats = np.concatenate([features(s.hist_p, s.hist_v).reshape(-1, 45) for s in sets])
@@ -256,7 +264,9 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
             if k.startswith("swarm"):
                 sq.append(e.mean(0))
         model.train()
-        score = float(np.mean([out[k] / cv_mean[k] for k in out if k not in select_exclude]))
+        keys = [k for k in out if k not in select_exclude]
+        w = np.array([sel_w.get(k, 1.0) for k in keys])
+        score = float(np.sum(w * np.array([out[k] / cv_mean[k] for k in keys])) / w.sum())
         if score < best["score"]:
             best.update(score=score, state={k: v.detach().clone() for k, v in model.state_dict().items()},
                         eps=out, rmse=np.sqrt(np.mean(sq, 0)))
@@ -318,7 +328,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                  "held_out_families": list(HELD_OUT_FAMILIES), "train_runs": int(train_runs),
                  "windows_per_run": int(windows_per_run), "window_steps": WINDOW_STEPS, "t0_range_s": [5.0, 50.0],
                  "tracker": "tracking.batch.track_runs", "val_swarm_uavs": [int(L) for L in val_swarm_uavs],
-                 "select_exclude": list(select_exclude), "n_train_groups": len(groups),
+                 "select_exclude": list(select_exclude), "select_weights": sel_w, "n_train_groups": len(groups),
                  "n_train_node_windows": int(sum(g[0].shape[0] * g[0].shape[1] for g in groups))},
         "horizon_steps": int(H), "dt_s": float(dt), "epochs": int(ep), "epochs_by_phase": [0, 0, int(ep)],
         "best_val_eps_m2": float(best["eps"]["swarm_L4"]), "best_val": best["eps"],

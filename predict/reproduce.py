@@ -6,6 +6,8 @@ fed tracked states at σ. Prints the table, writes the JSON and the PNGs:
   fig4b_error_vs_dt.png   ε_pred against Δt with 95% CI bands, every method
   fig4c_error_vs_L.png    GKAE (and cv, oracle) ε_mean against L, for the L in --uavs
   trajectories_3d.png     predicted against true trajectories of one test run
+  fig6b_error_vs_L_speed.png, speed_sweep.csv (--speeds): gkae, cv, oracle ε_mean across
+                          L (--sweep-uavs) and V_max (--speeds), --sweep-runs runs per cell
 """
 from __future__ import annotations
 
@@ -40,6 +42,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--family-uavs", type=int, default=4, help="vehicles per family run (default 4)")
     parser.add_argument("--family-runs", type=int, default=20, help="held-out runs per family (seeds 20000+)")
     parser.add_argument("--family-seconds", type=float, default=80.0, help="length of each family run, s")
+    parser.add_argument("--speeds", default=None,
+                        help="also Fig. 4c / 6b across L and speed: comma list of V_max m/s (e.g. 10,20,30)")
+    parser.add_argument("--sweep-uavs", default="2,3,4,5,6,7,8,9,10", help="the L of the --speeds sweep")
+    parser.add_argument("--sweep-runs", type=int, default=20, help="held-out runs per (L, V_max) cell")
     add_sweep_arguments(parser)  # --workers, --ray-address, --block-runs: the test runs made in seed blocks
 
 
@@ -142,6 +148,66 @@ def _plots(res, by_L, test, preds, dims, outdir):
     fig.tight_layout(); fig.savefig(outdir / "trajectories_3d.png", dpi=120); plt.close(fig)
 
 
+def _parse_speeds(s: str) -> list[float]:
+    try:
+        out = [float(x) for x in str(s).split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--speeds must be a comma list of V_max in m/s, got {s!r}") from None
+    if not out or not min(out) > 0:
+        raise ValueError(f"--speeds needs V_max > 0 m/s, got {s!r}")
+    return out
+
+
+SWEEP_METHODS = ("gkae", "cv", "oracle")
+
+
+def speed_sweep(Ls, speeds, dims: int, sigma: float, runs: int, seed: int, methods=SWEEP_METHODS,
+                engine=None) -> dict:
+    """ε_mean of `methods` on `runs` held-out test runs per (V_max, L) cell (the same test seeds
+    in every cell; the oracle re-simulates that cell's V_max). Returns {V_max: {L: {method:
+    {eps_mean_m2, ci95_m2}}}} with string keys."""
+    out: dict = {}
+    for v in speeds:
+        out[f"{v:g}"] = {}
+        for L in Ls:
+            cfg = SwarmConfig(n_uavs=L, dims=dims, v_max_m_s=v)
+            test = eval_set(engine, cfg, split_seeds("test", runs, seed), sigma_m=sigma)
+            row = {}
+            for name in methods:
+                pred = get_predictor(name, L, dims, swarm_cfg=cfg if name == "oracle" else None)
+                s = summarise(pred.predict_batch(test.hist_p, test.hist_v, 100), test.future_p, dims, cfg.dt_s)
+                row[name] = {"eps_mean_m2": s["eps_mean_m2"], "ci95_m2": s["ci95_m2"]}
+            out[f"{v:g}"][str(L)] = row
+            print(f"V_max {v:g} m/s, L={L}: " + ", ".join(f"{k} {r['eps_mean_m2']:.0f} m2" for k, r in row.items()))
+    return out
+
+
+def write_speed_sweep(sweep: dict, outdir) -> None:
+    """speed_sweep.csv and fig6b_error_vs_L_speed.png into outdir."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    lines = ["v_max_m_s,n_uavs,method,eps_mean_m2,ci95_m2,x_cv"]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    styles = {"gkae": "-", "cv": ":", "oracle": "-."}
+    for i, (v, by_L) in enumerate(sweep.items()):
+        Ls = sorted(by_L, key=int)
+        for name in sorted({m for r in by_L.values() for m in r}):
+            e = [by_L[L][name]["eps_mean_m2"] for L in Ls]
+            ax.errorbar([int(L) for L in Ls], e, [by_L[L][name]["ci95_m2"] for L in Ls], marker="o", ms=3,
+                        capsize=2, ls=styles.get(name, "--"), color=f"C{i}", label=f"{name}, V_max {v} m/s")
+            for L in Ls:
+                r, cv = by_L[L][name], by_L[L].get("cv", {}).get("eps_mean_m2")
+                lines.append(f"{v},{L},{name},{r['eps_mean_m2']:.1f},{r['ci95_m2']:.1f},"
+                             + (f"{r['eps_mean_m2'] / cv:.3f}" if cv else ""))
+    ax.set(xlabel="number of UAVs L", ylabel="ε_mean (m²)", yscale="log", title="Prediction error against L and speed")
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout(); fig.savefig(outdir / "fig6b_error_vs_L_speed.png", dpi=120); plt.close(fig)
+    (outdir / "speed_sweep.csv").write_text("\n".join(lines) + "\n")
+
+
 def families_table(families, n_uavs: int, dims: int, sigma: float, runs: int, seconds: float = 80.0,
                    eval_from_s: float = 20.0) -> dict:
     """The off-swarm table: each family's held-out runs (link.families seeds 20000+), tracked as
@@ -196,6 +262,10 @@ def _run(args, eng) -> int:
     Ls = _parse_uavs(args.uavs)
     if args.runs < 2:
         raise ValueError(f"--runs must be >= 2, got {args.runs}")
+    speeds = _parse_speeds(args.speeds) if args.speeds else None
+    sweep_Ls = _parse_uavs(args.sweep_uavs)
+    if speeds and args.sweep_runs < 2:
+        raise ValueError(f"--sweep-runs must be >= 2, got {args.sweep_runs}")
     methods = set(args.methods.split(",")) if args.methods else None
     if methods and not methods <= set(LEARNED + PHYSICAL):
         raise ValueError(f"unknown methods {sorted(methods - set(LEARNED + PHYSICAL))}")
@@ -224,11 +294,18 @@ def _run(args, eng) -> int:
         out["families_setup"] = {"n_uavs": args.family_uavs, "runs": args.family_runs, "seconds": args.family_seconds,
                                  "seeds": "link.families 20000+", "eval_from_s": 20.0}
         print_families(out["families"], args.family_uavs, args.dims, args.family_runs)
+    if speeds:
+        sweep_methods = [m for m in SWEEP_METHODS if not methods or m in methods]
+        out["speed_sweep"] = speed_sweep(sweep_Ls, speeds, args.dims, args.sigma, args.sweep_runs, args.seed,
+                                         sweep_methods, engine=eng)
+        out["speed_sweep_setup"] = {"runs": args.sweep_runs, "uavs": sweep_Ls, "v_max_m_s": speeds}
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))
         print(f"wrote {args.json}")
     if args.plots:
         _plots(res, by_L, test, preds, args.dims, args.plots)
+        if speeds:
+            write_speed_sweep(out["speed_sweep"], args.plots)
         print(f"wrote figures to {args.plots}")
     return 0

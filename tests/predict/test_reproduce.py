@@ -41,3 +41,20 @@ def test_covert_train_cli_writes_a_loadable_checkpoint(tmp_path):
     assert g.epochs == 2 and g.dims == 2
     with pytest.raises(ValueError, match="dims=2"):
         get_predictor("gru", n_uavs=3, dims=3, checkpoint=out)
+
+
+def test_reproduce_speed_sweep_writes_csv_json_and_figure(tmp_path):
+    out = tmp_path / "s.json"
+    rc = main(["reproduce", "predictors", "--uavs", "3", "--runs", "3", "--methods", "cv,oracle", "--speeds", "10,30",
+               "--sweep-uavs", "2,3", "--sweep-runs", "3", "--json", str(out), "--plots", str(tmp_path / "f")])
+    assert rc == 0
+    sw = json.loads(out.read_text())["speed_sweep"]
+    assert set(sw) == {"10", "30"} and all(set(r) == {"2", "3"} for r in sw.values())
+    for v in sw.values():
+        assert set(v["3"]) == {"cv", "oracle"}  # gkae was not asked for
+        assert v["3"]["oracle"]["eps_mean_m2"] < v["3"]["cv"]["eps_mean_m2"]  # the oracle knows this V_max
+    assert sw["30"]["3"]["cv"]["eps_mean_m2"] > sw["10"]["3"]["cv"]["eps_mean_m2"]  # faster is harder
+    rows = (tmp_path / "f" / "speed_sweep.csv").read_text().splitlines()
+    assert rows[0].startswith("v_max_m_s,n_uavs,method") and len(rows) == 1 + 2 * 2 * 2
+    assert (tmp_path / "f" / "fig6b_error_vs_L_speed.png").stat().st_size > 1000
+    assert main(["reproduce", "predictors", "--uavs", "3", "--runs", "3", "--speeds", "fast"]) == 2
