@@ -6,7 +6,8 @@
 
 1. Floods on loopback UDP into `covert.cu.sources.UdpMavlinkSource` (default `InputLimiter`:
    2 048 B datagrams, 2 000 datagrams/s and 256 KiB/s per sender) while a good sender sends 4 UAVs
-   at 10 Hz: bytes that got through (what /mavlink/in records), the good frames kept, the tick gap.
+   at 10 Hz: bytes that got through (what /mavlink/in records), the good frames kept, the tick gap,
+   datagrams the kernel dropped (SO_RXQ_OVFL) and the senders given a kernel queue of their own.
 2. A recorded log (`link.mcap_io.McapRecorder`, 256 KiB chunks) with 16 zero bytes written at 5 % /
    50 % of it: messages `covert recover` keeps, against a stream read that stops at the first bad
    chunk (what recover did before).
@@ -30,27 +31,35 @@ from mcap.stream_reader import StreamReader  # noqa: E402
 
 from covert.cu.sources import UdpMavlinkSource  # noqa: E402
 from link.codec import encode_global_position_int  # noqa: E402
+from link.connection import RCVBUF_BYTES  # noqa: E402
 from link.geodesy import Origin  # noqa: E402
 from link.mcap_io import McapRecorder, recover  # noqa: E402
 
 
 def _attacker(kind: str, addr, seconds: float, rate: float, out) -> None:
-    """Its own process (no GIL shared with the CU): `rate` datagrams/s (0: as fast as it can)."""
+    """Its own process (no GIL shared with the CU): `rate` datagrams/s (0: as fast as it can).
+    "valid" kinds send CRC-valid GLOBAL_POSITION_INT frames claiming sysid 1 (a spoofer); "ports"
+    kinds rotate over 256 source ports (256 senders)."""
     rng = np.random.default_rng(1)
-    data = rng.integers(0, 256, 65000 if kind.startswith("64 KB") else 64).astype(np.uint8).tobytes()
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if kind.startswith("valid"):
+        data = encode_global_position_int(1, 0, [3000.0, 0.0, 40.0], [0, 0, 0], Origin())
+    else:
+        data = rng.integers(0, 256, 65000 if kind.startswith("64 KB") else 64).astype(np.uint8).tobytes()
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(256 if "ports" in kind else 1)]
     n, t0 = 0, time.monotonic()
     while time.monotonic() - t0 < seconds:
         if rate and n >= rate * (time.monotonic() - t0):
             time.sleep(0.0002)
             continue
-        try:
-            s.sendto(data, addr)
-            n += 1
-        except OSError:
-            time.sleep(0.0005)
+        for s in socks:
+            try:
+                s.sendto(data, addr)
+                n += 1
+            except OSError:
+                time.sleep(0.0005)
     out.value = n * len(data)
-    s.close()
+    for s in socks:
+        s.close()
 
 
 def flood(kind: str, rate: float, seconds: float) -> dict:
@@ -59,11 +68,14 @@ def flood(kind: str, rate: float, seconds: float) -> dict:
     addr = src.address
     stop = threading.Event()
     sent = {"good": 0}
+    good_addr: dict = {}
     out = mp.Value("d", 0.0)
     attacker = mp.get_context("fork").Process(target=_attacker, args=(kind, addr, seconds + 1.0, rate, out))
 
     def good():
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        good_addr["a"] = s.getsockname()
         k = 0
         while not stop.is_set():
             for sysid in range(1, 5):
@@ -88,7 +100,7 @@ def flood(kind: str, rate: float, seconds: float) -> dict:
             last = now
             for d in tk.datagrams:
                 passed_b += len(d.data)
-                good_in += d.sender[1] != 0 and len(d.data) < 100 and d.data[0] == 0xFD and d.data[7] == 33
+                good_in += d.sender == good_addr.get("a")
     finally:
         stop.set()
         for t in threads:
@@ -96,9 +108,10 @@ def flood(kind: str, rate: float, seconds: float) -> dict:
         attacker.join(timeout=5)
         src.close()
     st = src.stats
-    return {"flood": kind + (f" {rate / 1000:g}k/s" if rate else " max"), "sent_MB": out.value / 1e6, "passed_MB": passed_b / 1e6,
-            "good_kept": f"{good_in}/{sent['good']}", "oversize": st["input_oversize"],
-            "rate_limited": st["input_rate_limited"], "gap_p99_ms": float(np.percentile(gaps, 99)) if gaps else 0.0}
+    return {"flood": kind + (f" {rate / 1000:g}k/s" if rate else " max"), "sent_MB": out.value / 1e6,
+            "passed_MB": passed_b / 1e6, "good_kept": f"{good_in}/{sent['good']}", "oversize": st["input_oversize"],
+            "rate_limited": st["input_rate_limited"], "kernel_dropped": st["rx_kernel_dropped"],
+            "own_queues": st["rx_peer_sockets"], "gap_p99_ms": float(np.percentile(gaps, 99)) if gaps else 0.0}
 
 
 def damaged(frac: float, n: int, folder: str) -> dict:
@@ -127,6 +140,14 @@ def damaged(frac: float, n: int, folder: str) -> dict:
             "stream_read_keeps": before, "recover_keeps": c["messages"], "skipped_bytes": c["skipped_bytes"]}
 
 
+def _rmem_max() -> str:
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return f.read().strip()
+    except OSError:
+        return "?"
+
+
 def table(title, rows):
     print(f"\n{title}")
     keys = list(rows[0])
@@ -142,7 +163,12 @@ def main() -> None:
     secs = 2.0 if a.quick else 5.0
     table("1. floods into the live source (loopback, one attacker + 4 good UAVs at 10 Hz)",
           [flood(k, r, secs) for k, r in (("no flood (64 B 1/s)", 1), ("64 KB random", 0), ("64 B junk", 10_000),
-                                          ("64 B junk", 0))])
+                                          ("64 B junk", 30_000), ("64 B junk", 0), ("valid spoofed sysid 1", 0),
+                                          ("valid, 256 ports", 0))])
+    rcv = UdpMavlinkSource("udpin:127.0.0.1:0").receiver
+    print(f"  shared receive buffer granted: {rcv.rcvbuf_bytes} B (asked {RCVBUF_BYTES}; "
+          f"net.core.rmem_max {_rmem_max()})")
+    rcv.close()
     with tempfile.TemporaryDirectory() as d:
         n = 20_000 if a.quick else 60_000
         table("2. 16 zero bytes in a recorded log", [damaged(f, n, d) for f in (0.05, 0.5)])

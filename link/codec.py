@@ -254,6 +254,16 @@ def _candidate(data: bytes, i: int, n: int):
     return (flen, msgid, hlen, plen, version, incompat, True)
 
 
+def starts_with_frame(data: bytes) -> bool:
+    """Whether `data` begins with a complete, CRC-valid frame of a known message (what every
+    datagram from a real MAVLink sender does); looks at that one frame only."""
+    n = len(data)
+    if n < 8 or (data[0] != MAGIC_V2 and data[0] != MAGIC_V1):
+        return False
+    c = _candidate(data, 0, n)
+    return c is not None and c[6]
+
+
 def count_frames(data: bytes) -> int:
     """How many CRC-valid frames of known messages `data` holds (e.g. to tell a tlog from junk)."""
     return sum(1 for _, c in _scan(data, len(data)) if c is not None and c[6])

@@ -16,6 +16,12 @@ was received, with its sender's address and the CU's receive time: that is what 
 /mavlink/in and what `link.codec.Decoder` parses. TCP and tlog streams are cut at frame
 boundaries (`link.codec.complete_prefix`) so a frame split across reads is never lost.
 
+A flood cannot crowd out a vehicle (udpin/udp on Linux): the first sender whose datagram begins
+with a CRC-valid MAVLink frame gets a socket of its own, bound to the same port with SO_REUSEPORT
+and connected to that sender, so the kernel queues its datagrams apart from everyone else's
+(`MavlinkReceiver`, `peer_sockets`). No Python reader keeps up with a sender flooding loopback
+(~350 k datagrams/s against ~270 k/s read at best); separate kernel queues make that not matter.
+
 ~500 lines, over the ~400 guide: the receivers and the sender (with its bounded per-subscriber
 queues) share the connection-string parsing and socket set-up; split, each half would import the
 other's internals.
@@ -27,15 +33,17 @@ import socket
 import struct
 import sys
 import time
-from collections import deque
+from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from link.codec import MAGIC_V1, MAGIC_V2, complete_prefix, encode_heartbeat
+from link.codec import MAGIC_V1, MAGIC_V2, complete_prefix, encode_heartbeat, starts_with_frame
 from link.mav import GCS_COMPID, GCS_SYSID, mavlink
 
 ACCEPTED_FORMS = "udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT or PATH.tlog"
 RCVBUF_BYTES = 8 * 1024 * 1024  # asked for; Linux caps it at net.core.rmem_max (x2)
+PEER_RCVBUF_BYTES = 1024 * 1024  # each vehicle's own queue: seconds of its frames
 _TLOG_TS = struct.Struct(">Q")
 
 
@@ -89,12 +97,26 @@ def check_connection_string(conn: str) -> str:
 # socket module does not name it; other platforms fall back to the time the datagram is read.
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
 _TIMESPEC = struct.Struct("@qq")
-_ANC_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+# The socket's count of datagrams the kernel dropped (queue full, or refused by a filter), in the
+# ancillary data of each datagram read (Linux SO_RXQ_OVFL = 40; unprivileged).
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
+_U32 = struct.Struct("@I")
+_ANC_BYTES = (socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)) if hasattr(socket, "CMSG_SPACE") else 0
+# A socket per vehicle needs SO_REUSEPORT (same user only, so no other user can bind the port) and
+# a kernel that prefers a connected socket of a reuseport group for its peer (Linux >= 5.x).
+PEER_SOCKETS_SUPPORTED = sys.platform.startswith("linux") and hasattr(socket, "SO_REUSEPORT")
 
 
-def _udp_socket() -> socket.socket:
+def _udp_socket(rcvbuf: int = RCVBUF_BYTES, reuse_port: bool = False) -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    if reuse_port:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    if _SO_RXQ_OVFL is not None:
+        try:
+            s.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        except OSError:
+            pass
     return s
 
 
@@ -116,6 +138,14 @@ def kernel_time_ns(ancdata) -> int | None:
             sec, nsec = _TIMESPEC.unpack_from(blob)
             if sec > 0:
                 return sec * 1_000_000_000 + nsec
+    return None
+
+
+def _kernel_drops(ancdata) -> int | None:
+    """The socket's drop count (SO_RXQ_OVFL) in recvmsg ancillary data, or None if not there."""
+    for level, kind, blob in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL and len(blob) >= _U32.size:
+            return _U32.unpack_from(blob)[0]
     return None
 
 
@@ -165,9 +195,28 @@ class MavlinkReceiver(_Handles):
     UDP datagrams are stamped with the kernel's arrival time (SO_TIMESTAMPNS, on the CLOCK_REALTIME
     of time.time_ns()), so a CU that reads its socket late under load still times each frame when
     it arrived; `kernel_timestamps` says whether the platform gave that (else: the time read).
+
+    Per-sender kernel queues (udpin/udp, `peer_sockets`, on where `PEER_SOCKETS_SUPPORTED`): a
+    sender whose datagram begins with a CRC-valid frame of a known message gets its own socket,
+    bound to the same address (SO_REUSEPORT) and connected to it, so its datagrams queue apart
+    from the shared socket that a flood fills; at most `max_peers` (the longest idle, silent for
+    `peer_idle_s`, gives way; else `peers_full` is counted). A sender with its own queue whose
+    datagrams the `admit` gate refuses (16 or more in one read: a flood) loses it for
+    `peer_idle_s` (`peers_demoted`): its flood goes back to the shared queue. Every ready socket
+    is read each call, max_batch datagrams in all (shared fairly, at least 16 each); one call's
+    datagrams are in arrival-time order.
+    `rcvbuf_bytes`: the shared socket's receive buffer as the kernel granted it (Linux reports
+    twice the usable size, capped by net.core.rmem_max; no privilege needed or used).
+    `stats`: peer_sockets (opened), peers_closed, peers_full, kernel_dropped (datagrams the
+    kernel dropped because a queue was full, summed over the sockets, from SO_RXQ_OVFL: the
+    count the kernel had when the latest datagram read was queued).
+    `admit(t_ns, size, sender) -> bool`: an optional gate (a per-sender rate limit) each UDP
+    datagram passes right after it is read, before it is copied out of the receive buffer or
+    looked at; what it refuses is not returned (the gate counts it).
     """
 
-    def __init__(self, conn: str, max_batch: int = 4096):
+    def __init__(self, conn: str, max_batch: int = 4096, peer_sockets: bool = True, max_peers: int = 64,
+                 peer_idle_s: float = 30.0):
         self.endpoint = parse_connection_string(conn)
         self.max_batch = max_batch
         self.eof = False
@@ -177,6 +226,19 @@ class MavlinkReceiver(_Handles):
         self._hb_at = 0.0
         self._hb_seq = 0
         self.kernel_timestamps = False
+        self.peer_sockets = bool(peer_sockets) and PEER_SOCKETS_SUPPORTED and self.endpoint.kind in ("udpin", "udp")
+        self.max_peers = int(max_peers)
+        self.peer_idle_s = float(peer_idle_s)
+        self._peers: dict[tuple, socket.socket] = {}  # sender -> its own connected socket
+        self._peer_seen: dict[tuple, float] = {}  # sender -> monotonic time of its last datagram
+        self._banned: dict[tuple, float] = {}  # sender demoted for flooding -> monotonic time it may return
+        self._drops: dict[int, int] = {}  # fileno -> the kernel's drop count last read
+        self._buf = bytearray(65536)
+        self._view = memoryview(self._buf)
+        self.stats: Counter = Counter(peer_sockets=0, peers_closed=0, peers_full=0, peers_demoted=0,
+                                      kernel_dropped=0)
+        self.rcvbuf_bytes: int | None = None
+        self.admit: Callable[[int, int, Any], bool] | None = None
         try:
             self._open(self.endpoint)
         except OSError as e:
@@ -186,9 +248,10 @@ class MavlinkReceiver(_Handles):
 
     def _open(self, ep: Endpoint) -> None:
         if ep.kind in ("udpin", "udp"):
-            self._sock = _udp_socket()
+            self._sock = _udp_socket(reuse_port=self.peer_sockets)
             self.kernel_timestamps = enable_kernel_timestamps(self._sock)
             self._sock.bind((ep.host, ep.port))
+            self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         elif ep.kind == "udpout":
             self._sock = _udp_socket()
             self.kernel_timestamps = enable_kernel_timestamps(self._sock)
@@ -226,27 +289,104 @@ class MavlinkReceiver(_Handles):
         return self._recv_tcp(timeout_s)
 
     def _recv_udp(self, timeout_s: float) -> list[Datagram]:
-        s = self._sock
         out: list[Datagram] = []
-        r, _, _ = select.select([s], [], [], max(0.0, timeout_s))
-        if not r:
-            return out
+        socks = [self._sock, *self._peers.values()]
+        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        share = max(16, self.max_batch // max(1, len(r)))  # one call stays bounded however many are ready
+        for s in r:  # the shared socket first: what it holds of a newly promoted sender is older
+            self._drain(s, out, s is self._sock, share)
+        if len(r) > 1:
+            out.sort(key=lambda d: d.t_ns)
+        return out
+
+    def _drain(self, s: socket.socket, out: list, shared: bool, max_reads: int) -> None:
         s.setblocking(False)
         stamped = self.kernel_timestamps
+        view, anc_bytes, admit = self._view, _ANC_BYTES, self.admit
+        n0 = len(out)
+        drops = None
+        reads = refused = 0
         try:
-            while len(out) < self.max_batch:
+            while reads < max_reads:
                 try:
-                    if stamped:
-                        data, anc, _flags, addr = s.recvmsg(65535, _ANC_BYTES)
+                    if anc_bytes:
+                        n, anc, _flags, addr = s.recvmsg_into((view,), anc_bytes)
+                        drops = _kernel_drops(anc) if anc else drops
                     else:
-                        data, addr = s.recvfrom(65535)
+                        n, addr = s.recvfrom_into(view)
+                        anc = []
                 except (BlockingIOError, InterruptedError):
                     break
+                except OSError:  # an ICMP error surfacing on a connected socket: not data
+                    reads += 1
+                    continue
+                reads += 1
                 t_ns = (kernel_time_ns(anc) if stamped else None) or time.time_ns()
+                if admit is not None and not admit(t_ns, n, addr):
+                    refused += 1
+                    continue
+                data = bytes(view[:n])
                 out.append(Datagram(t_ns, data, addr))
+                if shared and self.peer_sockets and addr not in self._peers and starts_with_frame(data):
+                    self._promote(addr)
         finally:
             s.setblocking(True)
-        return out
+        if not shared and refused >= 16:  # a flood from a sender with its own queue: back to the shared one
+            addr = next((a for a, p in self._peers.items() if p is s), None)
+            if addr is not None:
+                self._close_peer(addr)
+                now = time.monotonic()
+                if len(self._banned) >= 4096:
+                    self._banned = {a: t for a, t in self._banned.items() if t > now}
+                self._banned[addr] = now + self.peer_idle_s
+                self.stats["peers_demoted"] += 1
+                return
+        if len(out) > n0 and not shared:
+            self._peer_seen[out[-1].sender] = time.monotonic()
+        if drops is not None:
+            fd = s.fileno()
+            self.stats["kernel_dropped"] += max(0, drops - self._drops.get(fd, 0))
+            self._drops[fd] = drops
+
+    def _promote(self, addr: tuple) -> None:
+        """Give `addr` its own kernel queue: a socket on our address connected to it."""
+        if addr in self._banned:
+            if time.monotonic() < self._banned[addr]:
+                return
+            del self._banned[addr]
+        if len(self._peers) >= self.max_peers:
+            now = time.monotonic()
+            idle = [a for a, t in self._peer_seen.items() if now - t >= self.peer_idle_s]
+            if not idle:
+                self.stats["peers_full"] += 1
+                return
+            self._close_peer(min(idle, key=self._peer_seen.__getitem__))
+        assert self._sock is not None
+        p = _udp_socket(PEER_RCVBUF_BYTES, reuse_port=True)
+        try:
+            if self.kernel_timestamps:
+                enable_kernel_timestamps(p)
+            p.bind(self._sock.getsockname())
+            p.connect(addr)
+        except OSError:
+            p.close()
+            self.peer_sockets = False  # this kernel will not: one shared queue, as before
+            return
+        self._peers[addr] = p
+        self._peer_seen[addr] = time.monotonic()
+        self.stats["peer_sockets"] += 1
+
+    def _close_peer(self, addr: tuple) -> None:
+        p = self._peers.pop(addr)
+        self._peer_seen.pop(addr, None)
+        self._drops.pop(p.fileno(), None)
+        p.close()
+        self.stats["peers_closed"] += 1
+
+    @property
+    def peers(self) -> list[tuple]:
+        """The senders that have a kernel queue of their own now."""
+        return list(self._peers)
 
     def _recv_tcp(self, timeout_s: float) -> list[Datagram]:
         socks = list(self._clients) + ([self._sock] if self.endpoint.kind == "tcpin" else [])
@@ -312,6 +452,9 @@ class MavlinkReceiver(_Handles):
         for c in list(self._clients):
             c.close()
         self._clients.clear()
+        for p in self._peers.values():
+            p.close()
+        self._peers.clear()
         self._close_handles()
 
 

@@ -228,6 +228,9 @@ class UdpMavlinkSource:
     with its default limits; the datagram size limit applies to UDP only, a TCP read being a
     stream chunk); its counters are in `stats` as `input_<name>`. recv_batch: datagrams read per
     receive call at most, so a flood cannot hold the tick for long in one call (256 x 64 KB is ~10 ms).
+    The receiver gives each sender of valid MAVLink its own kernel queue (link.connection
+    `MavlinkReceiver` peer sockets), so a flood from elsewhere fills only the shared one; its
+    counters are in `stats` as `rx_<name>` (`rx_rcvbuf_bytes`: the buffer the kernel granted).
     """
 
     def __init__(self, conn: str, rate_hz: float = 10.0, time_scale: float = 1.0, duration_s: float | None = None,
@@ -251,19 +254,29 @@ class UdpMavlinkSource:
         self.clock = _ScaledClock(time_scale)
         self.limiter = limiter if limiter is not None else InputLimiter()
         self._udp = self.receiver.endpoint.kind in ("udpin", "udp", "udpout")
+        if self._udp:  # the limit is applied as each datagram is read, before it is even copied
+            self.receiver.admit = self._gate
         self.stats: Counter = Counter(datagrams=0, ticks=0, late_ticks=0)
+        if self.receiver.rcvbuf_bytes is not None:
+            self.stats["rx_rcvbuf_bytes"] = self.receiver.rcvbuf_bytes
         self.sim_sent: int | None = None
 
     @property
     def address(self):
         return self.receiver.address
 
+    def _gate(self, t_ns: int, size: int, sender) -> bool:
+        return self.limiter.admit(self.clock(t_ns) if self.time_scale != 1.0 else t_ns, size, sender, True)
+
     def _admit(self, batch) -> list:
-        """The datagrams of one receive call on the source clock that the limiter lets through."""
+        """The datagrams of one receive call on the source clock that the limiter lets through
+        (UDP: the receiver applied it already, as each was read)."""
         if self.time_scale != 1.0:
             batch = [Datagram(self.clock(d.t_ns), d.data, d.sender) for d in batch]
+        if self._udp:
+            return batch
         admit = self.limiter.admit
-        return [d for d in batch if admit(d.t_ns, len(d.data), d.sender, self._udp)]
+        return [d for d in batch if admit(d.t_ns, len(d.data), d.sender, False)]
 
     def ticks(self) -> Iterator[SourceTick]:
         period_wall_s = 1.0 / (self.rate_hz * self.time_scale)
@@ -299,6 +312,8 @@ class UdpMavlinkSource:
             dgs = tuple(got)
             for k_, v in self.limiter.stats.items():
                 self.stats[f"input_{k_}"] = v
+            for k_, v in self.receiver.stats.items():
+                self.stats[f"rx_{k_}"] = v
             truth = tuple(self.truth.drain(self.clock)) if self.truth is not None else ()
             for d in truth:
                 if d.get("done"):

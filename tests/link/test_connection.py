@@ -245,3 +245,65 @@ def test_queued_sender_never_blocks_on_a_peer_that_does_not_read_and_counts_what
         tx.close()
     with pytest.raises(ValueError, match="queue_bytes"):
         MavlinkSender("udpout:127.0.0.1:9", queue_bytes=0)
+
+
+def _flood(addr, seconds: float, payload: bytes) -> None:
+    """Another process (no GIL shared with the reader): sendto as fast as it goes."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        for _ in range(200):
+            try:
+                s.sendto(payload, addr)
+            except OSError:
+                pass
+    s.close()
+
+
+@pytest.mark.parametrize("own_queues", [True, False])
+def test_a_max_rate_flood_from_another_sender_costs_a_vehicle_no_frame(origin, rng, own_queues):
+    """The vehicle's first valid frame gives it a kernel queue of its own (a socket connected to
+    it): a junk flood at the maximum rate fills only the shared queue. Without that (the control)
+    the same flood costs most of its frames, so the test can fail."""
+    import multiprocessing as mp
+
+    from link.connection import PEER_SOCKETS_SUPPORTED
+    if own_queues and not PEER_SOCKETS_SUPPORTED:
+        pytest.fail("per-sender kernel queues need Linux SO_REUSEPORT")
+    frames = _frames(origin, 61, rng)
+    junk = rng.integers(0, 256, 64).astype(np.uint8).tobytes()
+    with MavlinkReceiver("udpin:127.0.0.1:0", peer_sockets=own_queues) as rx, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as vehicle:
+        vehicle.bind(("127.0.0.1", 0))
+        me = vehicle.getsockname()
+        vehicle.sendto(frames[0], rx.address)
+        assert [d.data for d in _drain(rx, 1)] == frames[:1]
+        assert rx.peers == ([me] if own_queues else [])
+        flood = mp.get_context("fork").Process(target=_flood, args=(rx.address, 1.5, junk))
+        flood.start()
+        try:
+            time.sleep(0.3)  # the shared queue is full by now: the reader is not reading
+            for f in frames[1:]:
+                vehicle.sendto(f, rx.address)
+                time.sleep(0.01)
+            flood.join(5)
+            got = []
+            for last in (False, True):  # the last datagram, queued after the flood, carries its drop count
+                while True:
+                    batch = rx.recv(0.05)
+                    if not batch:
+                        break
+                    got += batch
+                if not last:
+                    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+                        other.sendto(junk, rx.address)
+        finally:
+            flood.kill()
+            flood.join()
+    kept = [d.data for d in got if d.sender == me]
+    assert rx.stats["kernel_dropped"] > 1000  # the flood overflowed the shared queue
+    if own_queues:
+        assert kept == frames[1:] and rx.stats["peer_sockets"] == 1
+        assert not any(d.data == junk and d.sender in rx.peers for d in got)  # junk never got a queue
+    else:
+        assert len(kept) < len(frames[1:]) // 2
