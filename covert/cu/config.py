@@ -131,10 +131,14 @@ class CUConfig:
                 ok, want = isinstance(v, str), "a string"
             elif t == "str | None":
                 ok, want = v is None or isinstance(v, str), "a string"
+            elif t == "bool":
+                ok, want = isinstance(v, bool), "true or false"
+            elif t == "int | None":
+                ok, want = v is None or (isinstance(v, int) and not isinstance(v, bool)), "an integer"
             elif t == "tuple":
                 ok, want = isinstance(v, (list, tuple)) and all(isinstance(c, str) for c in v), "a list of paths"
-            else:
-                continue
+            else:  # a field of a type this check does not know yet: say so, not pass it unchecked
+                raise TypeError(f"CUConfig._check_types: no check for {f.name}: {t}")
             if not ok:
                 raise ValueError(f"{f.name} must be {want}, got {v!r}")
 

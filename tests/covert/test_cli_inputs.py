@@ -37,6 +37,8 @@ def _tlog(path, n=30):
 def files(tmp_path):
     (tmp_path / "n500.csv").write_text("id,e_m,n_m\n1,10,10\n500,20,20\n")
     (tmp_path / "fast.toml").write_text('[cu]\nrate_hz = "fast"\n')
+    (tmp_path / "yes.toml").write_text('[cu]\nfailsafe = "yes"\n')
+    (tmp_path / "three.toml").write_text('[cu]\nexpect_uavs = "3"\n')
     (tmp_path / "short.key").write_bytes(b"x" * 31)
     (tmp_path / "afile").write_text("")
     return tmp_path
@@ -45,6 +47,8 @@ def files(tmp_path):
 BAD = [  # (argv, what the one line must say); {d} is the test's folder
     (["run", "--rate", "inf"], "rate_hz must be a finite number, got inf"),
     (["run", "--config", "{d}/fast.toml"], "rate_hz must be a number, got 'fast'"),
+    (["run", "--config", "{d}/yes.toml"], "failsafe must be true or false, got 'yes'"),
+    (["run", "--config", "{d}/three.toml"], "expect_uavs must be an integer, got '3'"),
     (["run", "--nodes-file", "{d}/n500.csv", "--publish", "udpout:127.0.0.1:9", "--passphrase", "p"],
      "node ids [500] cannot be published to"),
     (["run", "--publish", "udpout:127.0.0.1:9", "--key", "my-secret-passphrase"],
