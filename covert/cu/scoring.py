@@ -34,6 +34,7 @@ from predict.metrics import eps_by_step_m2, eps_mean_m2, whole_second_steps
 REF_MAX_GAP_S = 0.5  # frames (truth, tracks) further apart than this are not interpolated across
 FIX_MAX_GAP_S = 1.5  # a vehicle's reports further apart than this are not interpolated across
 STALE_S = 5.0  # a forecast or plan whose horizon ended this long ago without a reference is dropped
+TRIM_EVERY_NS = 1_000_000_000  # references are trimmed at most once per second of their clock
 
 
 class FrameRef:
@@ -50,6 +51,7 @@ class FrameRef:
         self._n = 0  # one past the last frame
         self.latest_ns: int | None = None
         self.version = 0  # changes with every add and trim (for caches of interpolated values)
+        self._trimmed_ns = -(1 << 62)
 
     def __len__(self) -> int:
         return self._n - self._a
@@ -83,7 +85,12 @@ class FrameRef:
         return self.latest_ns
 
     def trim(self, before_ns: int) -> None:
-        """Forget frames older than `before_ns`, keeping the last one before it (to interpolate from)."""
+        """Forget frames older than `before_ns`, keeping the last one before it (to interpolate from).
+        Lazily: only once `before_ns` is TRIM_EVERY_S past the last trim (what is kept longer
+        changes no interpolation at or after `before_ns`)."""
+        if before_ns < self._trimmed_ns + TRIM_EVERY_NS:
+            return
+        self._trimmed_ns = before_ns
         k = int(np.searchsorted(self._t[self._a:self._n], before_ns, side="left"))
         self._a = min(self._a + max(k - 1, 0), self._n)
         self.version += 1
@@ -146,24 +153,31 @@ def parse_origin(value) -> Origin | None:
 class FixRef:
     """The vehicles' own reports, per UAV: (t_ns, lat, lon, alt) kept, ENU about the origin
     derived (again, should the origin change). A report that is no position (lat = lon = 0,
-    outside WGS84, non-finite) or older than the UAV's last one is counted in `rejected`."""
+    outside WGS84, non-finite) or older than the UAV's last one is counted in `rejected`.
+
+    Storage is one row per UAV in padded arrays (times (R, C), positions (R, C, 3), the live
+    span [a, n) of each row), so that interpolating every UAV at many times (`at_many`), the
+    reference's readiness and trimming are a few numpy calls whatever the number of UAVs."""
 
     max_gap_s = FIX_MAX_GAP_S
 
     def __init__(self, origin: Origin | None = None) -> None:
         self.frame = EnuFrame(origin or Origin())
-        self._t: dict[int, np.ndarray] = {}
-        self._geo: dict[int, np.ndarray] = {}
-        self._enu: dict[int, np.ndarray] = {}
-        self._a: dict[int, int] = {}
-        self._n: dict[int, int] = {}
+        self.row: dict[int, int] = {}  # sysid -> row
+        self._t = np.zeros((4, 64), np.int64)
+        self._geo = np.zeros((4, 64, 3))
+        self._enu = np.zeros((4, 64, 3))
+        self._a = np.zeros(4, np.int64)  # first live report of each row
+        self._n = np.zeros(4, np.int64)  # one past the last
         self.latest_ns: int | None = None
         self.version = 0
         self.added = 0
         self.rejected = 0
+        self._trimmed_ns = -(1 << 62)
 
     def __len__(self) -> int:
-        return sum(self._n[u] - self._a[u] for u in self._n)
+        R = len(self.row)
+        return int((self._n[:R] - self._a[:R]).sum())
 
     @property
     def origin(self) -> Origin:
@@ -173,37 +187,61 @@ class FixRef:
         if origin == self.frame.origin:
             return
         self.frame = EnuFrame(origin)
-        for u in self._t:
-            for i in range(self._a[u], self._n[u]):
-                self._enu[u][i] = self.frame.to_enu(*self._geo[u][i])
+        for r in self.row.values():
+            for i in range(int(self._a[r]), int(self._n[r])):
+                self._enu[r, i] = self.frame.to_enu(*self._geo[r, i])
         self.version += 1
 
-    def add_fix(self, sysid: int, t_ns: int, lat_deg: float, lon_deg: float, alt_m: float) -> bool:
+    def _new_row(self, u: int) -> int:
+        r = len(self.row)
+        if r == len(self._a):  # more UAVs than rows: twice the rows
+            R, C = 2 * r, self._t.shape[1]
+            for name, shape in (("_t", (R, C)), ("_geo", (R, C, 3)), ("_enu", (R, C, 3)), ("_a", (R,)), ("_n", (R,))):
+                old = getattr(self, name)
+                new = np.zeros(shape, old.dtype)
+                new[:r] = old
+                setattr(self, name, new)
+        self.row[u] = r
+        return r
+
+    def _make_room(self, r: int) -> None:
+        """Row r is full: move its live reports to the front, or give every row twice the room."""
+        a, n = int(self._a[r]), int(self._n[r])
+        live = n - a
+        C = self._t.shape[1]
+        if live > C // 2:
+            for name in ("_t", "_geo", "_enu"):
+                old = getattr(self, name)
+                new = np.zeros((old.shape[0], 2 * C) + old.shape[2:], old.dtype)
+                new[:, :C] = old
+                setattr(self, name, new)
+            return
+        for d in (self._t, self._geo, self._enu):
+            d[r, :live] = d[r, a:n]
+        self._a[r], self._n[r] = 0, live
+
+    def add_fix(self, sysid: int, t_ns: int, lat_deg: float, lon_deg: float, alt_m: float,
+                enu: tuple[float, float, float] | None = None) -> bool:
+        """Add one report; `enu`: its ENU position about this reference's origin where the caller
+        has it already (else computed here)."""
         u, t = int(sysid), int(t_ns)
         ok = all(map(math.isfinite, (lat_deg, lon_deg, alt_m))) and abs(lat_deg) <= 90 and abs(lon_deg) <= 180 \
             and (lat_deg, lon_deg) != (0.0, 0.0)
-        if ok and u in self._n and self._n[u] > self._a[u] and t <= self._t[u][self._n[u] - 1]:
+        r = self.row.get(u)
+        if ok and r is not None and self._n[r] > self._a[r] and t <= self._t[r, self._n[r] - 1]:
             ok = False  # not after the UAV's last report
         if not ok:
             self.rejected += 1
             return False
-        if u not in self._t:
-            self._t[u], self._geo[u], self._enu[u] = np.zeros(64, np.int64), np.zeros((64, 3)), np.zeros((64, 3))
-            self._a[u] = self._n[u] = 0
-        if self._n[u] == len(self._t[u]):  # full: drop trimmed reports, grow if still needed
-            a, n = self._a[u], self._n[u]
-            live = n - a
-            cap = max(64, 2 * live) if live > len(self._t[u]) // 2 else len(self._t[u])
-            for d in (self._t, self._geo, self._enu):
-                new = np.zeros((cap,) + d[u].shape[1:], d[u].dtype)
-                new[:live] = d[u][a:n]
-                d[u] = new
-            self._a[u], self._n[u] = 0, live
-        n = self._n[u]
-        self._t[u][n] = t
-        self._geo[u][n] = (lat_deg, lon_deg, alt_m)
-        self._enu[u][n] = self.frame.to_enu(lat_deg, lon_deg, alt_m)
-        self._n[u] = n + 1
+        if r is None:
+            r = self._new_row(u)
+        if self._n[r] == self._t.shape[1]:
+            self._make_room(r)
+        n = int(self._n[r])
+        self._t[r, n] = t
+        self._geo[r, n] = (lat_deg, lon_deg, alt_m)
+        self._enu[r, n] = self.frame.to_enu(lat_deg, lon_deg, alt_m) if enu is None else enu
+        self._n[r] = n + 1
         self.added += 1
         self.version += 1
         self.latest_ns = t if self.latest_ns is None else max(self.latest_ns, t)
@@ -216,31 +254,68 @@ class FixRef:
         it holds nothing up; everything before this time is final."""
         if self.latest_ns is None:
             return None
-        alive_after = self.latest_ns - int(self.max_gap_s * 1e9)
-        last = [int(self._t[u][self._n[u] - 1]) for u in self._n if self._n[u] > self._a[u]]
-        return min((t for t in last if t >= alive_after), default=self.latest_ns)
+        R = len(self.row)
+        a, n = self._a[:R], self._n[:R]
+        live = n > a
+        last = self._t[np.arange(R)[live], n[live] - 1]
+        alive = last[last >= self.latest_ns - int(self.max_gap_s * 1e9)]
+        return int(alive.min()) if len(alive) else self.latest_ns
 
     def trim(self, before_ns: int) -> None:
-        for u in self._t:
-            a, n = self._a[u], self._n[u]
-            k = int(np.searchsorted(self._t[u][a:n], before_ns, side="left"))
-            self._a[u] = min(a + max(k - 1, 0), n)
+        """Forget each UAV's reports older than `before_ns`, keeping the last one before it; lazily,
+        as FrameRef.trim."""
+        R = len(self.row)
+        if not R or before_ns < self._trimmed_ns + TRIM_EVERY_NS:
+            return
+        self._trimmed_ns = before_ns
+        a, n = self._a[:R], self._n[:R]
+        k = self._t.shape[1]
+        idx = np.arange(k)
+        older = ((self._t[:R] < before_ns) & (idx >= a[:, None]) & (idx < n[:, None])).sum(axis=1)  # sorted rows
+        self._a[:R] = np.minimum(a + np.maximum(older - 1, 0), n)
         self.version += 1
 
     def uavs(self) -> list[int]:
-        return sorted(u for u in self._n if self._n[u] > self._a[u])
+        live = self._n > self._a
+        return sorted(u for u, r in self.row.items() if live[r])
 
     def at_many(self, uavs, t_ns) -> np.ndarray:
         """(len(uavs), K, 3) ENU positions at times t_ns (K,); NaN where a UAV has no report or the
-        time is not bracketed by two of its reports at most FIX_MAX_GAP_S apart (or hit exactly)."""
+        time is not bracketed by two of its reports at most FIX_MAX_GAP_S apart (or hit exactly).
+        One searchsorted per UAV; the rest is vectorised over UAVs and times (the same arithmetic,
+        element by element, as `_interp`)."""
         q = np.asarray(t_ns, np.int64)
         out = np.full((len(uavs), len(q), 3), np.nan)
+        pos, rows = [], []
         for i, u in enumerate(uavs):
-            u = int(u)
-            if u not in self._n or self._n[u] == self._a[u]:
-                continue
-            a, n = self._a[u], self._n[u]
-            out[i] = _interp(self._t[u][a:n], self._enu[u][a:n, None], q, self.max_gap_s)[0]
+            r = self.row.get(int(u))
+            if r is not None and self._n[r] > self._a[r]:
+                pos.append(i)
+                rows.append(r)
+        if not rows:
+            return out
+        ra = np.array(rows)
+        a, n = self._a[ra], self._n[ra]
+        i0 = np.empty((len(rows), len(q)), np.int64)  # within each live span
+        for j, (r, a_, n_) in enumerate(zip(rows, a.tolist(), n.tolist())):
+            i0[j] = self._t[r, a_:n_].searchsorted(q, side="right")
+        i0 -= 1
+        last = (n - 1)[:, None]
+        c0 = np.maximum(i0, 0)
+        c0 += a[:, None]
+        c1 = np.minimum(c0 + 1, last)  # i0 + 1 within the span (where i0 = -1 neither is used)
+        np.minimum(c0, last, out=c0)
+        rr = ra[:, None]
+        t0, t1 = self._t[rr, c0], self._t[rr, c1]
+        dt = t1 - t0
+        ok = i0 >= 0
+        exact = ok & (t0 == q)
+        between = ok & (i0 + 1 < (n - a)[:, None]) & (dt <= self.max_gap_s * 1e9)
+        w = ((q - t0) / np.maximum(dt, 1))[..., None]
+        p0, p1 = self._enu[rr, c0], self._enu[rr, c1]
+        val = np.where(exact[..., None], p0, p0 * (1 - w) + p1 * w)
+        val[~(exact | between)] = np.nan
+        out[pos] = val
         return out
 
 
@@ -341,6 +416,9 @@ class Scorer:
         ids = tuple(int(i) for i in d["node"])
         c = self._pos_cache  # (the nodes dict itself, ids, positions): a new /nodes is a new dict
         if c is None or c[0] is not nodes or c[1] != ids:
+            if not all(i in nodes for i in ids):  # a plan for nodes no /nodes placed: not scored
+                self.unscored += 1
+                return
             c = self._pos_cache = (nodes, ids, np.array([nodes[i] for i in ids], float))
         pos = c[2]
         H, dt_s = tx.shape[1], float(d.get("dt_s", 0.1))

@@ -20,7 +20,9 @@ the offline evaluation agree by construction. Figures:
 - P_det: the fraction of plans detected (any node, any step; on the paper's 1 s grid and on the
   0.1 s plan grid) against the truly safe power at the reference positions
   (covert.power.safe_power_w), and the mean used power fraction (covert.detection.power_fraction);
-- tick latency p50/p99 (ms, /cu/stats total) and the predictor that served each tick.
+- tick latency p50/p99 (ms, /cu/stats total) and the predictor that served each tick;
+- the ticks per fail-safe mode (`failsafe_ticks`: startup, blind, reach, normal; covert.failsafe,
+  from /cu/stats `failsafe`; None when the run had no fail-safe).
 
 A forecast or plan is scored once the reference has passed the end of its horizon, so the last H
 seconds of a run are not scored (`*_ticks` say how many were; `unscored`: those the reference
@@ -35,6 +37,7 @@ from collections import Counter, deque
 import numpy as np
 
 from covert.cu.scoring import STALE_S, FixRef, FrameRef, Scorer, parse_origin
+from covert.failsafe import MODES as FAILSAFE_MODES
 from link.codec import Decoder
 from link.geodesy import Origin
 
@@ -106,6 +109,7 @@ class SummaryAccumulator:
         self.gaps = array("d")  # wall time between tick starts (ms): what input and recording cost the tick rate
         self.last_counters: dict = {}
         self.predictor_ticks: Counter = Counter()
+        self.failsafe_ticks: Counter = Counter()  # ticks per fail-safe mode (/cu/stats failsafe.mode)
         self.uavs_ever: set[int] = set()
         self.uavs_max = 0
         self.uavs_last = 0
@@ -190,6 +194,9 @@ class SummaryAccumulator:
             self.uavs_last = self._uavs_now
         if payload.get("predictor"):
             self.predictor_ticks[payload["predictor"]] += 1
+        fs = payload.get("failsafe")
+        if isinstance(fs, dict) and fs.get("mode"):
+            self.failsafe_ticks[str(fs["mode"])] += 1
         for sc in (self.vs_truth, self.vs_reports, self.vs_tracks):  # time moves on, reference or not
             sc.advance(t_ns)
         self._score_tracks(t_ns)
@@ -207,8 +214,10 @@ class SummaryAccumulator:
     def _fix(self, sysid: int, t_ns: int, lat, lon, alt) -> None:
         self.reports_seen += 1
         lat, lon, alt = float(lat), float(lon), float(alt)
-        self.vs_reports.ref.add_fix(sysid, t_ns, lat, lon, alt)  # scored on the next /tracks or /cu/stats
-        self.fix_ref.add_fix(sysid, t_ns, lat, lon, alt)
+        a, b = self.vs_reports.ref, self.fix_ref  # always about the same origin (/origin sets both)
+        enu = a.frame.to_enu(lat, lon, alt) if a.origin == b.origin else None
+        a.add_fix(sysid, t_ns, lat, lon, alt, enu)  # scored on the next /tracks or /cu/stats
+        b.add_fix(sysid, t_ns, lat, lon, alt, enu)
 
     def _tracks(self, t_ns, d) -> None:
         tr = d["tracks"]
@@ -315,6 +324,8 @@ class SummaryAccumulator:
             "tick_gap_max_ms": float(np.max(self.gaps)) if self.gaps else None,
             "predictor": self.cfg.get("predictor"),
             "predictor_ticks": dict(sorted(self.predictor_ticks.items())),
+            "failsafe_ticks": None if not self.failsafe_ticks else
+            {m: self.failsafe_ticks[m] for m in (*FAILSAFE_MODES, *sorted(set(self.failsafe_ticks) - set(FAILSAFE_MODES)))},
             "ticks_with": {t: self.counts[t] for t in ("/tracks", "/forecast", "/power", "/cu/stats")},
         }
 
@@ -331,6 +342,15 @@ def _eps_span(s: dict) -> str:
     if not w:
         return "dt = 1..10 s" if w is None else "every step: horizon under 1 s"
     return f"dt = {w[0]:g}..{w[-1]:g} s" if len(w) > 1 else f"dt = {w[0]:g} s"
+
+
+def _failsafe_row(ft: dict | None) -> str:
+    """Ticks per fail-safe mode, in the order startup / blind / reach / normal (covert.failsafe)."""
+    if not ft:
+        return "n/a (no fail-safe: --no-failsafe, or no ground nodes)"
+    order = ("startup", "blind", "reach", "normal")
+    rest = [k for k in ft if k not in order]
+    return " / ".join(f"{k} {ft.get(k, 0)}" for k in (*order, *rest)) + f" (of {sum(ft.values())} ticks)"
 
 
 def _frame_rows(s: dict) -> list[tuple[str, str]]:
@@ -382,6 +402,7 @@ def format_table(s: dict, title: str = "covert central unit: run summary") -> st
             f"{k}: {v}" + (f" (fallback: no {s['predictor']} for that L)" if s.get("predictor") and
                             k != s["predictor"] and not k.startswith(s["predictor"] + ":") else "")
             for k, v in pt.items()) or "none"),
+        ("fail-safe ticks", _failsafe_row(s.get("failsafe_ticks"))),
     ]
     if s.get("stopped"):
         rows.insert(0, ("STOPPED EARLY", s["stopped"]))

@@ -210,6 +210,21 @@ def test_the_cu_wires_the_fail_safe_and_the_online_margin():
     rec = {r.topic: r for r in ticks[-1].records}
     assert "/margin" in rec and rec["/margin"].payload["alpha"] > 0 and "margin" not in rec["/cu/stats"].payload
     assert rec["/margin"].payload["scored"] > 0  # it has learned from the plans before the stall
+    # the summary counts the ticks per mode from /cu/stats alone, and prints them
+    from covert.cu.sinks import nodes_record
+    from covert.cu.summary import SummaryAccumulator, format_table
+    acc = SummaryAccumulator(cfg.to_dict())
+    nr = nodes_record(cu.nodes, T0_NS - 1)  # as covert.cu.driver.run_loop puts it before the first tick
+    acc.add(nr.topic, nr.t_ns, nr.payload)
+    for tk in ticks:
+        for r in tk.records:
+            acc.add(r.topic, r.t_ns, r.payload)
+    s = acc.result()
+    assert s["failsafe_ticks"] == {m: modes.count(m) for m in ("normal", "reach", "startup", "blind")}
+    assert s["failsafe_ticks"]["blind"] == len(blind) and s["failsafe_ticks"]["startup"] >= 1
+    assert sum(s["failsafe_ticks"].values()) == len(ticks)
+    row = next(line for line in format_table(s).splitlines() if line.startswith("fail-safe ticks"))
+    assert f"blind {len(blind)}" in row and f"of {len(ticks)} ticks" in row
 
 
 def test_cli_flags_reach_the_config():
