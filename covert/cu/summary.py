@@ -197,9 +197,18 @@ class SummaryAccumulator:
         fs = payload.get("failsafe")
         if isinstance(fs, dict) and fs.get("mode"):
             self.failsafe_ticks[str(fs["mode"])] += 1
-        for sc in (self.vs_truth, self.vs_reports, self.vs_tracks):  # time moves on, reference or not
+        for sc in self._live_scorers():  # time moves on, reference or not
             sc.advance(t_ns)
         self._score_tracks(t_ns)
+
+    def _live_scorers(self) -> tuple[Scorer, ...]:
+        """The scorers whose figures can still be reported. The reference only ever moves up from
+        "tracks" to "reports" to "truth" (the counts behind it only grow), so a scorer below the
+        current reference is never read again and is no longer fed."""
+        ref = self.reference
+        if ref == "truth":
+            return (self.vs_truth,)
+        return (self.vs_truth, self.vs_reports) if ref == "reports" else (self.vs_truth, self.vs_reports, self.vs_tracks)
 
     def _truth(self, t_ns, d) -> None:
         p = np.asarray(d["p_enu_m"], float).reshape(-1, 3)
@@ -213,6 +222,8 @@ class SummaryAccumulator:
 
     def _fix(self, sysid: int, t_ns: int, lat, lon, alt) -> None:
         self.reports_seen += 1
+        if self.counts["/truth"]:  # scored against the truth from now on: the reports are not needed
+            return
         lat, lon, alt = float(lat), float(lon), float(alt)
         a, b = self.vs_reports.ref, self.fix_ref  # always about the same origin (/origin sets both)
         enu = a.frame.to_enu(lat, lon, alt) if a.origin == b.origin else None
@@ -228,9 +239,12 @@ class SummaryAccumulator:
         if tr and self.t_first_track is None:
             self.t_first_track = t_ns
         p = np.array([t["p_enu_m"] for t in tr], float).reshape(-1, 3)
-        self.vs_tracks.ref.add(t_ns, uavs, p)
-        self.vs_tracks.advance()
-        self.vs_reports.advance()
+        ref = self.reference
+        if ref == "tracks":  # neither truth nor reports (yet): the tracks are the reference
+            self.vs_tracks.ref.add(t_ns, uavs, p)
+            self.vs_tracks.advance()
+        if ref == "reports":
+            self.vs_reports.advance()
         if self.keep_paths:
             for u, x in zip(uavs, p):
                 self.track_path.append(u, x[:2].tolist())
@@ -278,13 +292,13 @@ class SummaryAccumulator:
         out = {"frames_decoded": frames, "positions": positions, "rejected": g("rejected"),
                "rejected_bytes": g("rejected_bytes"), "unknown_messages": g("unknown"),
                "heartbeats": g("heartbeats"), "gps_raw": g("gps_raw") or 0, "home_positions": g("home_positions") or 0,
-               "wrong_sender_frames": g("sysid_collisions"), "other_messages": None,
+               "wrong_sender_frames": g("sysid_collisions"), "unauthentic_frames": g("unauthentic"), "other_messages": None,
                "reports_used": self.reports_seen if self.reference != "tracks" else None,
                "positions_no_fix": (g("no_fix_zero") or 0) + (g("no_fix_gps") or 0),
                "positions_implausible": sum(g(k) or 0 for k in QUALITY_KEYS[2:]), "positions_not_placed": None}
         if frames is not None and positions is not None:
             known = positions + (out["heartbeats"] or 0) + out["gps_raw"] + out["home_positions"] \
-                + (out["wrong_sender_frames"] or 0)
+                + (out["wrong_sender_frames"] or 0) + (out["unauthentic_frames"] or 0)
             out["other_messages"] = frames - known  # GPS_GLOBAL_ORIGIN and every type the CU does not use
             if out["reports_used"] is not None and self.reports_from == "fix":
                 out["positions_not_placed"] = positions - out["reports_used"] - out["positions_no_fix"] \
@@ -306,6 +320,8 @@ class SummaryAccumulator:
             "sysid_collisions": c.get("decoder_sysid_collisions"),
             "restarts": c.get("decoder_restarts"),
             "out_of_order": c.get("decoder_out_of_order"),
+            "vehicle_signing": None if c.get("decoder_vehicle_verified") is None else {  # --vehicle-key
+                r: c.get(f"decoder_vehicle_{r}", 0) for r in VEHICLE_VERDICTS},
             "publish_errors": c.get("publish_errors"),
             "sink_errors": c.get("sink_errors"),
             "frames_out": self.counts["/mavlink/out"],
@@ -353,6 +369,9 @@ def _failsafe_row(ft: dict | None) -> str:
     return " / ".join(f"{k} {ft.get(k, 0)}" for k in (*order, *rest)) + f" (of {sum(ft.values())} ticks)"
 
 
+VEHICLE_VERDICTS = ("verified", "unsigned", "bad_signature", "replayed", "stale", "from_future", "malformed")
+
+
 def _frame_rows(s: dict) -> list[tuple[str, str]]:
     rows = [("frames in / decoded / rejected", f"{s.get('frames_in')} datagrams / {_fmt(s.get('frames_decoded'))} "
              f"MAVLink frames / {_fmt(s.get('rejected'))} junk regions ({_fmt(s.get('rejected_bytes'))} bytes), "
@@ -361,7 +380,12 @@ def _frame_rows(s: dict) -> list[tuple[str, str]]:
         rows.append(("  frames by type", f"{s['frames_decoded']} = {s['positions']} positions + "
                      f"{_fmt(s.get('heartbeats'))} heartbeats + {s.get('gps_raw')} GPS_RAW_INT + "
                      f"{s.get('home_positions')} HOME_POSITION + {s['other_messages']} other types + "
-                     f"{_fmt(s.get('wrong_sender_frames'))} from a second sender"))
+                     f"{_fmt(s.get('wrong_sender_frames'))} from a second sender"
+                     + (f" + {s['unauthentic_frames']} not signed by the vehicle key" if s.get("vehicle_signing") else "")))
+    vs = s.get("vehicle_signing")
+    if vs:
+        rows.append(("signed telemetry (--vehicle-key)", f"{vs['verified']} frames verified; rejected: "
+                     + ", ".join(f"{vs[r]} {r.replace('_', ' ')}" for r in VEHICLE_VERDICTS[1:])))
     if s.get("positions_not_placed") is not None:
         rows.append(("  positions by use", f"{s['positions']} = {s['reports_used']} used + {s['positions_no_fix']} "
                      f"no fix + {s['positions_implausible']} implausible + {s['positions_not_placed']} before the origin"))
