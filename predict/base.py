@@ -97,15 +97,21 @@ class BatchPredictor:
                       tracks)
 
     def forecast_windows(self, windows, horizon_steps: int = 100, dt_s: float = 0.1) -> list[Forecast]:
-        """Forecasts for windows made by `window` that share one L: one batched model call."""
-        if not windows:
-            return []
-        hp = np.stack([w.hist_p for w in windows])  # (B, W, L, 3)
-        hv = np.stack([w.hist_v for w in windows])
-        p = self.predict_batch(hp, hv, horizon_steps)
-        spread = self.spread_batch(hp, hv, horizon_steps) if hasattr(self, "spread_batch") else None
-        return [Forecast(w.t_ns, self.name, float(dt_s), w.uavs, p[i], None if spread is None else spread[i])
-                for i, w in enumerate(windows)]
+        """Forecasts for windows made by `window`: one batched model call per L among them (a
+        predictor for any L may be handed ticks from both sides of a change of L)."""
+        by_l: dict[int, list[int]] = {}
+        for i, w in enumerate(windows):
+            by_l.setdefault(len(w.uavs), []).append(i)
+        out: list[Forecast | None] = [None] * len(windows)
+        for idx in by_l.values():
+            hp = np.stack([windows[i].hist_p for i in idx])  # (B, W, L, 3)
+            hv = np.stack([windows[i].hist_v for i in idx])
+            p = self.predict_batch(hp, hv, horizon_steps)
+            spread = self.spread_batch(hp, hv, horizon_steps) if hasattr(self, "spread_batch") else None
+            for b, i in enumerate(idx):
+                w = windows[i]
+                out[i] = Forecast(w.t_ns, self.name, float(dt_s), w.uavs, p[b], None if spread is None else spread[b])
+        return [f for f in out if f is not None]
 
     def forecast(self, tracks, horizon_steps: int = 100, dt_s: float = 0.1) -> Forecast:
         """tracks: a TrackSet. Returns a Forecast with p_enu_m (L, H, 3) in sysid order."""

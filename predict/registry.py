@@ -27,6 +27,19 @@ def default_checkpoint(name: str, n_uavs: int, dims: int) -> Path:
     return CHECKPOINT_DIR / f"{name}_L{int(n_uavs)}_{int(dims)}d.pt"
 
 
+def fixed_l_checkpoints(name: str, dims: int) -> list[int]:
+    """The L that shipped fixed-L checkpoints of `name` in `dims` D exist for (none where an any-L
+    file `<name>_any.pt` stands in for them)."""
+    if (CHECKPOINT_DIR / f"{name}_any.pt").is_file():
+        return []
+    out = []
+    for p in CHECKPOINT_DIR.glob(f"{name}_L*_{int(dims)}d.pt"):
+        L = p.name[len(name) + 2:-len(f"_{int(dims)}d.pt")]
+        if L.isdigit():
+            out.append(int(L))
+    return sorted(out)
+
+
 def available(n_uavs: int = 4, dims: int = 3) -> list[str]:
     """Names that `get_predictor` can build for this L and dims without training anything."""
     return [n for n in LEARNED if default_checkpoint(n, n_uavs, dims).is_file()] + list(SERVING) + list(PHYSICAL)
@@ -52,9 +65,11 @@ def get_predictor(name: str, n_uavs: int = 4, dims: int = 3, checkpoint=None, sw
     if name == "guard":
         from predict.guard import guarded
         has = checkpoint is not None or default_checkpoint("gkae", n_uavs, dims).is_file()
-        # a fixed-L GKAE made for exactly this L (gkae_l4 at L = 4) is one more candidate: on its own
-        # swarm it is the most accurate, and the guard stops serving it where it is not
-        extra = [get_predictor("gkae_l4", n_uavs, dims)] if default_checkpoint("gkae_l4", n_uavs, dims).is_file() else []
+        # a fixed-L GKAE (gkae_l4 at L = 4) is one more candidate at the L it was made for: on its
+        # own swarm it is the most accurate, and the guard stops serving it where it is not. The
+        # guard serves every L (n_uavs only picks the any-L gkae's checks), keeping its scores.
+        fixed = fixed_l_checkpoints("gkae_l4", dims)
+        extra = [("gkae_l4", {L: get_predictor("gkae_l4", L, dims) for L in fixed})] if fixed else []
         return guarded(get_predictor("gkae", n_uavs, dims, checkpoint) if has else None, dims=dims, extra=extra)
     if name == "oracle":
         from predict.oracle import OraclePredictor

@@ -18,8 +18,9 @@ from predict.base import Predictor, as_predictor
 class PredictorSelector:
     """The predictor for L tracked UAVs: `name` where it exists for that L and dims, else `fallback`.
 
-    Instances are cached per (name, L); the name returned with each is what goes in `/forecast`
-    and the summary. registry: anything with NAMES, PHYSICAL, available(L, dims) and
+    Instances are cached per (name, L), or once per name for a predictor that serves any L
+    (`n_uavs` None: the guard, the any-L gkae), so that one guard keeps its per-UAV scores (by
+    sysid) when L changes; the name returned with each is what goes in `/forecast` and the summary. registry: anything with NAMES, PHYSICAL, available(L, dims) and
     get_predictor(name, n_uavs=, dims=) (default predict.registry). checkpoints: extra checkpoint
     files of `name`, each serving its own L.
     """
@@ -32,7 +33,7 @@ class PredictorSelector:
             raise ValueError(f"fallback predictor {fallback!r} must work for any L: expected one of "
                              f"{', '.join(self.registry.PHYSICAL)}")
         self.name, self.dims, self.fallback = name, int(dims), fallback
-        self._cache: dict[tuple[str, int], Predictor] = {}
+        self._cache: dict[tuple[str, int | None], Predictor] = {}  # L None: any L
         self._choice: dict[int, str] = {}
         self.errors: dict[int, str] = {}  # L -> why the requested predictor could not serve it
         self._any: Predictor | None = None  # an any-L model given in `checkpoints`
@@ -61,7 +62,10 @@ class PredictorSelector:
         if self._any is not None:
             return self._any, self.name
         name = self.choose(L)
-        key = (name, L)
+        shared = self._cache.get((name, None))
+        if shared is not None:  # one instance for every L: its state (the guard's scores) survives changes of L
+            return shared, name
+        key: tuple[str, int | None] = (name, L)
         if key not in self._cache:
             try:
                 pred = self.registry.get_predictor(name, n_uavs=L, dims=self.dims)
@@ -71,7 +75,10 @@ class PredictorSelector:
                 self.errors[L] = f"{name} for L={L}: {e}"
                 self._choice[L] = self.fallback
                 return self.get(L)
-            self._cache[key] = self._warm(as_predictor(pred), L)
+            pred = self._warm(as_predictor(pred), L)
+            if getattr(pred, "n_uavs", 0) is None:  # serves any L (the guard, the any-L gkae)
+                key = (name, None)
+            self._cache[key] = pred
         return self._cache[key], name
 
     def fallback_for(self, n_uavs: int) -> tuple[Predictor, str]:
