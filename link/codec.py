@@ -47,6 +47,7 @@ _GPI_LEN = _GPI.size  # 28
 _MAP = mavlink.mavlink_map
 _crc16 = mavlink.mcrf4xx
 HDG_UNKNOWN = 65535
+VEL_UNKNOWN_CM_S = 32767  # vx = vy = vz = INT16_MAX: velocity unknown, decoded as NaN (link.ulog writes it)
 
 STAT_KEYS = ("datagrams", "bytes", "frames", "positions", "heartbeats", "other", "rejected",
              "rejected_bytes", "unknown", "signed", "sysid_collisions", "quarantined", "rebinds", "restarts",
@@ -559,7 +560,8 @@ class Decoder:
         return PositionReport(
             sysid=sysid, compid=data[i + 6] if version == 2 else data[i + 4], t_ns=t_ns, time_boot_ms=tb,
             lat_deg=lat_deg, lon_deg=lon_deg, alt_m=alt_m, relative_alt_m=rel * 1e-3,
-            p_enu_m=np.array(p), v_enu_m_s=np.array((vy * 0.01, vx * 0.01, -vz * 0.01)),
+            p_enu_m=np.array(p), v_enu_m_s=np.full(3, np.nan) if vx == vy == vz == VEL_UNKNOWN_CM_S
+            else np.array((vy * 0.01, vx * 0.01, -vz * 0.01)),
             hdg_deg=None if hdg == HDG_UNKNOWN else hdg * 0.01,
             raw=data[i:i + flen], mavlink_version=version,
         )

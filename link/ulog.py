@@ -9,6 +9,10 @@ vehicle would have sent over its telemetry link, built byte for byte by `link.co
 - else `vehicle_gps_position`, else `sensor_gps` (the receiver's fixes; lat/lon degE7, alt mm,
   fix_type) -> GPS_RAW_INT (so the decoder's no-3D-fix rule applies) followed by
   GLOBAL_POSITION_INT (velocity from vel_n/e/d_m_s when `vel_ned_valid`, heading from cog_rad).
+- A sample whose velocity is not known (`vel_ned_valid` false, the fields missing or not finite)
+  gets vx = vy = vz = `link.codec.VEL_UNKNOWN_CM_S` (INT16_MAX; GLOBAL_POSITION_INT has no
+  "unknown" of its own), which the decoder reads as a NaN velocity, so the tracker updates on the
+  position alone instead of reading 0 m/s as hovering; `UlogFrames.velocity_unknown` counts them.
 - `home_position` with `valid_hpos` (and lat/lon not 0) -> HOME_POSITION, and `UlogFrames.home`
   for the decoder's origin pre-scan (`Decoder.propose_origin(*home, "home_position")`).
 
@@ -25,7 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from link.codec import HDG_UNKNOWN, encode_global_position_int_fields, encode_gps_raw_int, encode_home_position
+from link.codec import (
+    HDG_UNKNOWN,
+    VEL_UNKNOWN_CM_S,
+    encode_global_position_int_fields,
+    encode_gps_raw_int,
+    encode_home_position,
+)
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 POSITION_TOPICS = ("vehicle_global_position", "vehicle_gps_position", "sensor_gps")
@@ -39,7 +49,8 @@ class UlogError(ValueError):
 class UlogFrames:
     """frames: [(t_ns, frame bytes)] in time order. topic: the position topic used. home:
     (lat, lon, alt) of the first valid home_position, or None. clock: "utc" or "boot".
-    dropped: position samples not turned into frames (invalid), by reason."""
+    dropped: position samples not turned into frames (invalid), by reason. velocity_unknown: the
+    frames sent with the velocity-unknown marker (see the module docstring)."""
 
     frames: list[tuple[int, bytes]]
     topic: str
@@ -47,6 +58,7 @@ class UlogFrames:
     clock: str
     sysid: int
     dropped: dict[str, int] = field(default_factory=dict)
+    velocity_unknown: int = 0
 
 
 def is_ulog(path) -> bool:
@@ -130,7 +142,7 @@ def ulog_frames(topics: dict, sysid: int = 1) -> UlogFrames:
                     sysid, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), t_us, seq=len(out) & 0xFF)))
     home_alt = home[2] if home is not None else None
     ts = data["timestamp"]
-    seq = 0
+    seq = n_unknown = 0
     for k in range(len(ts)):
         t_us = int(ts[k])
         t_ns = (t_us + offset_us) * 1000
@@ -144,7 +156,7 @@ def ulog_frames(topics: dict, sysid: int = 1) -> UlogFrames:
                 dropped["non_finite"] = dropped.get("non_finite", 0) + 1
                 continue
             lat, lon, alt = round(lat_d * 1e7), round(lon_d * 1e7), round(alt_m * 1e3)
-            vn, ve, vd = (data.get(n, [0.0] * len(ts))[k] for n in ("vel_n", "vel_e", "vel_d"))
+            vel = tuple(float(data[n][k]) if n in data else math.nan for n in ("vel_n", "vel_e", "vel_d"))
             yaw = float(data["yaw"][k]) if "yaw" in data else float("nan")
             hdg = round(math.degrees(yaw) * 100.0) % 36000 if math.isfinite(yaw) else HDG_UNKNOWN
         else:
@@ -154,12 +166,20 @@ def ulog_frames(topics: dict, sysid: int = 1) -> UlogFrames:
                                                  int(data.get("satellites_used", [0] * len(ts))[k]), seq=seq)))
             seq = (seq + 1) & 0xFF
             vel_ok = bool(data["vel_ned_valid"][k]) if "vel_ned_valid" in data else True
-            vn, ve, vd = ((data[n][k] if vel_ok and n in data else 0.0) for n in ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s"))
+            vel = tuple(float(data[n][k]) if vel_ok and n in data else math.nan
+                        for n in ("vel_n_m_s", "vel_e_m_s", "vel_d_m_s"))
             cog = float(data["cog_rad"][k]) if "cog_rad" in data else float("nan")
             hdg = round(math.degrees(cog) * 100.0) % 36000 if math.isfinite(cog) and vel_ok else HDG_UNKNOWN
         rel = 0 if home_alt is None else _i32(alt - round(home_alt * 1e3))
+        if all(map(math.isfinite, vel)):
+            vx, vy, vz = (_cm_s(x) for x in vel)
+            if vx == vy == vz == VEL_UNKNOWN_CM_S:  # a real 327 m/s on every axis reads as unknown: say so
+                vz = VEL_UNKNOWN_CM_S - 1
+        else:
+            vx = vy = vz = VEL_UNKNOWN_CM_S
+            n_unknown += 1
         out.append((t_ns, encode_global_position_int_fields(
-            sysid, tb, _i32(lat), _i32(lon), _i32(alt), rel, _cm_s(vn), _cm_s(ve), _cm_s(vd), int(hdg), seq=seq)))
+            sysid, tb, _i32(lat), _i32(lon), _i32(alt), rel, vx, vy, vz, int(hdg), seq=seq)))
         seq = (seq + 1) & 0xFF
     out.sort(key=lambda x: x[0])
-    return UlogFrames(out, topic, home, clock, sysid, dropped)
+    return UlogFrames(out, topic, home, clock, sysid, dropped, n_unknown)
