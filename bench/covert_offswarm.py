@@ -37,12 +37,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from covert.adaptive import AdaptiveAllocator, Margin  # noqa: E402
-from covert.detection import detected_run, pdet, power_fraction  # noqa: E402
-from covert.failsafe import FailSafeAllocator, tick_allocator  # noqa: E402
-from covert.online import OnlineAdaptiveAllocator  # noqa: E402
-from covert.power import FixedLambdaAllocator, safe_power_w  # noqa: E402
-from covert.types import Nodes, uniform_nodes_p  # noqa: E402
+from covert.adaptive import AdaptiveAllocator, Margin
+from covert.detection import detected_run, pdet, power_fraction
+from covert.failsafe import FailSafeAllocator, tick_allocator
+from covert.online import OnlineAdaptiveAllocator, OnlineMargin
+from covert.power import FixedLambdaAllocator, safe_power_w
+from covert.types import Nodes, uniform_nodes_p
 
 DT, H, L = 0.1, 100, 4
 T0_NS = 1_700_000_000 * 10**9
@@ -65,20 +65,20 @@ def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Ma
     return cal.margin(target, 0.95)
 
 
-def truth(case: str, i: int, seconds: float):
+def truth(case: str, i: int, seconds: float, offset: int = 500):
     n = int(round(seconds / DT)) + H
     case = case.removesuffix("_radar")
     if case in ("swarm", "stall"):
         from link.swarm import SwarmConfig, init_state, rollout
         from predict.data import split_seeds
 
-        seed = int(split_seeds("test", 1000, 0)[500 + i])
+        seed = int(split_seeds("test", offset + i + 1, 0)[offset + i])
         cfg = SwarmConfig(n_uavs=L)
         p, v = rollout(cfg, init_state(cfg, [seed]), n)
         return seed, p[0], v[0]
     from link.families import HELD_OUT_SEEDS, family_runs
 
-    seed = HELD_OUT_SEEDS[0] + 500 + i
+    seed = HELD_OUT_SEEDS[0] + offset + i
     _, p, v = family_runs(case, n_uavs=L, duration_s=n * DT, dt_s=DT, seed=seed, dims=3)
     return seed, p, v
 
@@ -118,8 +118,31 @@ def score(ticks, nodes, allocator, reports: bool = True):
     return rows
 
 
-def allocators(margin: Margin, case: str):
-    wrap = lambda a: FailSafeAllocator(a, expect_uavs=L)  # noqa: E731
+def _kwargs(spec: str) -> dict:
+    """'lr=0.1,jump=0.2' -> {'lr': 0.1, 'jump': 0.2} (OnlineMargin's keyword arguments)."""
+    out = {}
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--online-variants: expected KEY=VALUE items, got {item!r}")
+        out[k.strip()] = v.strip() if k.strip() == "count" else float(v)
+    return out
+
+
+def allocators(margin: Margin, case: str, variants=(), only: str = ""):
+    wrap = lambda a: FailSafeAllocator(a, expect_uavs=L)
+    out = _allocators(margin, case, wrap)
+    for spec in variants:  # the online learner from the default margin with other settings
+        kw = _kwargs(spec)
+        out[f"adaptive-online, default margin, {spec}"] = (
+            lambda kw=kw: wrap(OnlineAdaptiveAllocator(Margin.linear(), online=OnlineMargin(Margin.linear(), **kw))))
+        out[f"adaptive-online, {spec}"] = (
+            lambda kw=kw: wrap(OnlineAdaptiveAllocator(margin, online=OnlineMargin(margin, **kw))))
+    keep = [x.strip() for x in only.split(";") if x.strip()]
+    return {k: v for k, v in out.items() if not keep or any(x in k for x in keep)}
+
+
+def _allocators(margin: Margin, case: str, wrap):
     out = {"fixed λ=0.6": lambda: wrap(FixedLambdaAllocator(0.6)),
            "adaptive": lambda: wrap(AdaptiveAllocator(margin)),
            "adaptive-online": lambda: wrap(OnlineAdaptiveAllocator(margin, target=0.01)),
@@ -166,6 +189,11 @@ def main() -> int:
     ap.add_argument("--cases", default="swarm,circles,figure_eights,circles_radar,figure_eights_radar,stall")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the online margin (from the default margin) and running P_det "
                                                              "over the first figure_eights(_radar) run (or the first case's)")
+    ap.add_argument("--seed-offset", type=int, default=500,
+                    help="first run of each case's held-out seeds (default 500: the table; tune elsewhere)")
+    ap.add_argument("--online-variants", default="",
+                    help="';'-separated OnlineMargin settings to add, e.g. 'lr=0.1,jump=0.2;lr=0.05'")
+    ap.add_argument("--only", default="", help="';'-separated substrings: run only the allocators naming one")
     args = ap.parse_args()
     if args.runs < 1 or args.seconds < 20:
         ap.error("--runs must be >= 1 and --seconds >= 20")
@@ -189,13 +217,14 @@ def main() -> int:
         res: dict[str, list] = {}
         alphas: dict[str, list] = {}
         for i in range(args.runs):
-            seed, p, v = truth(case, i, args.seconds)
+            seed, p, v = truth(case, i, args.seconds, args.seed_offset)
             heard = np.ones(p.shape[0], bool)
             if case == "stall":
                 k0 = int(round(args.seconds / 3 / DT))
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
             ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"))
-            for name, make in allocators(margin, case).items():
+            variants = [x for x in args.online_variants.split(";") if x.strip()]
+            for name, make in allocators(margin, case, variants, args.only).items():
                 rows = score(ticks, nodes, make(), reports="tracks only" not in name)
                 res.setdefault(name, []).extend(rows)
                 alphas.setdefault(name, []).append(rows[-1][3])

@@ -16,7 +16,17 @@ step-1 cylinder is at step k inside that cylinder grown by v·(k − 1)·dt, so 
 is the larger of the two worst cases (the late margins of a heavy-tailed forecast error are often
 wider than what the UAV can fly).
 
-The margins are calibrated offline in `covert.calibration` (split conformal on validation runs).
+Optionally (Margin.turn_rad_s, with v_max_m_s) the UAVs' kinematics bound them tighter: a vehicle
+that flies at exactly v_max and turns at most turn_rad_s (the swarm of Algorithm 1: V_max, θ_max
+per Δt, constant altitude) is, m steps after forecast step 1, inside an annular sector around its
+step-1 heading (chord between the full-turn chord 2R·sin(mθ/2)-ish and m·v·Δt, at most (m + 1)θ/2
+off the heading) and inside the box of its least forward and most sideways progress
+(`kinematic_distance_m`, exact for the discrete dynamics). The step-1 position and heading come
+from the forecast itself (steps 1 and 2), so the set is grown by r_h,1 + v·(k − 1)·Δt·heading_rad
+(position and heading error); a third lower bound beside the cylinder and the reach ball.
+
+The margins are calibrated offline in `covert.calibration` (split conformal on validation runs):
+whatever the bounds assume, the calibrated P_det holds on held-out runs of the calibration's kind.
 
 Margins are per step, shared by the UAVs; `worst_case_distance_m` and `run_scores` also take
 per-UAV radii (B, L, H), e.g. from a forecast's spread.
@@ -41,8 +51,51 @@ def reach_m(H: int, dt_s: float, v_max_m_s: float, vz_max_m_s: float):
     return float(v_max_m_s) * t, float(vz_max_m_s) * t
 
 
+def kinematic_sets(H: int, dt_s: float, speed_m_s: float, turn_rad_s: float) -> dict:
+    """The discrete kinematic set m = 0..H-1 steps after the anchor (module docstring), (H,) each:
+    x_min (least forward progress), y_max (most sideways), r_in, r_out (chord), beta (half-angle)."""
+    th = float(turn_rad_s) * dt_s  # turn per step
+    step = float(speed_m_s) * dt_s
+    m = np.arange(H)
+    j = np.arange(1, H)
+    x_min = np.concatenate([[0.0], np.cumsum(np.cos(np.minimum(j * th, np.pi)))]) * step
+    y_max = np.concatenate([[0.0], np.cumsum(np.sin(np.minimum(j * th, np.pi / 2)))]) * step
+    if th > 0:
+        r_in = step * np.abs(np.sin(np.minimum(m, np.pi / th) * th / 2)) / np.sin(min(th, np.pi) / 2)
+    else:
+        r_in = m * step
+    return {"x_min": x_min, "y_max": y_max, "r_in": np.minimum(r_in, m * step), "r_out": m * step,
+            "beta": np.minimum((m + 1) * th / 2, np.pi)}
+
+
+def kinematic_distance_m(nodes_p, uav_p, speed_m_s: float, turn_rad_s: float, dt_s: float = 0.1):
+    """Horizontal distance from each node to each UAV's kinematic set at each step (a lower bound
+    on its true horizontal distance when the forecast's step-1 position and heading are right), and
+    the step-1 vertical distance. nodes_p (B, N, 3), uav_p (B, L, H >= 2, 3). Returns
+    ((B, N, L, H), (B, N, L)) metres."""
+    u = np.asarray(uav_p, float)
+    w = np.asarray(nodes_p, float)
+    H = u.shape[2]
+    k = kinematic_sets(H, dt_s, speed_m_s, turn_rad_s)
+    p1 = u[:, :, 0]
+    hd = u[:, :, min(1, H - 1), :2] - p1[..., :2]
+    n = np.linalg.norm(hd, axis=-1, keepdims=True)
+    e = np.where(n > 1e-9, hd / np.maximum(n, 1e-12), [1.0, 0.0])  # a UAV forecast to stand still: any heading
+    q = w[:, :, None, :2] - p1[:, None, :, :2]  # (B, N, L, 2)
+    x = (q[..., 0] * e[:, None, :, 0] + q[..., 1] * e[:, None, :, 1])[..., None]
+    y = np.abs(q[..., 1] * e[:, None, :, 0] - q[..., 0] * e[:, None, :, 1])[..., None]
+    d_box = np.hypot(np.maximum(np.maximum(k["x_min"] - x, x - k["r_out"]), 0.0), np.maximum(y - k["y_max"], 0.0))
+    r, phi = np.hypot(x, y), np.arctan2(y, x)
+    rho = np.clip(r * np.cos(phi - k["beta"]), k["r_in"], k["r_out"])
+    d_edge = np.hypot(x - rho * np.cos(k["beta"]), y - rho * np.sin(k["beta"]))
+    d_sec = np.where(phi <= k["beta"], np.maximum(np.maximum(k["r_in"] - r, r - k["r_out"]), 0.0), d_edge)
+    dz = np.abs(w[:, :, None, 2] - p1[:, None, :, 2])
+    return np.maximum(d_box, d_sec), dz
+
+
 def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: float | None = None,
-                          vz_max_m_s: float = 0.0, dt_s: float = 0.1) -> np.ndarray:
+                          vz_max_m_s: float = 0.0, dt_s: float = 0.1, turn_rad_s: float | None = None,
+                          heading_rad: float = 0.0) -> np.ndarray:
     """Nearest worst-case distance from each node to the UAV cylinders.
 
     nodes_p: (N, 3) or (B, N, 3); uav_p: (L, H, 3) or (B, L, H, 3) ENU m; radius_h_m, radius_z_m:
@@ -52,6 +105,9 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
     farther than v·(k − 1)·dt (horizontally; vz_max_m_s vertically) from it at step k, so each
     UAV's distance is also bounded below by the distance to that grown step-1 cylinder, and the
     larger of the two lower bounds is used.
+
+    turn_rad_s (optional, with v_max_m_s): the kinematic set (`kinematic_distance_m`) grown by
+    r_h,1 + v·(k − 1)·dt·heading_rad is a third lower bound.
     """
     w = check_positions(nodes_p, "node positions")
     u = check_positions(uav_p, "UAV positions")
@@ -96,6 +152,12 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
                 dh = np.maximum(rho[..., :1] - rh2[b0:b1, None], 0.0)
                 dz = np.maximum(np.abs(diff[..., :1, 2]) - rz2[b0:b1, None], 0.0)
                 d2 = np.maximum(d2, dh * dh + dz * dz)
+            if reach and turn_rad_s is not None and H > 1:
+                dk, dzk = kinematic_distance_m(w[b0:b1, n0:n1], u[b0:b1], v_max_m_s, turn_rad_s, dt_s)
+                grow = rh[b0:b1, None, :, :1] + v_max_m_s * np.arange(H) * dt_s * heading_rad  # (b, 1, L, H)
+                dh = np.maximum(dk - grow, 0.0)
+                dz = np.maximum(dzk[..., None] - rz2[b0:b1, None], 0.0)
+                d2 = np.maximum(d2, dh * dh + dz * dz)
             out[b0:b1, n0:n1] = np.sqrt(np.min(d2, axis=2))
     return out[0] if single else out
 
@@ -121,6 +183,8 @@ class Margin:
     predictor: str = ""
     v_max_m_s: float | None = None
     vz_max_m_s: float = 0.0
+    turn_rad_s: float | None = None
+    heading_rad: float = 0.0
 
     def __post_init__(self) -> None:
         rh = np.asarray(self.radius_h_m, float).ravel()
@@ -131,6 +195,11 @@ class Margin:
             raise ValueError("margin radii must be finite and >= 0 metres")
         if not self.dt_s > 0:
             raise ValueError(f"dt_s must be > 0, got {self.dt_s}")
+        if self.turn_rad_s is not None and not (self.v_max_m_s is not None and np.isfinite(self.turn_rad_s)
+                                                and self.turn_rad_s >= 0 and np.isfinite(self.heading_rad)
+                                                and self.heading_rad >= 0):
+            raise ValueError(f"turn_rad_s needs v_max_m_s and must be >= 0 rad/s with heading_rad >= 0, got "
+                             f"{self.turn_rad_s}, {self.heading_rad} (v_max_m_s {self.v_max_m_s})")
         object.__setattr__(self, "radius_h_m", rh)
         object.__setattr__(self, "radius_z_m", rz)
 
@@ -150,14 +219,14 @@ class Margin:
                 "radius_z_m": np.round(self.radius_z_m, 4).tolist(), "alpha": self.alpha,
                 "target": self.target, "confidence": self.confidence, "quantile": self.quantile,
                 "n_runs": self.n_runs, "predictor": self.predictor, "v_max_m_s": self.v_max_m_s,
-                "vz_max_m_s": self.vz_max_m_s}
+                "vz_max_m_s": self.vz_max_m_s, "turn_rad_s": self.turn_rad_s, "heading_rad": self.heading_rad}
 
     @classmethod
     def from_json(cls, d: dict) -> Margin:
         return cls(float(d["dt_s"]), np.asarray(d["radius_h_m"], float), np.asarray(d["radius_z_m"], float),
                    float(d.get("alpha", 1.0)), d.get("target"), d.get("confidence"), d.get("quantile"),
                    int(d.get("n_runs", 0)), d.get("predictor", ""), d.get("v_max_m_s"),
-                   float(d.get("vz_max_m_s", 0.0)))
+                   float(d.get("vz_max_m_s", 0.0)), d.get("turn_rad_s"), float(d.get("heading_rad", 0.0)))
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
@@ -206,7 +275,8 @@ class AdaptiveAllocator:
         H = np.shape(pred_p)[-2]
         m = self._margin()
         rh, rz = self._radii(H, m.dt_s if dt_s is None else dt_s)
-        d = worst_case_distance_m(nodes_p, pred_p, rh, rz, m.v_max_m_s, m.vz_max_m_s, m.dt_s)
+        d = worst_case_distance_m(nodes_p, pred_p, rh, rz, m.v_max_m_s, m.vz_max_m_s, m.dt_s, m.turn_rad_s,
+                                  m.heading_rad)
         return power_from_distance_w(d, self.p_max_w, self.p_det_w, self.eta)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from covert.adaptive import AdaptiveAllocator, Margin, reach_m
+from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, reach_m
 from covert.detection import clopper_pearson_upper, grid_steps, power_fraction
 from covert.power import ETA, P_DET_W, P_MAX_W, min_distance_m, power_from_distance_w, safe_power_w
 from covert.types import check_positions
@@ -59,7 +59,8 @@ def _alpha_bound(rho, zz, a, b, d):
 
 def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: float = 0.1,
                p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
-               v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, chunk_runs: int = 64) -> np.ndarray:
+               v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, chunk_runs: int = 64,
+               turn_rad_s: float | None = None, heading_scale: float = 0.0) -> np.ndarray:
     """Per run: the smallest α at which no node is detected on the grid (exact). (B,)
 
     pred_p, true_p: (B, L, H, 3); nodes_p: (N, 3) or (B, N, 3); s_h, s_z: (H,) or (B, L, H) m.
@@ -67,7 +68,9 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
     distance (and the true safe power is under P_max), i.e. iff α < min_l α_l with α_l from
     `_alpha_bound`; the run's score is the largest such bound over nodes and grid steps. With a
     reach bound (v_max_m_s) a UAV's worst-case distance is the larger of two lower bounds, so
-    its α_l is the larger of the two α's.
+    its α_l is the larger of the two α's. With turn_rad_s too, the kinematic set
+    (covert.adaptive.kinematic_distance_m) grown by α·(s_h,1 + v·(k − 1)·dt·heading_scale) is a
+    third bound (the margin's heading_rad is α·heading_scale).
     """
     pred_p = check_positions(pred_p, "predicted positions")
     B, L, H, _ = pred_p.shape
@@ -94,6 +97,11 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
             z1 = np.maximum(np.abs(d1[..., 2]) - gz, 0.0)
             a1 = _alpha_bound(rho1, z1, sh_all[b0:b1, None, :, :1], sz_all[b0:b1, None, :, :1], dt)
             al = np.maximum(al, a1)
+            if turn_rad_s is not None and H > 1:
+                dk, dzk = kinematic_distance_m(nodes_p[b0:b1], pred_p[b0:b1], v_max_m_s, turn_rad_s, dt_s)
+                a_k = sh_all[b0:b1, None, :, :1] + v_max_m_s * (idx * dt_s) * heading_scale  # (b, 1, L, K)
+                zk = np.maximum(dzk[..., None] - gz, 0.0)
+                al = np.maximum(al, _alpha_bound(dk[..., idx], zk, a_k, sz_all[b0:b1, None, :, :1], dt))
         per_nk = np.where(capped[b0:b1], 0.0, al.min(axis=2))  # (b, N, K)
         out[b0:b1] = per_nk.max(axis=(1, 2))
     return out
@@ -147,36 +155,48 @@ class Calibrator:
 
     pred_p, true_p: (B, L, H, 3) forecast and true positions of validation runs; nodes_p:
     (B, N, 3). The runs are split in two: the first `select_frac` of them (set A) give, for each
-    candidate error quantile q, the per-step scales s_k and the choice of q (the shape whose
-    conformal margin at the target leaves A's nodes the most power); the rest (set B) only choose
-    α, with the Clopper-Pearson rule of `choose_alpha`. So the shape is chosen without looking at
-    the runs that certify P_det, and the bound on held-out P_det stays honest.
+    candidate shape (error quantile q, and with turn_rad_s the heading scale of the kinematic
+    bound), the per-step scales s_k and the choice of shape (the one whose conformal margin at the
+    target leaves A's nodes the most power); the rest (set B) only choose α, with the
+    Clopper-Pearson rule of `choose_alpha`. So the shape is chosen without looking at the runs
+    that certify P_det, and the bound on held-out P_det stays honest. Set B is scored only for
+    the shapes chosen (lazily).
     """
 
     def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99, 0.995, 1.0),
                  dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "", select_frac: float = 1 / 3,
                  p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
-                 v_max_m_s: float | None = None, vz_max_m_s: float = 0.0):
+                 v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, turn_rad_s: float | None = None,
+                 heading_scales=(0.05, 0.1, 0.2)):
         pred_p = check_positions(pred_p, "predicted positions")
         true_p = check_positions(true_p, "true positions")
         B = pred_p.shape[0]
         nodes_p = np.broadcast_to(np.asarray(nodes_p, float), (B,) + np.shape(nodes_p)[-2:])
         if not 0.0 < select_frac < 1.0:
             raise ValueError(f"select_frac must be in (0, 1), got {select_frac}")
+        if turn_rad_s is not None and v_max_m_s is None:
+            raise ValueError("turn_rad_s (the kinematic bound) needs v_max_m_s")
         nA = int(round(B * select_frac))
         if nA < 1 or B - nA < 1:
             raise ValueError(f"need at least 2 validation runs to split, got {B}")
         self.A, self.B = slice(0, nA), slice(nA, B)
-        self.pred_p, self.nodes_p = pred_p, nodes_p
+        self.pred_p, self.true_p, self.nodes_p = pred_p, true_p, nodes_p
         self.dt_s, self.grid_s, self.predictor = dt_s, grid_s, predictor
         self.power = (p_max_w, p_det_w, eta)
         self.reach = (v_max_m_s, vz_max_m_s)
+        self.turn_rad_s = turn_rad_s
         self.true_w = safe_power_w(nodes_p, true_p, *self.power)
-        self.shapes = {}
+        psis = (0.0,) if turn_rad_s is None else tuple(float(x) for x in heading_scales)
+        self.shapes: dict = {}  # (q, heading scale) -> (s_h, s_z, {split: scores})
         for q in quantiles:
             s_h, s_z = error_scales(pred_p[self.A], true_p[self.A], q)
-            scores = run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s, grid_s, *self.power, *self.reach)
-            self.shapes[q] = (s_h, s_z, scores)
+            for psi in psis:
+                self.shapes[(q, psi)] = (s_h, s_z, {"A": self._scores(self.A, s_h, s_z, psi)})
+        self._best: dict = {}
+
+    def _scores(self, sl: slice, s_h, s_z, psi: float) -> np.ndarray:
+        return run_scores(self.pred_p[sl], self.true_p[sl], self.nodes_p[sl], s_h, s_z, self.dt_s, self.grid_s,
+                          *self.power, *self.reach, turn_rad_s=self.turn_rad_s, heading_scale=psi)
 
     @property
     def n_select(self) -> int:
@@ -186,22 +206,30 @@ class Calibrator:
     def n_certify(self) -> int:
         return self.B.stop - self.B.start
 
-    def margin_for(self, q: float, target: float, confidence: float | None = 0.95, split: str = "B") -> Margin:
-        """The margin of shape q with α chosen on set `split` ('A' or 'B')."""
-        s_h, s_z, scores = self.shapes[q]
+    def margin_for(self, shape, target: float, confidence: float | None = 0.95, split: str = "B") -> Margin:
+        """The margin of `shape` ((q, heading scale), or q alone) with α chosen on set `split` ('A' or 'B')."""
+        shape = shape if isinstance(shape, tuple) else next(k for k in self.shapes if k[0] == shape)
+        s_h, s_z, scores = self.shapes[shape]
         sl = self.A if split == "A" else self.B
-        a = choose_alpha(scores[sl], target, confidence)
-        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, q, len(scores[sl]), self.predictor,
-                      *self.reach)
+        if split not in scores:
+            scores[split] = self._scores(sl, s_h, s_z, shape[1])
+        a = choose_alpha(scores[split], target, confidence)
+        return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, shape[0], len(scores[split]),
+                      self.predictor, *self.reach, self.turn_rad_s, a * shape[1])
 
     def fraction(self, m: Margin, split: str = "A") -> float:
         sl = self.A if split == "A" else self.B
         tx = AdaptiveAllocator(m, *self.power).transmit_w(self.pred_p[sl], self.nodes_p[sl], self.dt_s)
         return float(power_fraction(tx, self.true_w[sl]).mean())
 
-    def best_quantile(self, target: float = 0.01) -> float:
+    def best_shape(self, target: float = 0.01) -> tuple:
         """The shape that, calibrated by plain conformal on set A, leaves A's nodes the most power."""
-        return max(self.shapes, key=lambda q: self.fraction(self.margin_for(q, target, None, "A"), "A"))
+        if target not in self._best:
+            self._best[target] = max(self.shapes, key=lambda k: self.fraction(self.margin_for(k, target, None, "A")))
+        return self._best[target]
+
+    def best_quantile(self, target: float = 0.01) -> float:
+        return float(self.best_shape(target)[0])
 
     def margin(self, target: float = 0.01, confidence: float | None = 0.95) -> Margin:
-        return self.margin_for(self.best_quantile(target), target, confidence, "B")
+        return self.margin_for(self.best_shape(target), target, confidence, "B")

@@ -110,7 +110,7 @@ class OnlineMargin:
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.03, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
-                 p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+                 jump: float = 0.0, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -121,7 +121,8 @@ class OnlineMargin:
                   (0 < q < 1, f"quantile must be in (0, 1), got {q}"),
                   (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}"),
                   (0 < bias_ewma <= 1, f"bias_ewma must be in (0, 1], got {bias_ewma}"),
-                  (count in ("issued", "current"), f"count must be 'issued' or 'current', got {count!r}")]
+                  (count in ("issued", "current"), f"count must be 'issued' or 'current', got {count!r}"),
+                  (np.isfinite(jump) and jump >= 0, f"jump must be >= 0 (0: off), got {jump}")]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -141,6 +142,7 @@ class OnlineMargin:
         self._bias: dict[int, np.ndarray] = {}
         self.bias_ewma = float(bias_ewma)
         self.count = count
+        self.jump = float(jump)
 
     @property
     def alpha(self) -> float:
@@ -209,10 +211,13 @@ class OnlineMargin:
             self.s_z[ks] = np.maximum(0.01, self.s_z[ks] * np.exp(self.lr_shape * (over_z - (1 - self.q))))
         return scores
 
-    def _update(self, err: bool) -> None:
+    def _update(self, err: bool, score: float = 0.0) -> None:
         self.scored += 1
         self.missed += int(err)
-        self.log_alpha = float(np.clip(self.log_alpha + self.lr * (float(err) - self.target), *self.log_range))
+        la = self.log_alpha + self.lr * (float(err) - self.target)
+        if err and self.jump > 0 and score > 0:  # jump at once to what the missed plan needed, and a bit more
+            la = max(la, float(np.log(score * (1.0 + self.jump))))
+        self.log_alpha = float(np.clip(la, *self.log_range))
 
     def _truth(self, fresh: dict, reported: dict) -> dict:
         """Where each UAV is now: its fresh track corrected by the running mean of (report −
@@ -259,7 +264,7 @@ class OnlineMargin:
         keep = []
         for p in sorted(self.pending, key=lambda x: x.t_ns):
             if p.score > (p.alpha if self.count == "issued" else self.alpha):  # known detected now
-                self._update(True)
+                self._update(True, p.score)
                 continue
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
                 if p.done:  # came due in full without a detection
@@ -288,12 +293,14 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
     target: float | None = None
     lr: float = 0.03
     lr_shape: float = 0.02
+    jump: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.online is None:
             object.__setattr__(self, "online", OnlineMargin(self._margin(), self.target, self.lr, self.lr_shape,
-                                                            p_max_w=self.p_max_w, p_det_w=self.p_det_w, eta=self.eta))
+                                                            jump=self.jump, p_max_w=self.p_max_w,
+                                                            p_det_w=self.p_det_w, eta=self.eta))
 
     @classmethod
     def from_file(cls, path, **kw) -> OnlineAdaptiveAllocator:

@@ -42,6 +42,8 @@ L_SWEEP = (2, 3, 4, 5, 6, 7)
 V_SWEEP = (10.0, 20.0, 30.0)
 LAMBDA_SWEEP = (0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 TARGET_SWEEP = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+KIN_QUANTILES = (0.97, 0.99, 1.0)  # the adaptive margins' shapes with the kinematic bound: error quantile q
+KIN_HEADING_SCALES = (0.05, 0.1, 0.2)  # ... and its heading error per unit α (rad), chosen on validation set A
 VAL_SKIP = 10_000  # calibration skips the first validation seeds, which the predictors' training used
 _NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
 
@@ -64,6 +66,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--target", type=float, default=0.01, help="the adaptive allocator's P_det target")
     parser.add_argument("--confidence", type=float, default=0.95,
                         help="confidence of the calibration's P_det bound (0 = plain conformal)")
+    parser.add_argument("--no-kinematic", action="store_true",
+                        help="adaptive margins without the kinematic bound (speed V_max, turn rate θ_max/Δt)")
     parser.add_argument("--fig6b-runs", type=int, default=400, help="held-out runs per (L, V_max) cell of Fig. 6b")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_sweep_arguments(parser)
@@ -144,11 +148,14 @@ def headline_one(setup: dict, tn, vn, true_t, true_v, val_true_p, net_cfg, name:
     entries["fixed_calibrated"] = {"lambda": lam_c, "target": target, **metrics(true_t, lam_c * hat_t, tn, net_cfg)}
     cals = {}
     for key, vmax in (("adaptive", setup["v_max_m_s"]), ("adaptive_margin_only", None)):
-        cal = cals[key] = Calibrator(pv, val_true_p, vn, predictor=name, v_max_m_s=vmax, vz_max_m_s=0.0)
+        kin = {} if vmax is None or setup.get("turn_rad_s") is None else {
+            "turn_rad_s": setup["turn_rad_s"], "quantiles": KIN_QUANTILES, "heading_scales": KIN_HEADING_SCALES}
+        cal = cals[key] = Calibrator(pv, val_true_p, vn, predictor=name, v_max_m_s=vmax, vz_max_m_s=0.0, **kin)
         margin = margins["" if key == "adaptive" else "_margin_only"] = cal.margin(target, conf)
         tx = AdaptiveAllocator(margin).transmit_w(pt, tn)
         entries[key] = {"target": target, "confidence": conf, "quantile": margin.quantile,
-                        "v_max_m_s": margin.v_max_m_s, "alpha": margin.alpha, "val_runs": margin.n_runs,
+                        "v_max_m_s": margin.v_max_m_s, "turn_rad_s": margin.turn_rad_s,
+                        "heading_rad": margin.heading_rad, "alpha": margin.alpha, "val_runs": margin.n_runs,
                         "radius_h_m_at_1s_5s_10s": [float(margin.radius_h_m[k]) for k in (9, 49, 99)],
                         **metrics(true_t, tx, tn, net_cfg)}
     for key in ("fixed", "fixed_calibrated", "adaptive", "adaptive_margin_only"):
@@ -167,14 +174,17 @@ def headline_one(setup: dict, tn, vn, true_t, true_v, val_true_p, net_cfg, name:
 
 
 def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: bool,
-                 v_max_m_s: float | None = None, engine: Engine | None = None) -> tuple[dict, list, list]:
+                 v_max_m_s: float | None = None, engine: Engine | None = None,
+                 turn_rad_s: float | None = None) -> tuple[dict, list, list]:
     """Fixed λ, calibrated fixed λ and the adaptive allocator at N = 25 for every predictor;
     the frontier rows for FRONTIER_PREDICTORS. Returns (summary, headline rows, frontier rows).
     v_max_m_s: the swarm's top speed, the adaptive margins' reach bound (Algorithm 1 never
-    changes altitude, so the vertical reach is 0). One engine task per predictor (headline_one),
+    changes altitude, so the vertical reach is 0); turn_rad_s: its top turn rate, the kinematic
+    bound of the adaptive margins (covert.adaptive; None: none). One engine task per predictor (headline_one),
     merged in the order of `preds`."""
     setup = {"lam": check_lambda(args.lambda_), "conf": args.confidence if args.confidence > 0 else None,
-             "target": args.target, "v_max_m_s": v_max_m_s}
+             "target": args.target, "v_max_m_s": v_max_m_s,
+             "turn_rad_s": None if getattr(args, "no_kinematic", False) else turn_rad_s}
     n = 25
     tn, vn = test.nodes_p[:, :n], val.nodes_p[:, :n]
     true_t, true_v = safe_power_w(tn, test.true_p), safe_power_w(vn, val.true_p)
@@ -396,7 +406,8 @@ def _run(args, eng: Engine) -> int:
     raw, missing = forecasts(names, [test, val], 4, 3, cfg)
     preds = {k: tuple(v) for k, v in raw.items()}
     net_cfg = network.NetworkConfig()
-    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s, engine=eng)
+    summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s, engine=eng,
+                                           turn_rad_s=cfg.theta_max_rad / cfg.dt_s)
     f5 = f6a = f6b = None
     if args.figures == "all":
         f5 = fig5_rows(test, preds, args.lambda_)
@@ -405,7 +416,7 @@ def _run(args, eng: Engine) -> int:
     files = write_plots(args.plots, rows, frontier, f5, f6a, f6b) if args.plots else []
     out = {"config": {"runs": args.runs, "val_runs": args.val_runs, "seed": args.seed, "sigma_m": args.sigma,
                       "n_uavs": 4, "dims": 3, "wrap_heading": True, "n_nodes": 25, "horizon_s": 10.0,
-                      "figures": args.figures, "tracker": test.es.tracker, "network": asdict(net_cfg),
+                      "figures": args.figures, "kinematic_bound": not args.no_kinematic, "tracker": test.es.tracker, "network": asdict(net_cfg),
                       "val_seed_skip": VAL_SKIP, **eng.config(), "seconds": round(time.time() - t0, 1)},
            **summary, "ratios": ratios(summary["fixed"]), "missing": missing,
            "figures": {"fig5": f5, "fig6a": f6a, "fig6b": f6b}, "plots": files}

@@ -7,7 +7,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from covert.adaptive import AdaptiveAllocator, Margin, worst_case_distance_m
+from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, worst_case_distance_m
 from covert.calibration import Calibrator, allowed_detections, calibrate, choose_alpha, run_scores
 from covert.detection import detected, detected_run, pdet, power_fraction
 from covert.power import FixedLambdaAllocator, min_distance_m, safe_power_w
@@ -84,16 +84,40 @@ def test_choose_alpha_counts():
     assert np.sum(scores[:50] > choose_alpha(scores[:50], 0.01, 0.95)) == 0
 
 
-@pytest.mark.parametrize("v_max", [None, 20.0])
-def test_run_scores_are_the_detection_boundary(rng, v_max):
+def test_kinematic_set_holds_the_swarms_true_paths(rng):
+    """Algorithm 1's swarm (20 m/s, at most θ_max per step, altitude held), forecast = truth: every
+    UAV's true horizontal distance to every node is at least its distance to the kinematic set, the
+    set is tighter than the reach ball, and a margin with it never detects a node on the true paths."""
+    from link.swarm import SwarmConfig, init_state, rollout
+
+    cfg = SwarmConfig(n_uavs=4, dims=3)
+    p, _ = rollout(cfg, init_state(cfg, np.arange(30) + 77), 300, include_start=False)
+    true = np.swapaxes(p[:, 200:300], 1, 2)  # (30, 4, 100, 3), 20 s into each run: turns and avoidance
+    nodes = np.concatenate([rng.uniform(0, 500, (30, 25, 2)), np.zeros((30, 25, 1))], -1)
+    dk, dz = kinematic_distance_m(nodes, true, 20.0, cfg.theta_max_rad / cfg.dt_s, cfg.dt_s)
+    d_h = np.hypot(*(true[:, None, :, :, :2] - nodes[:, :, None, None, :2]).transpose(4, 0, 1, 2, 3))
+    assert np.all(dk <= d_h + 1e-6)
+    ball = np.maximum(d_h[..., :1] - 20.0 * np.arange(100) * 0.1, 0.0)
+    assert np.all(dk >= ball - 1e-6) and dk[..., 50:].mean() > 1.3 * ball[..., 50:].mean()
+    m = Margin(0.1, np.full(100, 0.01), np.full(100, 0.01), v_max_m_s=20.0, turn_rad_s=cfg.theta_max_rad / cfg.dt_s)
+    kin = AdaptiveAllocator(m).transmit_w(true, nodes)
+    assert not detected(safe_power_w(nodes, true) * (1 + 1e-9), kin).any()
+    assert Margin.from_json(json.loads(json.dumps(m.to_json()))).turn_rad_s == m.turn_rad_s
+    with pytest.raises(ValueError, match="turn_rad_s"):
+        Margin(0.1, np.ones(3), np.ones(3), turn_rad_s=0.3)  # no speed to go with the turn rate
+
+
+@pytest.mark.parametrize("v_max,turn", [(None, None), (20.0, None), (20.0, np.pi / 10)])
+def test_run_scores_are_the_detection_boundary(rng, v_max, turn):
     nodes, true = scene(rng, B=40)
     pred = true + rng.normal(0, 15, true.shape) * np.array([1, 1, 0.2])
     s_h, s_z = np.full(20, 10.0), np.full(20, 2.0)
-    sc = run_scores(pred, true, nodes, s_h, s_z, v_max_m_s=v_max)
+    sc = run_scores(pred, true, nodes, s_h, s_z, v_max_m_s=v_max, turn_rad_s=turn, heading_scale=0.1)
     true_w = safe_power_w(nodes, true)
     for f, expect in ((1.001, False), (0.99, True)):
         a = sc * f
-        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z, v_max_m_s=v_max))
+        tx = np.stack([AdaptiveAllocator(Margin(0.1, a[b] * s_h, a[b] * s_z, v_max_m_s=v_max, turn_rad_s=turn,
+                                                heading_rad=0.0 if turn is None else 0.1 * a[b]))
                        .transmit_w(pred[b], nodes[b]) for b in range(40)])
         got = detected_run(true_w, tx, grid_s=0.1)
         np.testing.assert_array_equal(got[sc > 0], expect)
