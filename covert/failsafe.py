@@ -37,6 +37,7 @@ forgotten); `stats` counts ticks per mode and the UAVs forgotten. The loop puts 
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -149,9 +150,14 @@ class FailSafeAllocator:
             uav = int(tr.uav)
             p = np.asarray(tr.p_enu_m, float).reshape(3)
             v = float(np.linalg.norm(np.asarray(tr.v_enu_m_s, float)))
-            cov = np.asarray(getattr(tr, "cov", np.zeros((6, 6))), float)
-            sigma = float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))) if cov.shape[-1] >= 3 else 0.0
-            if not (np.all(np.isfinite(p)) and np.isfinite(v) and np.isfinite(sigma)):
+            cov = getattr(tr, "cov", None)
+            cov = None if cov is None else np.asarray(cov, float)
+            sigma = 0.0
+            if cov is not None and cov.shape[-1] >= 3:  # sqrt of the trace of the position block
+                sigma = math.sqrt(max(float(cov[0, 0]) + float(cov[1, 1]) + float(cov[2, 2]), 0.0))
+            x, y, z = p.tolist()
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(v)
+                    and math.isfinite(sigma)):
                 continue  # a diverged track is not a fresh position
             prev = self.seen.get(uav)
             self.seen[uav] = _Seen(p.copy(), int(t_ns), sigma, max(v, prev.v_seen_m_s if prev else 0.0))

@@ -54,6 +54,19 @@ class TrackSet:
     schema_name = "covert.Tracks"
     json_schema = TRACKS_SCHEMA
 
+    def __reduce__(self):
+        """Pickled as a few stacked arrays rather than three small arrays per track (a pipelined
+        replay sends every tick's tracks between processes: covert.cu.driver); the same values
+        come back. Tracks of another shape or type pickle as they are."""
+        tr = self.tracks
+        if tr and all(type(t) is Track and _is_f64(t.p_enu_m, (3,)) and _is_f64(t.v_enu_m_s, (3,))
+                      and _is_f64(t.cov, (6, 6)) for t in tr):
+            return (_trackset_from_arrays, (
+                self.t_ns, [t.uav for t in tr], [t.t_ns for t in tr], np.stack([t.p_enu_m for t in tr]),
+                np.stack([t.v_enu_m_s for t in tr]), np.stack([t.cov for t in tr]), [t.age_s for t in tr],
+                [t.status for t in tr], [t.last_update_ns for t in tr]))
+        return (TrackSet, (self.t_ns, self.tracks))
+
     @property
     def uavs(self) -> list[int]:
         return [t.uav for t in self.tracks]
@@ -99,3 +112,14 @@ class TrackSet:
                 for t in d["tracks"]
             ),
         )
+
+
+def _is_f64(a, shape) -> bool:
+    return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+
+
+def _trackset_from_arrays(t_ns, uav, t, p, v, cov, age, status, last) -> TrackSet:
+    """TrackSet.__reduce__'s inverse: each track gets its own position and velocity arrays and
+    its covariance as a view of the stacked covariances (as tracking.tracker makes them)."""
+    return TrackSet(t_ns, tuple(Track(u, tn, p[i].copy(), v[i].copy(), cov[i], a, st, lu)
+                                for i, (u, tn, a, st, lu) in enumerate(zip(uav, t, age, status, last))))

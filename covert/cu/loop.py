@@ -198,6 +198,7 @@ class CentralUnit:
         self.predictor_ticks: Counter = Counter()
         self._k = 0
         self._last_start: float | None = None
+        self._counter_names: dict[tuple[str, str], str] = {}
 
     @classmethod
     def from_config(cls, cfg: CUConfig, nodes: Nodes | GeoNodes | None = None,
@@ -276,11 +277,16 @@ class CentralUnit:
         lap("radar_ms")
         tracks = self.tracker.step(t_ns, observed)
         lap("track_ms")
-        counters = {f"decoder_{k_}": int(v) for k_, v in self.decoder.stats.items()}
-        for prefix, stage in (("radar", self.radar), ("tracker", self.tracker)):
+        names = self._counter_names  # "<stage>_<counter>", made once per counter (also one string
+        counters = {}                # object per name: a pipelined replay pickles them once per batch)
+        for prefix, stage in (("decoder", self.decoder), ("radar", self.radar), ("tracker", self.tracker)):
             st = getattr(stage, "stats", None)
             if isinstance(st, dict):
-                counters.update({f"{prefix}_{k_}": int(v) for k_, v in st.items()})
+                for k_, v in st.items():
+                    name = names.get((prefix, k_))
+                    if name is None:
+                        name = names[(prefix, k_)] = f"{prefix}_{k_}"
+                    counters[name] = int(v)
         dec = self.decoder
         return Tracked(int(t_ns), tuple(datagrams), tuple(truth), tuple(reports), tuple(observed), tracks, lat,
                        counters, time.perf_counter() - t_start, dec.origin, dec.origin_source,

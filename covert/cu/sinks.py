@@ -71,8 +71,8 @@ def forecast_payload(fc) -> dict:
     """`/forecast` payload: `Forecast.to_json()` with the arrays left as numpy arrays (same values,
     rounded to 0.1 mm), so neither the recorder nor the live summary converts 3·L·H floats."""
     d = {"t_ns": int(fc.t_ns), "predictor": fc.predictor, "dt_s": float(fc.dt_s), "uav": [int(u) for u in fc.uav],
-         "p_enu_m": np.round(np.asarray(fc.p_enu_m, float), 4),
-         "spread_m": None if fc.spread_m is None else np.round(np.asarray(fc.spread_m, float), 4)}
+         "p_enu_m": np.round(np.ascontiguousarray(fc.p_enu_m, float), 4),  # (orjson serialises C order only)
+         "spread_m": None if fc.spread_m is None else np.round(np.ascontiguousarray(fc.spread_m, float), 4)}
     if getattr(fc, "served", None) is not None:  # a guarded forecast: which candidate served each UAV
         d["served"] = list(fc.served)
     return d

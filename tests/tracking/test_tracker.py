@@ -205,3 +205,28 @@ def test_only_identified_tracks_form_the_swarm(scene_small):
     members = {u: bool(tr.bank.member[r.slot]) for u, r in tr.tracks.items()}
     assert all(m == (u > 0) for u, m in members.items())
     assert int(tr.bank.member.sum()) == 2                     # UAVs 1 and 2
+
+
+def test_tracksets_pickle_to_the_same_tracks():
+    """A pipelined replay sends every tick's TrackSet between processes (TrackSet.__reduce__ packs
+    the tracks' arrays): the tracker's output comes back value for value, other tracks as they are."""
+    import pickle
+
+    from tracking.types import Track, TrackSet
+    tr = KalmanTracker(TrackerConfig(sigma_m=2.0))
+    sets = []
+    for k in range(30):
+        t = 10**9 + k * 10**8
+        z = np.array([[10.0 * u + 0.5 * k, 2.0 * u + 0.01 * k * k, 50.0] for u in (1, 2, 3)])
+        sets.append(tr.step(t + 10**6, truth_reports(t, z)))  # reports 1 ms before the tick: predicted
+    odd = TrackSet(5, (Track(7, 5, [1.0, 2.0, 3.0], (0.0, 0.0, 0.0), np.eye(6), 0.0),))  # lists stay lists
+    back = pickle.loads(pickle.dumps(sets + [odd]))
+    assert len(back) == len(sets) + 1 and len(back[-1].tracks) == 1 and back[-1].tracks[0].p_enu_m == [1.0, 2.0, 3.0]
+    assert sum(len(s.tracks) for s in sets) >= 60
+    for a, b in zip(sets, back):
+        assert a.t_ns == b.t_ns and [t.uav for t in a.tracks] == [t.uav for t in b.tracks]
+        for x, y in zip(a.tracks, b.tracks):
+            assert (x.t_ns, x.age_s, x.status, x.last_update_ns) == (y.t_ns, y.age_s, y.status, y.last_update_ns)
+            for f in ("p_enu_m", "v_enu_m_s", "cov"):
+                u, w = getattr(x, f), getattr(y, f)
+                assert u.dtype == w.dtype and u.shape == w.shape and u.tobytes() == w.tobytes()
