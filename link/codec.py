@@ -27,6 +27,7 @@ import numpy as np
 
 from link.geodesy import EnuFrame, Origin
 from link.mav import mavlink
+from link.signing import VERDICTS, SigningVerifier
 from link.types import PositionReport
 
 MSG_HEARTBEAT = 0
@@ -368,6 +369,17 @@ class Decoder:
     nothing for that sysid for `rebind_after_s` of feed time (default 10 s; None: never), the next
     sender takes the sysid over (`rebinds`, warned): a vehicle whose link came back on another port.
 
+    Signed telemetry (`require_signed(key)`, the CU's --vehicle-key): every frame the decoder
+    would use (any known message) must be MAVLink2-signed with that key, checked first, before
+    the sender binding (so an unsigned spoofer cannot bind a sysid either), with
+    `link.signing.SigningVerifier` (the ground node's verifier) timed by the frame's receive time:
+    a frame that is unsigned, wrongly signed, malformed, replayed (its signing timestamp not newer
+    than the last frame accepted on its stream), stale (a new stream's first frame older than
+    `new_stream_window_s`) or from the future (stamped more than `future_window_s` ahead) is
+    dropped and counted in `unauthentic` and `vehicle_<reason>`; the stream's timestamp moves
+    only for a frame the decoder goes on to accept (`vehicle_verified`), never for one the
+    sender binding quarantines.
+
     stats (a Counter): datagrams, bytes, frames (valid frames, any message), positions (position
     frames from the bound sender), heartbeats, other, rejected, rejected_bytes, unknown, signed
     (signed MAVLink2 frames; the signature is not verified here), sysid_collisions, quarantined,
@@ -400,6 +412,14 @@ class Decoder:
         self.gps_fix: dict[int, int] = {}  # sysid -> fix_type of its latest GPS_RAW_INT
         self.home: dict[int, tuple[float, float, float]] = {}  # sysid -> its latest HOME_POSITION
         self.discovered: dict[str, tuple[float, float, float]] = {}  # the first point of each origin source
+        self.verifier: SigningVerifier | None = None  # set by require_signed()
+
+    def require_signed(self, key: bytes, new_stream_window_s: float = 60.0, future_window_s: float = 10.0) -> None:
+        """Accept only frames MAVLink2-signed with `key` from now on (see the class docstring)."""
+        self.verifier = SigningVerifier(key, new_stream_window_s, future_window_s=future_window_s)
+        for k in ("unauthentic", "vehicle_verified", *(f"vehicle_{v}" for v in VERDICTS if v != "ok"),
+                  "vehicle_from_future"):
+            self.stats[k] += 0
 
     # -- origin ----------------------------------------------------------------------------
     def propose_origin(self, lat_deg: float, lon_deg: float, alt_m: float, source: str) -> bool:
@@ -492,11 +512,21 @@ class Decoder:
     def _message(self, data, i, flen, msgid, hlen, plen, version, t_ns, sender):
         sysid = data[i + 5] if version == 2 else data[i + 3]
         st = self.stats
+        token = None
+        if self.verifier is not None:  # authenticity before anything else, binding included
+            verdict, token = self.verifier.check(data[i:i + flen], now_s=t_ns * 1e-9)
+            if token is None:
+                st["unauthentic"] += 1
+                st[f"vehicle_{verdict}"] += 1
+                return None
         prev = self.owner.get(sysid, _NOBODY)
         if prev is _NOBODY:
             self.owner[sysid] = sender
         elif prev != sender and not self._other_sender(sysid, prev, sender, t_ns, msgid):
             return None
+        if token is not None:
+            self.verifier.commit(token)
+            st["vehicle_verified"] += 1
         self.owner_seen_ns[sysid] = t_ns
         p0 = i + hlen
         if msgid == MSG_GLOBAL_POSITION_INT:

@@ -120,12 +120,24 @@ def _udp_socket(rcvbuf: int = RCVBUF_BYTES, reuse_port: bool = False) -> socket.
     return s
 
 
+_STAMP_KEEPER: list[socket.socket] = []
+
+
 def enable_kernel_timestamps(s: socket.socket) -> bool:
-    """Ask the kernel to stamp each datagram on arrival (SO_TIMESTAMPNS); False where unsupported."""
+    """Ask the kernel to stamp each datagram on arrival (SO_TIMESTAMPNS); False where unsupported.
+
+    Linux switches arrival stamping on for the whole system when the first socket asks, from a
+    deferred work item, and off again when the last one closes: datagrams in between are stamped
+    when read instead. One idle socket kept open for the life of the process keeps it on, so a
+    receiver opened after another closed has no such gap."""
     if _SO_TIMESTAMPNS is None or not hasattr(s, "recvmsg") or not _ANC_BYTES:
         return False
     try:
         s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        if not _STAMP_KEEPER:
+            keeper = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            keeper.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            _STAMP_KEEPER.append(keeper)
     except OSError:
         return False
     return True
@@ -200,7 +212,9 @@ class MavlinkReceiver(_Handles):
     sender whose datagram begins with a CRC-valid frame of a known message gets its own socket,
     bound to the same address (SO_REUSEPORT) and connected to it, so its datagrams queue apart
     from the shared socket that a flood fills; at most `max_peers` (the longest idle, silent for
-    `peer_idle_s`, gives way; else `peers_full` is counted). A sender with its own queue whose
+    `peer_idle_s`, gives way; else `peers_full` is counted). For SETTLE_S after a sender gets its
+    queue, what it holds is held back, so that datagrams of that sender still on their way to the
+    shared queue when it was connected come out first: each sender's datagrams stay in order. A sender with its own queue whose
     datagrams the `admit` gate refuses (16 or more in one read: a flood) loses it for
     `peer_idle_s` (`peers_demoted`): its flood goes back to the shared queue. Every ready socket
     is read each call, max_batch datagrams in all (shared fairly, at least 16 each); one call's
@@ -214,6 +228,8 @@ class MavlinkReceiver(_Handles):
     datagram passes right after it is read, before it is copied out of the receive buffer or
     looked at; what it refuses is not returned (the gate counts it).
     """
+
+    SETTLE_S = 0.1
 
     def __init__(self, conn: str, max_batch: int = 4096, peer_sockets: bool = True, max_peers: int = 64,
                  peer_idle_s: float = 30.0):
@@ -232,6 +248,8 @@ class MavlinkReceiver(_Handles):
         self._peers: dict[tuple, socket.socket] = {}  # sender -> its own connected socket
         self._peer_seen: dict[tuple, float] = {}  # sender -> monotonic time of its last datagram
         self._banned: dict[tuple, float] = {}  # sender demoted for flooding -> monotonic time it may return
+        self._settle: dict[tuple, float] = {}  # newly promoted sender -> until when its own queue is held back
+        self._held: dict[tuple, list] = {}
         self._drops: dict[int, int] = {}  # fileno -> the kernel's drop count last read
         self._buf = bytearray(65536)
         self._view = memoryview(self._buf)
@@ -248,9 +266,11 @@ class MavlinkReceiver(_Handles):
 
     def _open(self, ep: Endpoint) -> None:
         if ep.kind in ("udpin", "udp"):
-            self._sock = _udp_socket(reuse_port=self.peer_sockets)
+            self._sock = _udp_socket()
             self.kernel_timestamps = enable_kernel_timestamps(self._sock)
             self._sock.bind((ep.host, ep.port))
+            if self.peer_sockets:  # after bind: a port-0 bind never lands on a port another socket shares
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             self.rcvbuf_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         elif ep.kind == "udpout":
             self._sock = _udp_socket()
@@ -291,11 +311,19 @@ class MavlinkReceiver(_Handles):
     def _recv_udp(self, timeout_s: float) -> list[Datagram]:
         out: list[Datagram] = []
         socks = [self._sock, *self._peers.values()]
-        r, _, _ = select.select(socks, [], [], max(0.0, timeout_s))
+        wait = max(0.0, timeout_s)
+        if self._settle:
+            wait = min(wait, max(0.0, min(self._settle.values()) - time.monotonic()))
+        r, _, _ = select.select(socks, [], [], wait)
         share = max(16, self.max_batch // max(1, len(r)))  # one call stays bounded however many are ready
         for s in r:  # the shared socket first: what it holds of a newly promoted sender is older
             self._drain(s, out, s is self._sock, share)
-        if len(r) > 1:
+        if self._settle:
+            now = time.monotonic()
+            for addr in [a for a, t in self._settle.items() if now >= t]:
+                del self._settle[addr]
+                out.extend(self._held.pop(addr, ()))
+        if len(r) > 1 or len(out) > 1:
             out.sort(key=lambda d: d.t_ns)
         return out
 
@@ -326,6 +354,9 @@ class MavlinkReceiver(_Handles):
                     refused += 1
                     continue
                 data = bytes(view[:n])
+                if not shared and addr in self._settle:
+                    self._held.setdefault(addr, []).append(Datagram(t_ns, data, addr))
+                    continue
                 out.append(Datagram(t_ns, data, addr))
                 if shared and self.peer_sockets and addr not in self._peers and starts_with_frame(data):
                     self._promote(addr)
@@ -374,11 +405,14 @@ class MavlinkReceiver(_Handles):
             return
         self._peers[addr] = p
         self._peer_seen[addr] = time.monotonic()
+        self._settle[addr] = time.monotonic() + self.SETTLE_S
         self.stats["peer_sockets"] += 1
 
     def _close_peer(self, addr: tuple) -> None:
         p = self._peers.pop(addr)
         self._peer_seen.pop(addr, None)
+        self._settle.pop(addr, None)
+        self._held.pop(addr, None)
         self._drops.pop(p.fileno(), None)
         p.close()
         self.stats["peers_closed"] += 1

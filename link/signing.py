@@ -40,6 +40,9 @@ REPLAYED = "replayed"
 STALE = "stale"
 MALFORMED = "malformed"
 VERDICTS = (OK, UNSIGNED, BAD_SIGNATURE, REPLAYED, STALE, MALFORMED)
+#: Only from a verifier given `future_window_s`: authentic, but stamped further ahead of the local
+#: clock than that (a sender whose clock jumped; accepting it would lock the stream out until then).
+FROM_FUTURE = "from_future"
 
 
 def signing_timestamp(unix_s: float) -> int:
@@ -76,6 +79,8 @@ def load_key_file(path: str | os.PathLike) -> bytes:
 
 #: The environment variable a passphrase may come from, keeping it out of the process list.
 PASSPHRASE_ENV = "COVERT_PASSPHRASE"
+#: The same for the passphrase of the vehicles' signed telemetry (`covert run --vehicle-passphrase`).
+VEHICLE_PASSPHRASE_ENV = "COVERT_VEHICLE_PASSPHRASE"
 
 
 def key_file_warning(path: str | os.PathLike) -> str | None:
@@ -141,6 +146,45 @@ def bump_timestamp(mav: mavlink.MAVLink, clock: Callable[[], float] = time.time)
     return mav.signing.timestamp
 
 
+def sign_frame(frame: bytes, key: bytes, timestamp: int, link_id: int = 0) -> bytes:
+    """An unsigned MAVLink2 frame (as `link.codec.encode_frame` makes it) signed with `key`: the
+    signed flag set, the CRC recomputed over the new header, the 13-byte block appended (what
+    pymavlink's encoder makes with the same key, link id and timestamp; tested equal)."""
+    frame = bytes(frame)
+    if len(frame) < 12 or frame[0] != mavlink.PROTOCOL_MARKER_V2 or len(frame) != 12 + frame[1]:
+        raise ValueError("sign_frame takes one unsigned MAVLink2 frame")
+    if frame[2] & ~IFLAG_SIGNED:
+        raise ValueError(f"unknown incompat flags 0x{frame[2]:02x}")
+    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    cls = mavlink.mavlink_map.get(msgid)
+    if cls is None:
+        raise ValueError(f"message id {msgid} is not in the MAVLink dialect")
+    if not 0 <= timestamp < 1 << 48:
+        raise ValueError(f"signing timestamp must fit 48 bits, got {timestamp}")
+    body = bytearray(frame[:-2])
+    body[2] |= IFLAG_SIGNED
+    crc = mavlink.x25crc(bytes(body[1:]))
+    crc.accumulate(bytes((cls.crc_extra,)))
+    signed = bytes(body) + crc.crc.to_bytes(2, "little") + bytes((link_id & 0xFF,)) + timestamp.to_bytes(6, "little")
+    return signed + hashlib.sha256(check_key(key) + signed).digest()[:6]
+
+
+class FrameSigner:
+    """Signs frames for one link with `key`: each gets a timestamp newer than the last and no
+    older than `clock()` (Unix s; a simulation passes its own clock so that a CU on the same
+    accelerated clock finds them fresh)."""
+
+    def __init__(self, key: bytes, link_id: int = 0, clock: Callable[[], float] = time.time):
+        self.key = check_key(key)
+        self.link_id = int(link_id) & 0xFF
+        self.clock = clock
+        self.timestamp = 0
+
+    def sign(self, frame: bytes) -> bytes:
+        self.timestamp = max(self.timestamp + 1, signing_timestamp(self.clock()))
+        return sign_frame(frame, self.key, self.timestamp, self.link_id)
+
+
 def frame_signature_fields(frame: bytes) -> tuple[int, int, int, int] | None:
     """(sysid, compid, link_id, timestamp) of a signed MAVLink2 frame, or None if not signed."""
     if len(frame) < 12 + SIGNATURE_BLOCK_LEN or frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & IFLAG_SIGNED:
@@ -165,15 +209,23 @@ class SigningVerifier:
     - `replayed`: authentic, but its timestamp is not newer than the stream's last one;
     - `stale`: authentic, first frame of a stream, but older than `new_stream_window_s` before
       the local clock (a recorded frame replayed to a freshly started receiver);
+    - `from_future` (only with `future_window_s`): authentic, but stamped more than that ahead
+      of the local clock;
     - `ok`: authentic and fresh.
+    The local clock is `clock()` (Unix s), or the `now_s` given to `check` (a receiver that times
+    frames by their arrival, e.g. the CU on its source clock, so that a replay of its log decides
+    as the live run did).
     """
 
     def __init__(self, key: bytes, new_stream_window_s: float = 60.0,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, future_window_s: float | None = None):
         self._key = check_key(key)
         if not new_stream_window_s >= 0:
             raise ValueError(f"new_stream_window_s must be >= 0 s, got {new_stream_window_s}")
+        if future_window_s is not None and not future_window_s >= 0:
+            raise ValueError(f"future_window_s must be >= 0 s (or None), got {future_window_s}")
         self._window = int(new_stream_window_s * SIGNING_TICKS_PER_S)
+        self._future = None if future_window_s is None else int(future_window_s * SIGNING_TICKS_PER_S)
         self._clock = clock
         self.stream_timestamps: dict[tuple, int] = {}
         self.stats: Counter = Counter({v: 0 for v in VERDICTS})
@@ -183,15 +235,15 @@ class SigningVerifier:
         digest = hashlib.sha256(self._key + bytes(frame[:-6])).digest()[:6]
         return hmac.compare_digest(digest, bytes(frame[-6:]))
 
-    def verify(self, frame: bytes, scope: object = None) -> str:
-        verdict, token = self.check(frame, scope)
+    def verify(self, frame: bytes, scope: object = None, now_s: float | None = None) -> str:
+        verdict, token = self.check(frame, scope, now_s)
         if token is not None:
             self.commit(token)
         return verdict
 
-    def check(self, frame: bytes, scope: object = None) -> tuple[str, tuple | None]:
+    def check(self, frame: bytes, scope: object = None, now_s: float | None = None) -> tuple[str, tuple | None]:
         """(verdict, token): token is not None only for `ok`; pass it to `commit` to accept."""
-        verdict, token = self._check(bytes(frame), scope)
+        verdict, token = self._check(bytes(frame), scope, now_s)
         self.stats[verdict] += 1
         return verdict, token
 
@@ -206,7 +258,7 @@ class SigningVerifier:
         for stream in [s for s in self.stream_timestamps if len(s) == 4 and s[3] == scope]:
             del self.stream_timestamps[stream]
 
-    def _check(self, frame: bytes, scope: object) -> tuple[str, tuple | None]:
+    def _check(self, frame: bytes, scope: object, now_s: float | None) -> tuple[str, tuple | None]:
         if len(frame) < 3 or frame[0] != mavlink.PROTOCOL_MARKER_V2 or not frame[2] & IFLAG_SIGNED:
             return UNSIGNED, None
         if len(frame) != 10 + frame[1] + 2 + SIGNATURE_BLOCK_LEN:
@@ -220,9 +272,12 @@ class SigningVerifier:
         sysid, compid, link_id, ts = fields
         stream: tuple = (link_id, sysid, compid) if scope is None else (link_id, sysid, compid, scope)
         last = self.stream_timestamps.get(stream)
+        now = signing_timestamp(self._clock() if now_s is None else now_s)
+        if self._future is not None and ts > now + self._future:
+            return FROM_FUTURE, None
         if last is not None:
             if ts <= last:
                 return REPLAYED, None
-        elif ts + self._window < signing_timestamp(self._clock()):
+        elif ts + self._window < now:
             return STALE, None
         return OK, (stream, ts)

@@ -9,6 +9,10 @@ Rate and time step: the paper's model has Δt = 0.1 s and θ_max = π/100 per st
 turn rate of 18°/s. `rate_hz` sets Δt = 1/rate_hz and scales θ_max by Δt/0.1 s so the turn rate
 (and the turn radius, ≈ 64 m) stays the same at any rate (`config_for_rate`).
 
+Signed telemetry (`sign_key`): every frame MAVLink2-signed with that key (`link.signing.FrameSigner`,
+link id 0, timestamps on the simulation's clock: the start's Unix time plus simulated time, which
+is the clock of a CU run with the same --speedup), as ArduPilot signs its link.
+
 Truth side channel (simulation only): with `truth_out="HOST:PORT"`, one JSON UDP datagram per step
 {"t_s", "time_boot_ms", "uav", "p_enu_m" (L x 3), "v_enu_m_s" (L x 3), "sent"} after that step's
 frames, and a last one {"done": true, "sent": N}. "sent" counts every frame sent so far.
@@ -25,6 +29,7 @@ import numpy as np
 from link.codec import encode_global_position_int_batch, encode_heartbeat, encode_home_position
 from link.connection import MavlinkSender
 from link.geodesy import Origin, enu_to_geodetic
+from link.signing import FrameSigner
 from link.swarm import Swarm, SwarmConfig
 
 PAPER_DT_S = 0.1
@@ -56,7 +61,7 @@ def parse_host_port(text: str) -> tuple[str, int]:
 
 def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_hz: float = 10.0,
               duration_s: float = 60.0, speedup: float = 1.0, origin: Origin = Origin(),
-              truth_out: str | None = None, progress: bool = False) -> dict:
+              truth_out: str | None = None, progress: bool = False, sign_key: bytes | None = None) -> dict:
     """Fly the swarm for `duration_s` simulated seconds, sending MAVLink to `conn`.
 
     speedup: simulated seconds per wall second (1 = real time); 0 or inf = as fast as possible.
@@ -91,6 +96,13 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
         bar = tqdm(total=n_steps, unit="step", desc=f"sim {L} UAVs")
     tx = MavlinkSender(conn)
     t0 = time.monotonic()
+    unix0 = time.time()
+    sim_time = {"t_s": 0.0}
+    signer = FrameSigner(sign_key, clock=lambda: unix0 + sim_time["t_s"]) if sign_key is not None else None
+
+    def send(frame: bytes) -> None:
+        tx.send(signer.sign(frame) if signer is not None else frame)
+
     last_beat = -1
     try:
         for k in range(n_steps):
@@ -99,17 +111,18 @@ def run_swarm(conn: str, cfg: SwarmConfig = SwarmConfig(), seed: int = 0, rate_h
                 wait = t0 + t_s / speedup - time.monotonic()
                 if wait > 0:
                     time.sleep(wait)
+            sim_time["t_s"] = t_s
             boot_ms = int(round(t_s * 1000.0))
             if int(t_s) != last_beat:  # HEARTBEAT and HOME_POSITION once a simulated second, from every vehicle
                 last_beat = int(t_s)
                 for i, s in enumerate(sysids):
-                    tx.send(encode_heartbeat(s, seq=int(seq[i])))
-                    tx.send(encode_home_position(s, *home, seq=int(seq[i])))
+                    send(encode_heartbeat(s, seq=int(seq[i])))
+                    send(encode_home_position(s, *home, seq=int(seq[i])))
                 seq += 1
                 counts["heartbeats"] += L
                 counts["homes"] += L
             for f in encode_global_position_int_batch(sysids, boot_ms, swarm.p_m, swarm.v_m_s, origin, seq & 0xFF):
-                tx.send(f)
+                send(f)
             seq += 1
             counts["positions"] += L
             counts["steps"] += 1

@@ -46,7 +46,10 @@ class CUConfig:
     unreachable): "continue" (default: warn loudly, count) or "stop" (finish the log, exit 2).
     key: a signing key FILE (32 raw bytes or 64 hex digits; a missing file is an error, never a
     passphrase); passphrase: a signing passphrase (key = sha256, as MAVProxy); neither is written
-    into a log. Every field is checked for its type and range at construction (one-line ValueError).
+    into a log. vehicle_key / vehicle_passphrase: the same for signed telemetry: the CU accepts
+    only frames MAVLink2-signed with that key (link.codec.Decoder.require_signed); a log records
+    "<given>", so replaying it needs the key again (`vehicle_signing_key` says so).
+    Every field is checked for its type and range at construction (one-line ValueError).
     """
 
     rate_hz: float = 10.0
@@ -78,6 +81,8 @@ class CUConfig:
     publish: str | None = None
     key: str | None = None
     passphrase: str | None = None
+    vehicle_key: str | None = None
+    vehicle_passphrase: str | None = None
     on_sink_error: str = "stop"
     publish_on_error: str = "continue"
 
@@ -109,6 +114,8 @@ class CUConfig:
             (self.p_max_w > 0 and self.p_det_w > 0 and self.eta > 0,
              f"p_max_w, p_det_w and eta must be > 0, got {self.p_max_w}, {self.p_det_w}, {self.eta}"),
             (not (self.key and self.passphrase), "give a signing key file or a passphrase, not both"),
+            (not (self.vehicle_key and self.vehicle_passphrase),
+             "give a vehicle key file or a vehicle passphrase, not both"),
             (self.vmax_m_s > 0 and self.forget_s > 0, f"vmax and forget_s must be > 0, got {self.vmax_m_s}, "
                                                       f"{self.forget_s}"),
             (self.expect_uavs is None or self.expect_uavs >= 1, f"expect_uavs must be >= 1, got {self.expect_uavs}"),
@@ -153,9 +160,9 @@ class CUConfig:
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        for k in ("key", "passphrase"):
+        for k in ("key", "passphrase", "vehicle_key", "vehicle_passphrase"):
             if d.get(k):
-                d[k] = "<given>"  # never write a signing key or passphrase into a log
+                d[k] = GIVEN  # never write a signing key or passphrase into a log
         return d
 
     @classmethod
@@ -168,9 +175,11 @@ class CUConfig:
         d = dict(d)
         if "checkpoints" in d:
             d["checkpoints"] = tuple(str(c) for c in (d["checkpoints"] or ()))
-        for k in ("key", "passphrase"):
-            if d.get(k) == "<given>":
+        for k in ("key", "passphrase"):  # a replay publishes only with a key of its own
+            if d.get(k) == GIVEN:
                 d[k] = None
+        # vehicle_key / vehicle_passphrase keep GIVEN: a replay without the key must not accept
+        # what the live run verified (vehicle_signing_key refuses, in one line)
         return cls(**d)
 
     def with_(self, **kw) -> CUConfig:
@@ -188,6 +197,27 @@ class CUConfig:
         if self.passphrase:
             return key_from_passphrase(self.passphrase)
         return None
+
+
+    def vehicle_signing_key(self, warn=None) -> bytes | None:
+        """The 32-byte key telemetry must be signed with (--vehicle-key FILE or
+        --vehicle-passphrase), None when telemetry is not verified. A configuration read from a
+        log that was recorded with one ("<given>") is a one-line ValueError: give it again."""
+        if GIVEN in (self.vehicle_key, self.vehicle_passphrase):
+            raise ValueError("the log was recorded with signed telemetry (--vehicle-key): give the same "
+                             "--vehicle-key FILE or --vehicle-passphrase to replay it as it ran")
+        if self.vehicle_key:
+            key = load_key_file(self.vehicle_key)
+            w = key_file_warning(self.vehicle_key)
+            if w and warn is not None:
+                warn(f"covert: WARNING: {w}")
+            return key
+        if self.vehicle_passphrase:
+            return key_from_passphrase(self.vehicle_passphrase)
+        return None
+
+
+GIVEN = "<given>"  # what a log records for a key or passphrase
 
 
 def parse_origin(text) -> Origin | None:

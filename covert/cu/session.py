@@ -49,8 +49,8 @@ def make_nodes(cfg: CUConfig) -> Nodes | GeoNodes:
 
 def preflight(cfg: CUConfig, nodes: Nodes | GeoNodes, warn=None) -> None:
     """What must hold before any work starts (one-line ValueError / FileNotFoundError otherwise):
-    the predictor names, checkpoint and margin files; the signing key file exists and holds a
-    key (`warn(line)` if others can read it); with --publish, the destination is a connection
+    the predictor names, checkpoint and margin files; the signing key files (publishing,
+    --vehicle-key) exist and hold a key (`warn(line)` if others can read them); with --publish, the destination is a connection
     string and every node id fits a MAVLink sysid."""
     from predict import registry
     if cfg.predictor not in registry.NAMES:
@@ -70,6 +70,7 @@ def preflight(cfg: CUConfig, nodes: Nodes | GeoNodes, warn=None) -> None:
             raise ValueError(f"--margin {cfg.margin_file!r} is not a margin file (covert.adaptive.Margin JSON): "
                              f"{e}") from None
     cfg.signing_key(warn)
+    cfg.vehicle_signing_key(warn)
     if cfg.publish:
         check_connection_string(cfg.publish)
         try:
@@ -157,6 +158,9 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | GeoNodes | No
             stack.callback(source.close)
         cu = CentralUnit.from_config(cfg, nodes)
         stack.callback(cu.close)
+        vehicle_key = cfg.vehicle_signing_key()
+        if vehicle_key is not None:  # --vehicle-key: only frames signed with it are used
+            cu.decoder.require_signed(vehicle_key)
         sinks: list[Sink] = []
         if foxglove is not None:
             fox = FoxgloveSink(*foxglove)

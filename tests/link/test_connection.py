@@ -307,3 +307,19 @@ def test_a_max_rate_flood_from_another_sender_costs_a_vehicle_no_frame(origin, r
         assert not any(d.data == junk and d.sender in rx.peers for d in got)  # junk never got a queue
     else:
         assert len(kept) < len(frames[1:]) // 2
+
+
+def test_receivers_never_share_a_port_though_their_vehicles_get_sockets_on_it():
+    """SO_REUSEPORT is set after bind: 800 port-0 receivers get 800 ports (set before bind,
+    Linux hands out some ten of them twice), and a second receiver on a port in use is refused."""
+    rs = []
+    try:
+        for _ in range(800):  # under the usual 1 024 open files
+            rs.append(MavlinkReceiver("udpin:127.0.0.1:0"))
+        ports = [r.address[1] for r in rs]
+        assert len(set(ports)) == len(ports)
+        with pytest.raises(ValueError, match="Address already in use"):
+            MavlinkReceiver(f"udpin:127.0.0.1:{ports[0]}")
+    finally:
+        for r in rs:
+            r.close()

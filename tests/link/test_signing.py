@@ -117,3 +117,44 @@ def test_sender_timestamp_follows_wall_clock():
     t[0] -= 10.0  # clock steps back: never moves the timestamp backwards
     before = mav.signing.timestamp
     assert bump_timestamp(mav, lambda: t[0]) == before
+
+
+def test_sign_frame_is_what_pymavlink_signs_and_the_verifier_accepts():
+    """Our encoder's unsigned frame + sign_frame == pymavlink's signed frame, byte for byte."""
+    from link.codec import encode_heartbeat
+    from link.signing import sign_frame
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.link_id = KEY, True, 5
+    mav.signing.timestamp = ts = signing_timestamp(time.time())
+    ref = bytes(mavlink.MAVLink_heartbeat_message(1, 3, 81, 0, 4, 3).pack(mav))
+    mine = sign_frame(encode_heartbeat(3, 1, 1, 3, seq=0, base_mode=81, custom_mode=0, system_status=4), KEY, ts, 5)
+    assert mine == ref
+    assert SigningVerifier(KEY).verify(mine) == OK and SigningVerifier(OTHER).verify(mine) == BAD_SIGNATURE
+    with pytest.raises(ValueError, match="one unsigned MAVLink2 frame"):
+        sign_frame(mine, KEY, ts)
+
+
+def test_frame_signer_timestamps_follow_its_clock_and_only_increase():
+    from link.codec import encode_heartbeat
+    from link.signing import FrameSigner
+    t = {"now": 1_800_000_000.0}
+    signer = FrameSigner(KEY, clock=lambda: t["now"])
+    a, b = signer.sign(encode_heartbeat(1)), signer.sign(encode_heartbeat(1))
+    t["now"] += 5.0
+    c = signer.sign(encode_heartbeat(1))
+    ts = [frame_signature_fields(f)[3] for f in (a, b, c)]
+    assert ts[0] == signing_timestamp(1_800_000_000.0) and ts[1] == ts[0] + 1
+    assert ts[2] == signing_timestamp(1_800_000_005.0)
+    v = SigningVerifier(KEY, clock=lambda: t["now"])
+    assert [v.verify(f) for f in (a, b, c, b)] == [OK, OK, OK, REPLAYED]
+
+
+def test_future_window_rejects_and_moves_nothing():
+    from link.signing import FROM_FUTURE
+    now = time.time()
+    v = SigningVerifier(KEY, future_window_s=10.0, clock=lambda: now)
+    ahead = signed_mav(KEY, 1, 1, clock=lambda: now + 3600)
+    genuine = signed_mav(KEY, 1, 1, clock=lambda: now)
+    assert v.verify(heartbeat(ahead)) == FROM_FUTURE and v.stream_timestamps == {}
+    assert v.verify(heartbeat(genuine)) == OK
+    assert v.verify(heartbeat(ahead), now_s=now + 3600) == OK  # judged on the clock given

@@ -12,12 +12,12 @@ import sys
 import time
 from pathlib import Path
 
-from covert.cu.commands.run import add_key_arguments
+from covert.cu.commands.run import add_key_arguments, add_vehicle_key_arguments
 from covert.cu.config import CUConfig
 from covert.cu.session import default_log, preflight, run_session
 from covert.cu.sources import McapReplaySource
 from link.mcap_io import check_log_path, read_log, read_metadata
-from link.signing import PASSPHRASE_ENV
+from link.signing import PASSPHRASE_ENV, VEHICLE_PASSPHRASE_ENV
 
 NAME = "replay"
 BATCH_TICKS = 10  # ticks per forecast-model call (1 s of a 10 Hz log): see covert.cu.driver.run_loop
@@ -31,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lambda", dest="lambda_", type=float, default=None, help="another descaling factor")
     parser.add_argument("--publish", default=None, metavar="CONN", help="also publish the plans to udpout:HOST:PORT")
     add_key_arguments(parser)
+    add_vehicle_key_arguments(parser)  # a log recorded with --vehicle-key replays only with it
     parser.add_argument("--batch", type=int, default=BATCH_TICKS, metavar="TICKS",
                         help=f"ticks per forecast-model call, with the tracking in a second process (default "
                              f"{BATCH_TICKS}; 1: one process, tick by tick, as live)")
@@ -60,11 +61,14 @@ def load_run(path):
 
 
 def replay(path, out, predictor=None, lambda_=None, publish=None, plot=True, quiet=True, printer=print,
-           batch: int = BATCH_TICKS, key: str | None = None, passphrase: str | None = None, warn=None) -> dict:
+           batch: int = BATCH_TICKS, key: str | None = None, passphrase: str | None = None, warn=None,
+           vehicle_key: str | None = None, vehicle_passphrase: str | None = None) -> dict:
     """Re-run the recorded log `path` into `out`; `publish` with `key` (a file) or `passphrase` signs
     the plans (the recorded run's key is never in its log)."""
     cfg, nodes = load_run(path)
     over = {"publish": publish, "key": key, "passphrase": passphrase}
+    if vehicle_key or vehicle_passphrase:
+        over.update(vehicle_key=vehicle_key, vehicle_passphrase=vehicle_passphrase)
     if predictor:
         over["predictor"] = predictor
     if lambda_ is not None:
@@ -97,7 +101,9 @@ def run(args) -> int:
         passphrase = os.environ.get(PASSPHRASE_ENV) or None
     s = replay(args.log_in, out, args.predictor, args.lambda_, args.publish, plot=not args.no_plot, quiet=args.quiet,
                batch=args.batch, key=args.key, passphrase=passphrase,
-               warn=lambda line: print(line, file=sys.stderr, flush=True))
+               warn=lambda line: print(line, file=sys.stderr, flush=True), vehicle_key=args.vehicle_key,
+               vehicle_passphrase=args.vehicle_passphrase or (None if args.vehicle_key else
+                                                              os.environ.get(VEHICLE_PASSPHRASE_ENV) or None))
     if s.get("speed_x"):
         print(f"replayed {s['duration_s']:.1f} s of log in {s['wall_s']:.2f} s: {s['speed_x']:.0f}x real time")
     return 0

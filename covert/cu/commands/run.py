@@ -15,7 +15,7 @@ from pathlib import Path
 from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
 from covert.cu.session import default_log, make_nodes, preflight, run_session, sigterm_as_interrupt
 from link.mcap_io import check_log_path
-from link.signing import PASSPHRASE_ENV
+from link.signing import PASSPHRASE_ENV, VEHICLE_PASSPHRASE_ENV
 from link.sim import parse_host_port
 
 NAME = "run"
@@ -28,7 +28,8 @@ _FLAG_FIELDS = {
     "radar_seed": "radar_seed", "predictor": "predictor", "checkpoints": "checkpoints", "fallback_predictor": "fallback_predictor",
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
-    "passphrase": "passphrase", "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
+    "passphrase": "passphrase", "vehicle_key": "vehicle_key", "vehicle_passphrase": "vehicle_passphrase",
+    "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
     "expect_uavs": "expect_uavs",
     "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
@@ -108,9 +109,22 @@ def add_key_arguments(g) -> None:
                         "environment, which keeps it out of the process list")
 
 
+def add_vehicle_key_arguments(g) -> None:
+    """--vehicle-key FILE | --vehicle-passphrase P: accept only telemetry signed with that key."""
+    k = g.add_mutually_exclusive_group()
+    k.add_argument("--vehicle-key", default=None, metavar="FILE",
+                   help="accept only frames MAVLink2-signed with this key FILE (32 raw bytes or 64 hex digits; "
+                        "ArduPilot signs its link with it, `covert sim --key` too); unsigned, wrongly signed, "
+                        "replayed and stale frames are dropped and counted")
+    k.add_argument("--vehicle-passphrase", default=None, metavar="P",
+                   help=f"the same key from a passphrase (sha256, as MAVProxy's `signing setup P`); or set "
+                        f"{VEHICLE_PASSPHRASE_ENV} in the environment")
+
+
 def config_from_args(args, **override) -> CUConfig:
     """CUConfig from defaults, then `--config` TOML, then the flags given, then `override`; a
-    passphrase from $COVERT_PASSPHRASE when neither --key nor --passphrase (nor the TOML) gives one."""
+    passphrase from $COVERT_PASSPHRASE when neither --key nor --passphrase (nor the TOML) gives one;
+    for a command with --vehicle-key, likewise from $COVERT_VEHICLE_PASSPHRASE."""
     values: dict = {}
     if getattr(args, "config", None):
         values.update(load_toml(args.config))
@@ -126,6 +140,13 @@ def config_from_args(args, **override) -> CUConfig:
         values.pop("key", None)
     if not values.get("key") and not values.get("passphrase") and os.environ.get(PASSPHRASE_ENV):
         values["passphrase"] = os.environ[PASSPHRASE_ENV]
+    if getattr(args, "vehicle_key", None):
+        values.pop("vehicle_passphrase", None)
+    elif getattr(args, "vehicle_passphrase", None):
+        values.pop("vehicle_key", None)
+    if hasattr(args, "vehicle_key") and not values.get("vehicle_key") and not values.get("vehicle_passphrase") \
+            and os.environ.get(VEHICLE_PASSPHRASE_ENV):
+        values["vehicle_passphrase"] = os.environ[VEHICLE_PASSPHRASE_ENV]
     values.update(override)
     return CUConfig.from_dict(values)
 
@@ -151,6 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-in", default=None, metavar="HOST:PORT",
                         help="listen for the simulation's truth JSON (covert sim --truth-out) and record it on /truth")
     add_cu_arguments(parser)
+    add_vehicle_key_arguments(parser.add_argument_group("signed telemetry"))
 
 
 def run(args) -> int:
@@ -192,7 +214,8 @@ def run(args) -> int:
     source = file_source(args.source, cfg.rate_hz, args.duration) if from_file else make_source
     what = f"reading {args.source}" if from_file else f"waiting for MAVLink on {args.source}"
     print(f"covert run: {what}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, {len(nodes)} nodes, log {log}"
-          + (f", publishing to {cfg.publish}" if cfg.publish else ""), flush=True)
+          + (f", publishing to {cfg.publish}" if cfg.publish else "")
+          + (", only signed telemetry" if cfg.vehicle_key or cfg.vehicle_passphrase else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
     run_session(cfg, source, log, nodes=nodes, run_meta={"command": "run", "source": args.source},
                 plot=not args.no_plot, progress_total=total, quiet=args.quiet, title="covert run",

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 from link.connection import check_connection_string
 from link.geodesy import Origin
+from link.signing import VEHICLE_PASSPHRASE_ENV, key_file_warning, key_from_passphrase, load_key_file
 from link.sim import parse_host_port, run_swarm
 from link.swarm import SwarmConfig
 
@@ -97,14 +99,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="site origin, the south-west corner of the area (default ArduPilot SITL home); "
                              "write --origin=LAT,LON,ALT when LAT is negative")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    k = parser.add_mutually_exclusive_group()
+    k.add_argument("--key", default=None, metavar="FILE",
+                   help="MAVLink2-sign every frame with this key FILE (32 raw bytes or 64 hex digits), as "
+                        "ArduPilot signs its link; `covert run --vehicle-key FILE` then accepts only these")
+    k.add_argument("--passphrase", default=None, metavar="P",
+                   help=f"sign with the key sha256(P) (as MAVProxy); or set {VEHICLE_PASSPHRASE_ENV} in the environment")
+
+
+def signing_key(args) -> bytes | None:
+    """The key the simulated vehicles sign with: --key FILE, --passphrase, $COVERT_VEHICLE_PASSPHRASE, or None."""
+    if args.key:
+        key = load_key_file(args.key)
+        w = key_file_warning(args.key)
+        if w:
+            print(f"covert: WARNING: {w}", flush=True)
+        return key
+    phrase = args.passphrase or os.environ.get(VEHICLE_PASSPHRASE_ENV)
+    return key_from_passphrase(phrase) if phrase else None
 
 
 def run(args) -> int:
+    key = signing_key(args)  # a missing or malformed key file: one line, before anything is sent
     cfg = SwarmConfig(n_uavs=args.uavs, dims=args.dims, wrap_heading=not args.literal_heading)
     print(f"covert sim: {args.uavs} UAVs ({args.dims}D, seed {args.seed}) -> {args.out} at {args.rate:g} Hz "
-          f"for {args.duration:g} s, speedup {'max' if args.speedup == 0 else f'{args.speedup:g}'}", flush=True)
+          f"for {args.duration:g} s, speedup {'max' if args.speedup == 0 else f'{args.speedup:g}'}"
+          + (", every frame signed" if key is not None else ""), flush=True)
     c = run_swarm(args.out, cfg, seed=args.seed, rate_hz=args.rate, duration_s=args.duration, speedup=args.speedup,
-                  origin=args.origin, truth_out=args.truth_out, progress=args.progress)
+                  origin=args.origin, truth_out=args.truth_out, progress=args.progress, sign_key=key)
     print(f"covert sim: sent {c['frames']} frames ({c['positions']} GLOBAL_POSITION_INT, {c['heartbeats']} HEARTBEAT, "
           f"{c.get('homes', 0)} HOME_POSITION) "
           f"in {c['wall_s']:.2f} s wall, {c['dropped']} dropped", flush=True)
