@@ -3,9 +3,11 @@ by `covert train`) and forecast latency of one 10 s forecast (100 steps) from a 
 L = 4, 16, 64 UAVs. The any-L GKAE (`gkae`) and the guard (`guard`: gkae, ct, cv, hold scored per
 UAV) are the shipped ones at every L; the fixed-L learned models at L != 4 have no checkpoint:
 their latency is measured on a freshly initialised model of the same recipe and size (weights do
-not change the cost). --families adds the off-swarm table (predict.reproduce.families_table).
+not change the cost). The batched rows time the guard and gkae as a pipelined replay calls them
+(one model call per candidate for --batch ticks). --families adds the off-swarm table
+(predict.reproduce.families_table).
 
-    python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1]
+    python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1] [--batch 10]
                             [--families circles,figure_eights,waypoints,near_hover --family-runs 20]
 """
 from __future__ import annotations
@@ -56,11 +58,42 @@ def _predictor(name: str, L: int):
     return LearnedPredictor(name, build_model(kind, mcfg), norm, 3, L, 100, 0.1)
 
 
+def _batched_ms(pr, sets, batch: int) -> float:
+    """ms per tick of `window` for every tick and `forecast_windows` once per `batch` ticks."""
+    for ts in sets[:batch]:
+        pr.forecast(ts, 100, 0.1)
+    pr.reset()
+    dts = []
+    for i in range(0, len(sets) - batch + 1, batch):
+        t0 = time.perf_counter()
+        ws = [pr.window(ts, 100, 0.1) for ts in sets[i:i + batch]]
+        pr.forecast_windows(ws, 100, 0.1)
+        dts.append((time.perf_counter() - t0) / batch)
+    return 1e3 * statistics.median(dts)
+
+
+def _guard_scoring_ms(g, sets, L: int) -> float:
+    """ms per tick of the guard's `serve` alone, from its candidates' forecasts made beforehand."""
+    import numpy as np
+    made = []
+    for ts in sets:
+        fcs = [g.candidate(n, L).forecast(ts, 100, 0.1) for n in g.active(L)]
+        made.append((ts, np.stack([f.p_enu_m for f in fcs]), [f.spread_m for f in fcs]))
+    g.reset()
+    dts = []
+    for ts, P, spreads in made:
+        t0 = time.perf_counter()
+        g.serve(ts.t_ns, tuple(ts.uavs), ts.positions(), P, spreads, 0.1)
+        dts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(dts)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--uavs", default="4,16,64")
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=10, help="ticks per forecast_windows call in the batched rows")
     ap.add_argument("--families", default=None, help="comma list of link.families for the off-swarm table")
     ap.add_argument("--family-runs", type=int, default=20)
     ap.add_argument("--family-uavs", type=int, default=4)
@@ -96,6 +129,7 @@ def main() -> None:
                 continue
             for ts in sets[L][:10]:
                 pr.forecast(ts, 100, 0.1)
+            pr.reset()  # the measured stream starts afresh (its clock restarts)
             dts = []
             for ts in sets[L]:
                 t0 = time.perf_counter()
@@ -103,6 +137,20 @@ def main() -> None:
                 dts.append(time.perf_counter() - t0)
             row.append(1e3 * statistics.median(dts))
         print(f"{n:<16}" + "".join(f"{x:>10.3f}" for x in row))
+    print(f"\nAs a pipelined replay calls them (`window` per tick, `forecast_windows` per {args.batch} ticks): "
+          "ms per tick, median over batches")
+    for n in ("guard", "gkae"):
+        row = []
+        for L in Ls:
+            pr = _predictor(n, L)
+            if pr is None or not hasattr(pr, "forecast_windows"):
+                row.append(float("nan"))
+                continue
+            row.append(_batched_ms(pr, sets[L], args.batch))
+        print(f"{n + ' batched':<16}" + "".join(f"{x:>10.3f}" for x in row))
+    row = [_guard_scoring_ms(_predictor("guard", L), sets[L], L) for L in Ls]
+    print(f"{'guard scoring':<16}" + "".join(f"{x:>10.3f}" for x in row)
+          + "   (its own part: scoring, choice, mix, spread; the candidates' forecasts made beforehand)")
     if args.families:
         from predict.reproduce import families_table, print_families
         fams = [f.strip() for f in args.families.split(",") if f.strip()]
