@@ -39,6 +39,7 @@ class _SwarmSlots:
     def _init_swarm(self, cap: int) -> None:
         self.post_pv, self.post_C = np.zeros((cap, 6)), np.tile(np.eye(6), (cap, 1, 1))
         self.t_s, self.member = np.zeros(cap), np.zeros(cap, bool)
+        self._steer_cache: tuple | None = None  # (inputs' bytes, slots, phi_des, var_des) of the last steer_among
 
     def _grow_swarm(self, cap: int) -> None:
         old = len(self.t_s)
@@ -55,8 +56,26 @@ class _SwarmSlots:
         steered = self.member[slots] & (np.hypot(pv[:, 3], pv[:, 4]) >= self.cfg.steer_min_speed_m_s)
         if not steered.any():
             return None
+        return (*self._steer_among(slots), steered)
+
+    def _steer_among(self, slots):
+        """steering.steer_among for `slots`, remembered: a tick's output prediction and the next
+        tick's update of the same tracks steer from the same estimates (nothing changed them in
+        between), so the second is the first's result, row for row (each row's value depends on
+        that row and the swarm only). The key is the estimates' bytes, so any change is a miss."""
+        key = (self.member.tobytes(), self.post_pv.tobytes(), self.post_C.tobytes(), self.t_s.tobytes())
+        lst = slots.tolist()
+        c = self._steer_cache
+        if c is not None and c[0] == key and len(c[1]) == len(lst) and set(c[1]) == set(lst) \
+                and len(set(lst)) == len(lst):
+            if c[1] == lst:
+                return c[2], c[3]
+            where = {u: i for i, u in enumerate(c[1])}
+            idx = [where[u] for u in lst]
+            return c[2][idx], c[3][idx]
         phi, var = steering.steer_among(self.cfg, self.post_pv, self.post_C, self.t_s, self.member, slots)
-        return phi, var, steered
+        self._steer_cache = (key, lst, phi, var)
+        return phi, var
 
 
 class NumpyBank(_SwarmSlots):
