@@ -18,6 +18,13 @@ as on the reference, and holds at most (horizon + STALE_S) seconds of ticks what
 
 The forecast error is the paper's ε (predict.metrics): per step the mean over UAVs of the squared
 3D error, ε_mean its mean over the whole seconds of the horizon (Δt = 1..10 s at H = 100, dt 0.1 s).
+
+Who else could use it: anything that keeps forecasts or plans pending until later reports cover
+their horizon (the guard's per-UAV realised error, predict/guard.py; the online margin's pending
+plans, covert/online.py) can keep the reports in a `FixRef` (or frames in a `FrameRef`) and ask
+`at_many(uavs, times)` once per tick for every pending item's horizon, instead of scoring per
+report in Python. (~460 lines, over the ~400 guide: the two references and the queue that reads
+them belong together.)
 """
 from __future__ import annotations
 

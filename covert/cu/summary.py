@@ -28,6 +28,7 @@ A forecast or plan is scored once the reference has passed the end of its horizo
 seconds of a run are not scored (`*_ticks` say how many were; `unscored`: those the reference
 never covered). Memory is bounded (covert.cu.scoring): what waits to be scored advances on time
 as well as on the reference, and the plot's paths are thinned past `MAX_PATH_POINTS` per UAV.
+(~415 lines, a little over the ~400 guide: the figures and the table that prints them.)
 """
 from __future__ import annotations
 

@@ -123,3 +123,25 @@ def test_step_validates_nothing_it_need_not_and_keeps_shapes():
     assert r.pv.shape == (4, 6) and r.C.shape == (4, 6, 6) and r.accepted.all()
     assert s.n_updates.tolist() == [2, 2, cfg.init_reports + 1, cfg.init_reports + 1]
     assert np.all(np.linalg.eigvalsh(r.C) > 0)
+
+
+def test_remembered_steering_is_the_fresh_one_in_any_slot_order(circling):
+    """The bank remembers the last steering input (tracking.bank._SwarmSlots._steer_among): asked
+    again for the same tracks, in another order, it gives steering.steer_among's values row for
+    row; any change of an estimate is a fresh computation."""
+    from tracking import steering
+    p, v = circling
+    cfg = TrackerConfig()
+    bank = NumpyBank(cfg)
+    slots = np.array([bank.alloc(z, 0.0, swarm=True, v=v[0, i]) for i, z in enumerate(p[0])])
+    for k in range(1, 12):
+        bank.update(slots, p[k], np.full(4, 0.1), v[k])
+    fresh = steering.steer_among(cfg, bank.post_pv, bank.post_C, bank.t_s, bank.member, slots)
+    for order in (slots, slots[::-1], slots[[2, 0, 3, 1]]):
+        got = bank._steer_among(order)
+        idx = [list(slots).index(s) for s in order]
+        assert got[0].tobytes() == fresh[0][idx].tobytes() and got[1].tobytes() == fresh[1][idx].tobytes()
+    bank.update(slots[:1], p[12, :1], np.full(1, 0.1), v[12, :1])  # one estimate moves: not the old value
+    moved = steering.steer_among(cfg, bank.post_pv, bank.post_C, bank.t_s, bank.member, slots)
+    got = bank._steer_among(slots)
+    assert got[0].tobytes() == moved[0].tobytes() and not np.array_equal(moved[0], fresh[0])
