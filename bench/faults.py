@@ -2,6 +2,7 @@
 
     python bench/faults.py [--datagrams 100000] [--seed 2026] [--trials 5] [--skip-cu] [--skip-node]
                            [--skip-scenarios] [--skip-hostile] [--only-hostile]
+    python bench/faults.py --only-attacks [--quick | --attack-s 12] [--predictor guard]   # ~3 min
 
 Sections (each prints a table):
 1. Decoder fuzz: mutated and random datagrams (link.faults) with a valid marker frame after every
@@ -19,6 +20,13 @@ Sections (each prints a table):
    back 10 s, a signed level code 65 535, and bad `covert node` options; against a real
    `covert node` subprocess over UDP where the node's clock need not move, in process
    (GroundNode) where it must. `--only-hostile` runs just this section.
+8. Issue 13's attack table, each row against the live CU (`run_session` over a real UDP source,
+   the default predictor, 25 nodes, lambda 0.5, the MCAP log) while 4 honest UAVs fly circles at
+   10 Hz from their own process and the attacker sends from another: the tick gap p99 / max
+   (wall time between tick starts: receive, decode, track, forecast, allocate, publish and record
+   included; /cu/stats latency_ms.gap_ms), the honest frames recorded, the honest tracks' error
+   against their true circles, the log's size. `--only-attacks` runs just this section
+   (`--attack-s` seconds per row; `--quick`: 6 s).
 
 Longer than ~400 lines on purpose: a campaign read top to bottom, one function per row.
 """
@@ -467,6 +475,175 @@ def bad_node_options() -> list[tuple[str, int, str]]:
     return rows
 
 
+# ---------------------------------------------------------------------------------- 8. attacks
+
+ATTACKS = [  # (row, attacker kind, datagrams/s; 0 = as fast as it goes)
+    ("no attack", None, 0),
+    ("sysid collision: 2nd sender claims sysid 1, 3 km away, 50 Hz", "collide", 50),
+    ("spoofed sysid 2 from a 2nd sender, 10 Hz", "spoof", 10),
+    ("ghost sysid 9, 0.5 Hz", "ghost", 0.5),
+    ("64 KB datagrams packed with 1 600 valid frames, 200/s", "packed", 200),
+    ("64 KB random datagrams, full rate", "random64k", 0),
+    ("64 B junk, 10 k/s", "junk", 10_000),
+    ("64 B junk, 30 k/s", "junk", 30_000),
+    ("64 B junk, 60 k/s", "junk", 60_000),
+    ("64 B junk, maximum rate", "junk", 0),
+    ("`--publish tcpin:`, a subscriber that never reads", "stuck", 0),
+]
+HONEST_UAVS = 4
+
+
+def _honest_truth(i: int, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """UAV i (1..4): a circle about (250, 250) m of radius 60 + 30 i at 15 m/s, 50 m up."""
+    r = 60.0 + 30.0 * i
+    w, ph = 15.0 / r, i * np.pi / 2
+    a = w * t_s + ph
+    return (np.array([250 + r * np.cos(a), 250 + r * np.sin(a), 50.0]),
+            np.array([-r * w * np.sin(a), r * w * np.cos(a), 0.0]))
+
+
+def _honest(addr, seconds: float, t0, port, sent) -> None:
+    """Its own process: 4 UAVs at 10 Hz (GLOBAL_POSITION_INT, HEARTBEAT at 1 Hz) from one socket."""
+    from link.codec import encode_global_position_int, encode_heartbeat
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port.value = s.getsockname()[1]
+    t0.value = time.time()
+    k = 0
+    while k / 10.0 < seconds:
+        wait = t0.value + k / 10.0 - time.time()
+        if wait > 0:
+            time.sleep(wait)
+        t = time.time() - t0.value
+        for i in range(1, HONEST_UAVS + 1):
+            p, v = _honest_truth(i, t)
+            s.sendto(encode_global_position_int(i, int(t * 1000), p, v, Origin(), seq=k & 0xFF), addr)
+            if k % 10 == 0:
+                s.sendto(encode_heartbeat(i, seq=k & 0xFF), addr)
+            sent.value += 1 + (k % 10 == 0)
+        k += 1
+    s.close()
+
+
+def _attacker(kind: str, rate: float, addr, seconds: float, out) -> None:
+    """Its own process (no GIL shared with the CU): `rate` datagrams/s (0: as fast as it goes)."""
+    from link.codec import encode_global_position_int
+    rng = np.random.default_rng(7)
+    if kind == "collide":
+        data = [encode_global_position_int(1, 0, [3000.0, 0.0, 50.0], [0.0, 0, 0], Origin())]
+    elif kind == "spoof":
+        data = [encode_global_position_int(2, 0, [900.0, 900.0, 50.0], [0.0, 0, 0], Origin())]
+    elif kind == "ghost":
+        data = [encode_global_position_int(9, 0, [400.0, 100.0, 50.0], [0.0, 0, 0], Origin())]
+    elif kind == "packed":
+        data = [b"".join(encode_global_position_int(77, j, [100.0 + j % 50, 100.0, 50.0], [0.0, 0, 0], Origin(),
+                                                    seq=j & 0xFF) for j in range(1600))]
+    else:
+        data = [rng.integers(0, 256, 65000 if kind == "random64k" else 64).astype(np.uint8).tobytes()]
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    n, t0 = 0, time.monotonic()
+    while (el := time.monotonic() - t0) < seconds:
+        if rate and n >= rate * el:
+            time.sleep(min(0.002, 1.0 / rate))
+            continue
+        try:
+            s.sendto(data[0], addr)
+            n += 1
+        except OSError:
+            time.sleep(0.0005)
+    out.value = n
+    s.close()
+
+
+def attack_row(name: str, kind: str | None, rate: float, seconds: float, predictor: str, folder: str) -> dict:
+    import multiprocessing as mp
+
+    from covert.cu.config import CUConfig
+    from covert.cu.session import run_session
+    from covert.cu.sources import UdpMavlinkSource
+    from link.mcap_io import read_log
+
+    ctx = mp.get_context("fork")
+    t0, port, sent, att_n = ctx.Value("d", 0.0), ctx.Value("i", 0), ctx.Value("i", 0), ctx.Value("d", 0.0)
+    publish, stuck = None, None
+    if kind == "stuck":
+        publish = f"tcpin:127.0.0.1:{free_udp_port()}"
+    cfg = CUConfig(predictor=predictor, nodes_n=25, lambda_=0.5, origin=str(Origin()), publish=publish,
+                   passphrase="bench-cu" if publish else None)
+    log = os.path.join(folder, f"attack-{len(os.listdir(folder))}.mcap")
+    procs = []
+
+    def source():
+        nonlocal stuck
+        src = UdpMavlinkSource("udpin:127.0.0.1:0", 10.0, 1.0, duration_s=seconds, wait_first_s=20.0)
+        procs.append(ctx.Process(target=_honest, args=(src.address, seconds + 2.0, t0, port, sent)))
+        if kind not in (None, "stuck"):
+            procs.append(ctx.Process(target=_attacker, args=(kind, rate, src.address, seconds + 1.0, att_n)))
+        procs[0].start()
+        time.sleep(1.0)  # the honest UAVs are established before the attack begins
+        for p in procs[1:]:
+            p.start()
+        if publish:
+            stuck = socket.create_connection(("127.0.0.1", int(publish.rsplit(":", 1)[1])))
+        return src
+
+    lines: list[str] = []
+    try:
+        s = run_session(cfg, source, log, plot=False, quiet=True, out=lines.append, warn=lambda _line: None)
+    finally:
+        for p in procs:
+            p.join(seconds + 10)
+            if p.is_alive():
+                p.kill()
+        if stuck is not None:
+            stuck.close()
+    honest = ("127.0.0.1", port.value)
+    t_last = max(m.data["t_ns"] for m in read_log(log, topics=["/cu/stats"])) / 1e9
+    steps = int((t_last - 0.05 - t0.value) * 10.0) + 1  # the honest steps sent 50 ms or more before the last tick
+    due = sum(2 * HONEST_UAVS if k % 10 == 0 else HONEST_UAVS for k in range(max(0, steps)))
+    kept = sum(1 for m in read_log(log, topics=["/mavlink/in"])
+               if tuple(m.sender or ()) == honest and m.t_ns / 1e9 <= t0.value + (steps - 1) / 10.0 + 0.05)
+    errs = []
+    for m in read_log(log, topics=["/tracks"]):
+        t = m.data["t_ns"] / 1e9 - t0.value
+        for tr in m.data["tracks"]:
+            if 1 <= tr["uav"] <= HONEST_UAVS and t > 2.0:
+                p, _ = _honest_truth(tr["uav"], t)
+                errs.append(float(np.linalg.norm(np.array(tr["p_enu_m"]) - p)))
+    st = s.get("source_stats", {})
+    return {"row": name, "gap_p99_ms": s.get("tick_gap_p99_ms"), "gap_max_ms": s.get("tick_gap_max_ms"),
+            "ticks": s.get("ticks"), "honest_kept": f"{kept}/{due}",
+            "kernel_dropped": st.get("rx_kernel_dropped", 0), "junk_dropped": st.get("rx_junk_dropped", 0),
+            "err_p95_m": float(np.percentile(errs, 95)) if errs else float("nan"),
+            "uavs": s.get("uav_ids"), "log_MB": os.path.getsize(log) / 1e6, "attack_sent": int(att_n.value),
+            "dropped_at_input": st.get("input_oversize", 0) + st.get("input_rate_limited", 0),
+            "collisions": s.get("sysid_collisions"), "frames_out": s.get("frames_out")}
+
+
+def attacks(args) -> None:
+    secs = 6.0 if args.quick else args.attack_s
+    with tempfile.TemporaryDirectory(prefix="faults-attacks-") as d:
+        rows = [attack_row(n, k, r, secs, args.predictor, d)
+                for n, k, r in tqdm(ATTACKS, desc="attack rows", leave=False)]
+    print(f"\n8. issue 13's attacks against the live CU ({args.predictor}, 25 nodes, lambda 0.5, MCAP log; "
+          f"{HONEST_UAVS} honest UAVs at 10 Hz from their own process; {secs:g} s per row, the attack from "
+          "1 s in; goal: tick gap p99 < 150 ms)")
+    head = ("attack", "gap p99 ms", "gap max ms", "honest kept", "honest err p95 m", "UAVs tracked",
+            "attack datagrams", "limited", "junk dropped", "kernel dropped", "collisions", "log MB")
+    cells = [list(head)] + [[r["row"], f"{r['gap_p99_ms']:.0f}", f"{r['gap_max_ms']:.0f}", r["honest_kept"],
+                             f"{r['err_p95_m']:.1f}", str(r["uavs"]), str(r["attack_sent"]), str(r["dropped_at_input"]),
+                             str(r["junk_dropped"]), str(r["kernel_dropped"]), str(r["collisions"]),
+                             f"{r['log_MB']:.2f}"] for r in rows]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(head))]
+    for j, line in enumerate(cells):
+        print("  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(line, widths))))
+        if j == 0:
+            print("-" * (sum(widths) + 2 * len(widths)))
+    print("(honest kept: the honest sender's datagrams on /mavlink/in of those it sent up to the last tick; err: "
+          "the honest tracks' distance from their true circles after 2 s; limited: oversize or over a sender's "
+          "rate; junk dropped: beyond the junk budget; kernel dropped: the shared socket's overflow)")
+
+
 def hostile(args) -> None:
     h = stuck_subscriber(args.stuck_s)
     table(f"7a. `--publish tcpin:` with a subscriber that never reads (CU: cv, 25 nodes, {args.stuck_s:g} s "
@@ -562,11 +739,19 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario-s", type=float, default=15.0, help="simulated seconds per CU fault scenario")
     ap.add_argument("--skip-hostile", action="store_true", help="leave out section 7 (issue 13)")
     ap.add_argument("--only-hostile", action="store_true", help="run only section 7 (issue 13)")
+    ap.add_argument("--skip-attacks", action="store_true", help="leave out section 8 (issue 13's attack table)")
+    ap.add_argument("--only-attacks", action="store_true", help="run only section 8 (issue 13's attack table)")
+    ap.add_argument("--attack-s", type=float, default=12.0, help="seconds of live CU per attack row")
+    ap.add_argument("--quick", action="store_true", help="section 8 with 6 s per row")
+    ap.add_argument("--predictor", default="guard", help="the CU's predictor in section 8 (default: the CU's default)")
     ap.add_argument("--stuck-s", type=float, default=30.0, help="seconds of CU input with a stuck subscriber")
     ap.add_argument("--cli-stuck-s", type=float, default=80.0,
                     help="source seconds of `covert run` with a stuck subscriber (80: ~8 MB of plans, twice "
                          "what a blocking send wedged at on the machine measured)")
     args = ap.parse_args(argv)
+    if args.only_attacks:
+        attacks(args)
+        return 0
     if args.only_hostile:
         hostile(args)
         return 0
@@ -633,6 +818,8 @@ def main(argv=None) -> int:
         ])
     if not args.skip_hostile:
         hostile(args)
+    if not args.skip_attacks:
+        attacks(args)
     return 0
 
 

@@ -28,6 +28,7 @@ other's internals.
 """
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
@@ -101,6 +102,8 @@ _TIMESPEC = struct.Struct("@qq")
 # ancillary data of each datagram read (Linux SO_RXQ_OVFL = 40; unprivileged).
 _SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 _U32 = struct.Struct("@I")
+# recvmsg flag: return a datagram's real length even when the buffer was shorter (Linux, UDP)
+_MSG_TRUNC = getattr(socket, "MSG_TRUNC", 0) if sys.platform.startswith("linux") else 0
 _ANC_BYTES = (socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)) if hasattr(socket, "CMSG_SPACE") else 0
 # A socket per vehicle needs SO_REUSEPORT (same user only, so no other user can bind the port) and
 # a kernel that prefers a connected socket of a reuseport group for its peer (Linux >= 5.x).
@@ -218,7 +221,17 @@ class MavlinkReceiver(_Handles):
     datagrams the `admit` gate refuses (16 or more in one read: a flood) loses it for
     `peer_idle_s` (`peers_demoted`): its flood goes back to the shared queue. Every ready socket
     is read each call, max_batch datagrams in all (shared fairly, at least 16 each); one call's
-    datagrams are in arrival-time order.
+    datagrams are in arrival-time order. With per-sender queues the shared socket is read for at
+    most `shared_per_s` datagrams a second (a burst of a tenth of that); a flood beyond it is left
+    to the kernel, which drops it (`kernel_dropped`; `shared_paused` counts the calls that left the
+    shared socket out), so a flood costs the CU a bounded share of a core instead of all of its
+    idle time, and a vehicle with its own queue is read as before. A new sender's datagrams
+    reach the CU through the shared socket, so under a flood its first ones may be among those
+    dropped: it gets its queue with the first that is read. Of what the shared socket gives, a
+    datagram that does not begin with a valid frame (no MAVLink sender sends one) from a sender
+    without a queue passes only within `junk_per_s` a second over all such senders (a burst of a
+    second's worth; `junk_dropped` beyond it), after the `admit` gate counted it as passed: a junk
+    flood reaches the decoder and the log at that rate at most, whatever its sender budget.
     `rcvbuf_bytes`: the shared socket's receive buffer as the kernel granted it (Linux reports
     twice the usable size, capped by net.core.rmem_max; no privilege needed or used).
     `stats`: peer_sockets (opened), peers_closed, peers_full, kernel_dropped (datagrams the
@@ -226,13 +239,17 @@ class MavlinkReceiver(_Handles):
     count the kernel had when the latest datagram read was queued).
     `admit(t_ns, size, sender) -> bool`: an optional gate (a per-sender rate limit) each UDP
     datagram passes right after it is read, before it is copied out of the receive buffer or
-    looked at; what it refuses is not returned (the gate counts it).
+    looked at; what it refuses is not returned (the gate counts it). `read_cap`: with a gate, at
+    most this many bytes (+1) of a datagram are copied from the kernel (Linux MSG_TRUNC still
+    gives the gate its real size): a gate that refuses datagrams over the cap makes a flood of
+    64 KB datagrams cost a 2 KB copy each; one it admits anyway is dropped (`truncated`).
     """
 
     SETTLE_S = 0.1
 
     def __init__(self, conn: str, max_batch: int = 4096, peer_sockets: bool = True, max_peers: int = 64,
-                 peer_idle_s: float = 30.0):
+                 peer_idle_s: float = 30.0, shared_per_s: float | None = 20_000.0,
+                 junk_per_s: float | None = 500.0):
         self.endpoint = parse_connection_string(conn)
         self.max_batch = max_batch
         self.eof = False
@@ -254,7 +271,17 @@ class MavlinkReceiver(_Handles):
         self._buf = bytearray(65536)
         self._view = memoryview(self._buf)
         self.stats: Counter = Counter(peer_sockets=0, peers_closed=0, peers_full=0, peers_demoted=0,
-                                      kernel_dropped=0)
+                                      kernel_dropped=0, shared_paused=0, junk_dropped=0, truncated=0)
+        self.read_cap: int | None = None
+        for name, v in (("shared_per_s", shared_per_s), ("junk_per_s", junk_per_s)):
+            if v is not None and not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number > 0 (or None: no budget), got {v}")
+        self.shared_per_s = shared_per_s if self.peer_sockets else None
+        self.junk_per_s = junk_per_s if self.peer_sockets else None
+        self._junk = junk_per_s or 0.0
+        self._junk_at = time.monotonic()
+        self._tokens = (shared_per_s or 0.0) * 0.1
+        self._tokens_at = time.monotonic()
         self.rcvbuf_bytes: int | None = None
         self.admit: Callable[[int, int, Any], bool] | None = None
         try:
@@ -308,16 +335,51 @@ class MavlinkReceiver(_Handles):
             return self._recv_udp(timeout_s)
         return self._recv_tcp(timeout_s)
 
+    def _junk_ok(self) -> bool:
+        """Whether one more datagram that begins with no frame, from a sender without a queue of
+        its own, fits the junk budget (junk_per_s over all such senders, a burst of a second's)."""
+        if self.junk_per_s is None:
+            return True
+        now = time.monotonic()
+        self._junk = min(self.junk_per_s, self._junk + (now - self._junk_at) * self.junk_per_s)
+        self._junk_at = now
+        if self._junk < 1.0:
+            return False
+        self._junk -= 1.0
+        return True
+
+    def _shared_tokens(self) -> float:
+        """Datagrams the shared socket may still be read for now (its budget refills at shared_per_s)."""
+        if self.shared_per_s is None:
+            return float("inf")
+        now = time.monotonic()
+        self._tokens = min(self.shared_per_s * 0.1, self._tokens + (now - self._tokens_at) * self.shared_per_s)
+        self._tokens_at = now
+        return self._tokens
+
     def _recv_udp(self, timeout_s: float) -> list[Datagram]:
         out: list[Datagram] = []
-        socks = [self._sock, *self._peers.values()]
         wait = max(0.0, timeout_s)
+        tokens = self._shared_tokens()
+        if tokens >= 1.0:
+            socks = [self._sock, *self._peers.values()]
+        else:  # spent: leave the shared socket to the kernel (it drops, counted) until the budget refills
+            socks = list(self._peers.values())
+            wait = min(wait, (1.0 - tokens) / self.shared_per_s) if self.shared_per_s else wait
+            self.stats["shared_paused"] += 1
         if self._settle:
             wait = min(wait, max(0.0, min(self._settle.values()) - time.monotonic()))
-        r, _, _ = select.select(socks, [], [], wait)
+        if socks:
+            r, _, _ = select.select(socks, [], [], wait)
+        else:
+            time.sleep(wait)
+            r = []
         share = max(16, self.max_batch // max(1, len(r)))  # one call stays bounded however many are ready
         for s in r:  # the shared socket first: what it holds of a newly promoted sender is older
-            self._drain(s, out, s is self._sock, share)
+            if s is self._sock:
+                self._tokens -= self._drain(s, out, True, int(min(share, max(1.0, tokens))))
+            else:
+                self._drain(s, out, False, share)
         if self._settle:
             now = time.monotonic()
             for addr in [a for a, t in self._settle.items() if now >= t]:
@@ -327,10 +389,15 @@ class MavlinkReceiver(_Handles):
             out.sort(key=lambda d: d.t_ns)
         return out
 
-    def _drain(self, s: socket.socket, out: list, shared: bool, max_reads: int) -> None:
+    def _drain(self, s: socket.socket, out: list, shared: bool, max_reads: int) -> int:
+        """Read up to max_reads datagrams of `s` into `out`; returns how many were read."""
         s.setblocking(False)
         stamped = self.kernel_timestamps
         view, anc_bytes, admit = self._view, _ANC_BYTES, self.admit
+        cap = self.read_cap
+        trunc = 0
+        if cap is not None and _MSG_TRUNC and admit is not None:  # copy at most cap + 1 bytes, learn the real size
+            view, trunc = self._view[:cap + 1], _MSG_TRUNC
         n0 = len(out)
         drops = None
         reads = refused = 0
@@ -338,10 +405,10 @@ class MavlinkReceiver(_Handles):
             while reads < max_reads:
                 try:
                     if anc_bytes:
-                        n, anc, _flags, addr = s.recvmsg_into((view,), anc_bytes)
+                        n, anc, _flags, addr = s.recvmsg_into((view,), anc_bytes, trunc)
                         drops = _kernel_drops(anc) if anc else drops
                     else:
-                        n, addr = s.recvfrom_into(view)
+                        n, addr = s.recvfrom_into(view, 0, trunc)
                         anc = []
                 except (BlockingIOError, InterruptedError):
                     break
@@ -353,13 +420,20 @@ class MavlinkReceiver(_Handles):
                 if admit is not None and not admit(t_ns, n, addr):
                     refused += 1
                     continue
+                if n > len(view):  # admitted past read_cap: only part of it was copied, so none of it is used
+                    self.stats["truncated"] += 1
+                    continue
                 data = bytes(view[:n])
                 if not shared and addr in self._settle:
                     self._held.setdefault(addr, []).append(Datagram(t_ns, data, addr))
                     continue
+                if shared and self.peer_sockets and addr not in self._peers:
+                    if starts_with_frame(data):
+                        self._promote(addr)
+                    elif not self._junk_ok():
+                        self.stats["junk_dropped"] += 1
+                        continue
                 out.append(Datagram(t_ns, data, addr))
-                if shared and self.peer_sockets and addr not in self._peers and starts_with_frame(data):
-                    self._promote(addr)
         finally:
             s.setblocking(True)
         if not shared and refused >= 16:  # a flood from a sender with its own queue: back to the shared one
@@ -371,13 +445,14 @@ class MavlinkReceiver(_Handles):
                     self._banned = {a: t for a, t in self._banned.items() if t > now}
                 self._banned[addr] = now + self.peer_idle_s
                 self.stats["peers_demoted"] += 1
-                return
+                return reads
         if len(out) > n0 and not shared:
             self._peer_seen[out[-1].sender] = time.monotonic()
         if drops is not None:
             fd = s.fileno()
             self.stats["kernel_dropped"] += max(0, drops - self._drops.get(fd, 0))
             self._drops[fd] = drops
+        return reads
 
     def _promote(self, addr: tuple) -> None:
         """Give `addr` its own kernel queue: a socket on our address connected to it."""

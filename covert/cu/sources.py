@@ -256,6 +256,7 @@ class UdpMavlinkSource:
         self._udp = self.receiver.endpoint.kind in ("udpin", "udp", "udpout")
         if self._udp:  # the limit is applied as each datagram is read, before it is even copied
             self.receiver.admit = self._gate
+            self.receiver.read_cap = self.limiter.max_datagram_b  # an oversize one is never copied whole
         self.stats: Counter = Counter(datagrams=0, ticks=0, late_ticks=0)
         if self.receiver.rcvbuf_bytes is not None:
             self.stats["rx_rcvbuf_bytes"] = self.receiver.rcvbuf_bytes

@@ -288,10 +288,12 @@ def test_a_max_rate_flood_from_another_sender_costs_a_vehicle_no_frame(origin, r
                 time.sleep(0.01)
             flood.join(5)
             got = []
+            t_read = time.monotonic()
             for last in (False, True):  # the last datagram, queued after the flood, carries its drop count
-                while True:
+                while True:  # until a call finds nothing: none returned, none paused for, none dropped as junk
+                    before = (rx.stats["shared_paused"], rx.stats["junk_dropped"])
                     batch = rx.recv(0.05)
-                    if not batch:
+                    if not batch and (rx.stats["shared_paused"], rx.stats["junk_dropped"]) == before:
                         break
                     got += batch
                 if not last:
@@ -300,9 +302,14 @@ def test_a_max_rate_flood_from_another_sender_costs_a_vehicle_no_frame(origin, r
         finally:
             flood.kill()
             flood.join()
+    t_read = time.monotonic() - t_read
     kept = [d.data for d in got if d.sender == me]
     assert rx.stats["kernel_dropped"] > 1000  # the flood overflowed the shared queue
-    if own_queues:
+    if own_queues:  # the shared socket is read within its budget (a tenth of a second's burst)
+        assert sum(d.data == junk for d in got) + rx.stats["junk_dropped"] <= rx.shared_per_s * (t_read + 0.1) + 1
+        assert rx.stats["shared_paused"] > 0
+        # junk from a sender without a queue passes at junk_per_s at most (a second's burst)
+        assert 0 < sum(d.data == junk for d in got) <= rx.junk_per_s * (t_read + 1.0) + 1
         assert kept == frames[1:] and rx.stats["peer_sockets"] == 1
         assert not any(d.data == junk and d.sender in rx.peers for d in got)  # junk never got a queue
     else:
