@@ -11,11 +11,15 @@ checkpoint where predict/checkpoints has one for that L; otherwise the same arch
 default width, untrained (latency does not depend on the weights), and the table says so.
 Replay speed is `covert replay` of a recorded 10 Hz L=4 run: seconds of log per wall second, with
 the default --batch 10 (forecasts batched, tracking and forecasting in a forked second process)
-and with --batch 1 (one process, tick by tick, as live).
+and with --batch 1 (one process, tick by tick, as live). On a shared machine the wall-clock speed
+follows the load, so the table also gives the CPU seconds the replay used (this process and the
+forked one: getrusage) and the speed per CPU second ("x/cpu"): what one free core gives, whatever
+the load (with two free cores the pipelined replay can go up to about twice that).
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import tempfile
 import time
@@ -26,17 +30,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from covert.cu.config import CUConfig  # noqa: E402
-from covert.cu.loop import CentralUnit  # noqa: E402
-from covert.cu.sinks import McapSink, SummarySink, nodes_record  # noqa: E402
-from covert.cu.summary import SummaryAccumulator  # noqa: E402
-from covert.types import Nodes  # noqa: E402
-from link.codec import encode_global_position_int_batch, encode_heartbeat  # noqa: E402
-from link.connection import Datagram  # noqa: E402
-from link.geodesy import Origin  # noqa: E402
-from link.mcap_io import McapRecorder  # noqa: E402
-from link.swarm import Swarm, SwarmConfig  # noqa: E402
-from predict import registry  # noqa: E402
+from covert.cu.config import CUConfig
+from covert.cu.loop import CentralUnit
+from covert.cu.sinks import McapSink, SummarySink, nodes_record
+from covert.cu.summary import SummaryAccumulator
+from covert.types import Nodes
+from link.codec import encode_global_position_int_batch, encode_heartbeat
+from link.connection import Datagram
+from link.geodesy import Origin
+from link.mcap_io import McapRecorder
+from link.swarm import Swarm, SwarmConfig
+from predict import registry
 
 T0 = 1_700_000_000_000_000_000
 DT_NS = 100_000_000
@@ -128,7 +132,8 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
 def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(10, 1)):
     """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it for
     each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
-    speed of its tick loop alone)} (seconds of log per wall second) and the label."""
+    speed of its tick loop alone, median CPU seconds of the call, parent and child)} (speeds in
+    seconds of log per wall second) and the label."""
     from covert.cu.commands.replay import replay
     from covert.cu.session import run_session
 
@@ -155,16 +160,24 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
         runs = {b: [] for b in batches}
         for r in range(repeats):
             for b in batches:  # interleaved, so that a noisy spell hits every variant alike
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), _cpu_s()
                 s = replay(log, Path(d) / f"replay{r}_{b}.mcap", plot=False, quiet=True, printer=lambda *a: None,
                            batch=b)
                 whole = time.perf_counter() - t0
-                runs[b].append((s["duration_s"] / whole, s["duration_s"] / s["wall_s"]))
+                runs[b].append((s["duration_s"] / whole, s["duration_s"] / s["wall_s"], _cpu_s() - c0,
+                                s["duration_s"]))
         label = f"{label}, ticks served {s['predictor_ticks']}"
         for b, v in runs.items():
             a_ = np.array(v)
-            out[b] = (float(np.median(a_[:, 0])), float(np.median(a_[:, 1])))
+            out[b] = (float(np.median(a_[:, 0])), float(np.median(a_[:, 1])), float(np.median(a_[:, 2])),
+                      float(np.median(a_[:, 3])))
     return out, label
+
+
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its waited-for children so far."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def main(argv=None) -> int:
@@ -190,13 +203,16 @@ def main(argv=None) -> int:
                   f"{'ok' if p99 < goal else 'MISSED'}")
     print(f"\nreplay of a {args.replay_s:g} s L=4 N=25 log at 10 Hz (`covert replay`: the pipeline, MCAP log and "
           f"summary), x real time, median of {args.repeats}; 'whole' includes reading the log and building the CU")
-    print(f"{'predictor':<52} {'--batch':>7} {'whole':>7} {'ticks':>7} {'goal':>6}")
+    load = " ".join(Path("/proc/loadavg").read_text().split()[:3]) if Path("/proc/loadavg").exists() else "?"
+    print(f"(load average at the start: {load})")
+    print(f"{'predictor':<52} {'--batch':>14} {'whole':>7} {'ticks':>7} {'cpu s':>7} {'x/cpu':>7} {'goal':>6}")
     for pred in ("guard", "gkae", "ct"):  # guard: the CU default (one tick at a time, stateful)
         res, served = bench_replay(args.replay_s, args.repeats, pred)
-        for b, (whole, loop) in res.items():
+        for b, (whole, loop, cpu, dur) in res.items():
             mode = f"{b} (pipelined)" if b > 1 else "1 (as live)"
             goal = ("ok" if whole >= 50 else "MISSED") if pred in ("gkae", "guard") and b > 1 else ""
-            print(f"{served:<52} {mode:>7} {whole:7.1f} {loop:7.1f} {'>= 50' if goal else '':>6} {goal}")
+            print(f"{served:<52} {mode:>14} {whole:7.1f} {loop:7.1f} {cpu:7.2f} {dur / cpu:7.1f} "
+                  f"{'>= 50' if goal else '':>6} {goal}")
     return 0
 
 

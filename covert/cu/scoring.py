@@ -181,6 +181,7 @@ class FixRef:
         self.added = 0
         self.rejected = 0
         self._trimmed_ns = -(1 << 62)
+        self._ready: tuple[int, int] = (-1, 0)  # (reports added, ready_ns) of the last ready_ns
 
     def __len__(self) -> int:
         R = len(self.row)
@@ -261,12 +262,16 @@ class FixRef:
         it holds nothing up; everything before this time is final."""
         if self.latest_ns is None:
             return None
+        if self._ready[0] == self.added:  # no report since: the same answer (trimming keeps it)
+            return self._ready[1]
         R = len(self.row)
         a, n = self._a[:R], self._n[:R]
         live = n > a
         last = self._t[np.arange(R)[live], n[live] - 1]
         alive = last[last >= self.latest_ns - int(self.max_gap_s * 1e9)]
-        return int(alive.min()) if len(alive) else self.latest_ns
+        ready = int(alive.min()) if len(alive) else self.latest_ns
+        self._ready = (self.added, ready)
+        return ready
 
     def trim(self, before_ns: int) -> None:
         """Forget each UAV's reports older than `before_ns`, keeping the last one before it; lazily,
