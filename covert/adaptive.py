@@ -152,7 +152,7 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
                 dh = np.maximum(rho[..., :1] - rh2[b0:b1, None], 0.0)
                 dz = np.maximum(np.abs(diff[..., :1, 2]) - rz2[b0:b1, None], 0.0)
                 d2 = np.maximum(d2, dh * dh + dz * dz)
-            if reach and turn_rad_s is not None and H > 1:
+            if v_max_m_s is not None and turn_rad_s is not None and H > 1:
                 dk, dzk = kinematic_distance_m(w[b0:b1, n0:n1], u[b0:b1], v_max_m_s, turn_rad_s, dt_s)
                 grow = rh[b0:b1, None, :, :1] + v_max_m_s * np.arange(H) * dt_s * heading_rad  # (b, 1, L, H)
                 dh = np.maximum(dk - grow, 0.0)

@@ -11,7 +11,7 @@ Shannon rate per node (covert.network defaults), Mbit/s.
 
 Outputs: `--json PATH` (the summary; see `run`), `--plots DIR` (PNG + CSV per figure).
 
-~420 lines, a little over the ~400 guide: the scenes, the four figures' rows, their plots and
+~450 lines, over the ~400 guide: the scenes, the four figures' rows, their plots and
 the JSON share one protocol (seed blocks, nested node layouts) that is clearer in one place.
 """
 from __future__ import annotations
@@ -42,8 +42,8 @@ L_SWEEP = (2, 3, 4, 5, 6, 7)
 V_SWEEP = (10.0, 20.0, 30.0)
 LAMBDA_SWEEP = (0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 TARGET_SWEEP = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
-KIN_QUANTILES = (0.97, 0.99, 1.0)  # the adaptive margins' shapes with the kinematic bound: error quantile q
-KIN_HEADING_SCALES = (0.05, 0.1, 0.2)  # ... and its heading error per unit α (rad), chosen on validation set A
+KIN_QUANTILES = (0.99, 1.0)  # the adaptive margins' shapes with the kinematic bound: error quantile q
+KIN_HEADING_SCALES = (0.1, 0.2)  # ... and its heading error per unit α (rad), chosen on validation set A
 VAL_SKIP = 10_000  # calibration skips the first validation seeds, which the predictors' training used
 _NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
 
@@ -55,7 +55,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="base seed of the test/validation seed blocks (0..9)")
     parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, default=None, help="write PNG and CSV figures into this folder")
-    parser.add_argument("--figures", choices=("all", "headline"), default="all",
+    parser.add_argument("--figures", choices=("all", "headline", "fig6b"), default="all",
                         help="headline: only L=4, N=25, λ=0.6 and the allocator frontier (a few minutes)")
     parser.add_argument("--predictors", default="auto",
                         help="comma-separated predictor names; auto = gkae,lstm_ae,cv,ct,oracle (with "
@@ -166,9 +166,10 @@ def headline_one(setup: dict, tn, vn, true_t, true_v, val_true_p, net_cfg, name:
         for lv in LAMBDA_SWEEP:
             r = metrics(true_t, lv * hat_t, tn, net_cfg)
             frontier.append([name, "fixed", lv, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
-        for key, cal in cals.items():
+        for key, cal in cals.items():  # the shape chosen at the headline target; α moves with the target
+            shape = cal.best_shape(target)
             for tg in TARGET_SWEEP:
-                r = metrics(true_t, AdaptiveAllocator(cal.margin(tg, conf)).transmit_w(pt, tn), tn, net_cfg)
+                r = metrics(true_t, AdaptiveAllocator(cal.margin_for(shape, tg, conf)).transmit_w(pt, tn), tn, net_cfg)
                 frontier.append([name, key, tg, r["pdet"], r["pdet_0p1s"], r["power_fraction"], r["rate_mbps"]])
     return entries, rows, frontier, margins
 
@@ -294,27 +295,28 @@ def write_plots(out: Path, headline_rows, frontier, f5=None, f6a=None, f6b=None)
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
-    _csv(out / "headline.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_lo", "pdet_hi",
-                                "pdet_0p1s", "power_fraction", "rate_mbps"], headline_rows)
-    _csv(out / "frontier.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_0p1s",
-                                "power_fraction", "rate_mbps"], frontier)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-    for name in dict.fromkeys(r[0] for r in frontier):
-        for alloc, style in (("fixed", "--o"), ("adaptive", "-s"), ("adaptive_margin_only", ":^")):
-            front = sorted((r[4], r[5], r[6]) for r in frontier if r[0] == name and r[1] == alloc)
-            x = [max(p[0], 1e-3) for p in front]
-            ax[0].plot(x, [p[1] for p in front], style, label=f"{name} {alloc}", ms=4)
-            ax[1].plot(x, [p[2] for p in front], style, label=f"{name} {alloc}", ms=4)
-    for a, yl in zip(ax, ("mean used power fraction (P_tx / truly safe)", "mean rate per node (Mbit/s)")):
-        a.set_xscale("log")
-        a.axvline(0.01, color="grey", lw=0.8, ls=":")
-        a.set_xlabel("P_det (0.1 s grid, held-out runs; 0 drawn at 1e-3)")
-        a.set_ylabel(yl)
-        a.grid(alpha=0.3)
-    ax[0].legend(fontsize=7)
-    fig.suptitle("Allocator frontier: fixed λ vs uncertainty-aware margins (L=4, N=25, σ=5 m)")
-    _save(fig, out / "frontier.png")
-    files += ["headline.csv", "frontier.csv", "frontier.png"]
+    if headline_rows is not None:
+        _csv(out / "headline.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_lo", "pdet_hi",
+                                    "pdet_0p1s", "power_fraction", "rate_mbps"], headline_rows)
+        _csv(out / "frontier.csv", ["predictor", "allocator", "lambda_or_target", "pdet", "pdet_0p1s",
+                                    "power_fraction", "rate_mbps"], frontier)
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+        for name in dict.fromkeys(r[0] for r in frontier):
+            for alloc, style in (("fixed", "--o"), ("adaptive", "-s"), ("adaptive_margin_only", ":^")):
+                front = sorted((r[4], r[5], r[6]) for r in frontier if r[0] == name and r[1] == alloc)
+                x = [max(p[0], 1e-3) for p in front]
+                ax[0].plot(x, [p[1] for p in front], style, label=f"{name} {alloc}", ms=4)
+                ax[1].plot(x, [p[2] for p in front], style, label=f"{name} {alloc}", ms=4)
+        for a, yl in zip(ax, ("mean used power fraction (P_tx / truly safe)", "mean rate per node (Mbit/s)")):
+            a.set_xscale("log")
+            a.axvline(0.01, color="grey", lw=0.8, ls=":")
+            a.set_xlabel("P_det (0.1 s grid, held-out runs; 0 drawn at 1e-3)")
+            a.set_ylabel(yl)
+            a.grid(alpha=0.3)
+        ax[0].legend(fontsize=7)
+        fig.suptitle("Allocator frontier: fixed λ vs uncertainty-aware margins (L=4, N=25, σ=5 m)")
+        _save(fig, out / "frontier.png")
+        files += ["headline.csv", "frontier.csv", "frontier.png"]
     if f5:
         _csv(out / "fig5_pdet_vs_nodes.csv", ["predictor", "n_nodes", "lambda", "pdet", "lo", "hi"], f5)
         fig, ax = plt.subplots(figsize=(6, 4))
@@ -400,6 +402,18 @@ def _run(args, eng: Engine) -> int:
         raise ValueError(f"unknown predictor(s) {unknown}; expected names from {', '.join(NAMES)}")
     progress = not args.no_progress
     t0 = time.time()
+    if args.figures == "fig6b":  # the (L, V_max) cells alone: no L = 4 scenes, no headline
+        cells = fig6b_rows(args, args.lambda_, progress, engine=eng)
+        files = write_plots(args.plots, None, None, f6b=cells) if args.plots else []
+        out6 = {"config": {"fig6b_runs": min(args.runs, args.fig6b_runs), "seed": args.seed, "sigma_m": args.sigma,
+                           "lambda": args.lambda_, "n_nodes": 25, "figures": "fig6b", **eng.config(),
+                           "seconds": round(time.time() - t0, 1)}, "figures": {"fig6b": cells}, "plots": files}
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(out6, indent=1))
+        for r in cells:
+            print(f"L={r[0]} V_max={r[1]:g} {r[2]:8s} P_det {r[4]:.4f} [{r[5]:.4f}, {r[6]:.4f}]")
+        return 0
     cfg = SwarmConfig(n_uavs=4, dims=3)
     test = make_scene(cfg, "test", args.runs, args.seed, args.sigma, progress=progress, engine=eng)
     val = make_scene(cfg, "val", args.val_runs, args.seed, args.sigma, n_max=25, progress=progress, engine=eng)
