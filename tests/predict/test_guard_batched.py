@@ -95,3 +95,28 @@ def test_batched_guard_with_the_learned_candidates_matches_tick_by_tick():
     _same(one, _batched(g, stream, batch=10), atol=1e-3)
     if "gkae_l4" in cands:
         assert "gkae_l4" in g.active(4) and "gkae_l4" not in g.active(5)
+
+
+def test_a_candidate_for_one_l_only_joins_once_scored_on_every_lead():
+    """hold made for L = 2 only: while L = 3 it sits out; when L drops to 2 it is compared with
+    cv only once its forecasts have matured on every lead cv has been scored on (3 s here)."""
+    rng = np.random.default_rng(4)
+    g = GuardPredictor({"cv": ConstantVelocityPredictor(), "hold": {2: HoldPredictor()}}, mode="best")
+    assert g.active(3) == ("cv",) and g.active(2) == ("cv", "hold")
+    served = {}
+    for k in range(140):
+        uavs = (1, 2, 3) if k < 50 else (1, 2)
+        t_ns = int(round(k * DT * 1e9))
+        rows = []
+        for u in uavs:
+            if u == 1:  # hovers, its velocity noisy: hold is right for it
+                p, v = np.array([0.0, 0.0, 50.0]) + rng.normal(0, 0.2, 3), rng.normal(0, 3.0, 3)
+            else:
+                v = np.array([10.0, 2.0 * u, 0.0])
+                p = np.array([100.0 * u, 0.0, 60.0]) + v * k * DT
+            rows.append(Track(u, t_ns, p, v, np.eye(6), k * DT))
+        served[k] = dict(zip(uavs, g.forecast(TrackSet(t_ns, tuple(rows)), H, DT).served))
+    assert all(s[1] == "cv" for k, s in served.items() if k < 80)  # hold not yet scored on every lead
+    assert served[139][1] == "hold" and served[139][2] == "cv"
+    s = g.scores(1)
+    assert s is not None and s["hold"] < 0.2 * s["cv"]
