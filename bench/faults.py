@@ -489,8 +489,10 @@ ATTACKS = [  # (row, attacker kind, datagrams/s; 0 = as fast as it goes)
     ("64 B junk, 60 k/s", "junk", 60_000),
     ("64 B junk, maximum rate", "junk", 0),
     ("`--publish tcpin:`, a subscriber that never reads", "stuck", 0),
+    ("--vehicle-key, signed UAVs; an unsigned 2nd sender claims sysid 1, 50 Hz", "collide+signed", 50),
 ]
 HONEST_UAVS = 4
+VEHICLE_PASSPHRASE = "bench-vehicles"
 
 
 def _honest_truth(i: int, t_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -502,9 +504,16 @@ def _honest_truth(i: int, t_s: float) -> tuple[np.ndarray, np.ndarray]:
             np.array([-r * w * np.sin(a), r * w * np.cos(a), 0.0]))
 
 
-def _honest(addr, seconds: float, t0, port, sent) -> None:
-    """Its own process: 4 UAVs at 10 Hz (GLOBAL_POSITION_INT, HEARTBEAT at 1 Hz) from one socket."""
+def _honest(addr, seconds: float, t0, port, sent, signed: bool = False) -> None:
+    """Its own process: 4 UAVs at 10 Hz (GLOBAL_POSITION_INT, HEARTBEAT at 1 Hz) from one socket;
+    `signed`: every frame MAVLink2-signed with the bench's vehicle key."""
     from link.codec import encode_global_position_int, encode_heartbeat
+    from link.signing import FrameSigner
+    signer = FrameSigner(key_from_passphrase(VEHICLE_PASSPHRASE)) if signed else None
+
+    def sign(f: bytes) -> bytes:
+        return signer.sign(f) if signer is not None else f
+
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     port.value = s.getsockname()[1]
@@ -517,9 +526,9 @@ def _honest(addr, seconds: float, t0, port, sent) -> None:
         t = time.time() - t0.value
         for i in range(1, HONEST_UAVS + 1):
             p, v = _honest_truth(i, t)
-            s.sendto(encode_global_position_int(i, int(t * 1000), p, v, Origin(), seq=k & 0xFF), addr)
+            s.sendto(sign(encode_global_position_int(i, int(t * 1000), p, v, Origin(), seq=k & 0xFF)), addr)
             if k % 10 == 0:
-                s.sendto(encode_heartbeat(i, seq=k & 0xFF), addr)
+                s.sendto(sign(encode_heartbeat(i, seq=k & 0xFF)), addr)
             sent.value += 1 + (k % 10 == 0)
         k += 1
     s.close()
@@ -529,7 +538,7 @@ def _attacker(kind: str, rate: float, addr, seconds: float, out) -> None:
     """Its own process (no GIL shared with the CU): `rate` datagrams/s (0: as fast as it goes)."""
     from link.codec import encode_global_position_int
     rng = np.random.default_rng(7)
-    if kind == "collide":
+    if kind.startswith("collide"):
         data = [encode_global_position_int(1, 0, [3000.0, 0.0, 50.0], [0.0, 0, 0], Origin())]
     elif kind == "spoof":
         data = [encode_global_position_int(2, 0, [900.0, 900.0, 50.0], [0.0, 0, 0], Origin())]
@@ -568,15 +577,16 @@ def attack_row(name: str, kind: str | None, rate: float, seconds: float, predict
     publish, stuck = None, None
     if kind == "stuck":
         publish = f"tcpin:127.0.0.1:{free_udp_port()}"
+    signed = kind is not None and kind.endswith("+signed")
     cfg = CUConfig(predictor=predictor, nodes_n=25, lambda_=0.5, origin=str(Origin()), publish=publish,
-                   passphrase="bench-cu" if publish else None)
+                   passphrase="bench-cu" if publish else None, vehicle_passphrase=VEHICLE_PASSPHRASE if signed else None)
     log = os.path.join(folder, f"attack-{len(os.listdir(folder))}.mcap")
     procs = []
 
     def source():
         nonlocal stuck
         src = UdpMavlinkSource("udpin:127.0.0.1:0", 10.0, 1.0, duration_s=seconds, wait_first_s=20.0)
-        procs.append(ctx.Process(target=_honest, args=(src.address, seconds + 2.0, t0, port, sent)))
+        procs.append(ctx.Process(target=_honest, args=(src.address, seconds + 2.0, t0, port, sent, signed)))
         if kind not in (None, "stuck"):
             procs.append(ctx.Process(target=_attacker, args=(kind, rate, src.address, seconds + 1.0, att_n)))
         procs[0].start()
@@ -617,7 +627,8 @@ def attack_row(name: str, kind: str | None, rate: float, seconds: float, predict
             "err_p95_m": float(np.percentile(errs, 95)) if errs else float("nan"),
             "uavs": s.get("uav_ids"), "log_MB": os.path.getsize(log) / 1e6, "attack_sent": int(att_n.value),
             "dropped_at_input": st.get("input_oversize", 0) + st.get("input_rate_limited", 0),
-            "collisions": s.get("sysid_collisions"), "frames_out": s.get("frames_out")}
+            "collisions": s.get("sysid_collisions"), "frames_out": s.get("frames_out"),
+            "unauthentic": (s.get("vehicle_signing") or {}).get("unsigned")}
 
 
 def attacks(args) -> None:
@@ -632,7 +643,8 @@ def attacks(args) -> None:
             "attack datagrams", "limited", "junk dropped", "kernel dropped", "collisions", "log MB")
     cells = [list(head)] + [[r["row"], f"{r['gap_p99_ms']:.0f}", f"{r['gap_max_ms']:.0f}", r["honest_kept"],
                              f"{r['err_p95_m']:.1f}", str(r["uavs"]), str(r["attack_sent"]), str(r["dropped_at_input"]),
-                             str(r["junk_dropped"]), str(r["kernel_dropped"]), str(r["collisions"]),
+                             str(r["junk_dropped"]), str(r["kernel_dropped"]),
+                             str(r["collisions"]) + (f" ({r['unauthentic']} unsigned)" if r["unauthentic"] else ""),
                              f"{r['log_MB']:.2f}"] for r in rows]
     widths = [max(len(c[i]) for c in cells) for i in range(len(head))]
     for j, line in enumerate(cells):

@@ -227,6 +227,11 @@ def run_session(cfg: CUConfig, source, log_path, *, nodes: Nodes | GeoNodes | No
         try:
             if not meta_done:
                 write_metadata(None, None)  # the vehicles never gave an origin
+            vs = summary.get("vehicle_signing") or {}
+            if vs and not vs.get("verified") and summary.get("unauthentic_frames"):
+                out(f"covert: WARNING: --vehicle-key: none of the {summary['unauthentic_frames']} frames received "
+                    f"was signed with the vehicle key ({vs.get('unsigned', 0)} unsigned, "
+                    f"{vs.get('bad_signature', 0)} with another key): is the vehicle's link signing with it?")
             if cu.origin is None and summary.get("ticks"):
                 out("covert: WARNING: no origin: the vehicles sent no HOME_POSITION, GPS_GLOBAL_ORIGIN "
                     "or valid fix, so nothing was tracked")

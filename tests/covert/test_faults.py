@@ -182,3 +182,71 @@ def test_cu_receive_path_fuzz_loses_no_valid_frame(tmp_path):
     topics = [m.topic for m in read_log(path, order="file")]
     assert topics.count("/mavlink/in") == 5_500 and topics.count("/uav/250/fix") == sent == 500
     assert cu.decoder.stats["rejected"] > 2_500
+
+
+def _junk_flood(addr, seconds: float) -> None:
+    """Another process: 64-byte random datagrams as fast as it goes."""
+    import time
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk = np.random.default_rng(3).integers(0, 256, 64).astype(np.uint8).tobytes()
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        for _ in range(200):
+            try:
+                s.sendto(junk, addr)
+            except OSError:
+                pass
+    s.close()
+
+
+def test_a_max_rate_junk_flood_costs_the_live_source_no_honest_frame():
+    """Issue 13: the live source against a junk flood at the maximum rate from another process,
+    while one vehicle sends 4 UAVs at 20 Hz: every honest datagram reaches the CU (its own kernel
+    queue), the junk reaches it at the junk budget at most, the rest is dropped and counted."""
+    import multiprocessing as mp
+    import threading
+    import time
+
+    from covert.cu.sources import UdpMavlinkSource
+    from link.codec import encode_global_position_int
+    src = UdpMavlinkSource("udpin:127.0.0.1:0", 10.0, 1.0, duration_s=2.5, wait_first_s=5.0)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    me, sent = vehicle.getsockname(), []
+    stop = threading.Event()
+
+    def fly():
+        k = 0
+        while not stop.is_set():
+            for sysid in range(1, 5):
+                f = encode_global_position_int(sysid, 50 * k, [100.0 * sysid, 50.0 + k, 40.0], [0, 20.0, 0], Origin(),
+                                               seq=k & 0xFF)
+                vehicle.sendto(f, src.address)
+                sent.append(f)
+            k += 1
+            time.sleep(0.05)
+
+    flood = mp.get_context("fork").Process(target=_junk_flood, args=(src.address, 4.0))
+    th = threading.Thread(target=fly, daemon=True)
+    th.start()
+    time.sleep(0.2)
+    flood.start()
+    got = []
+    try:
+        for tk in src.ticks():
+            got += tk.datagrams
+            if tk.done:
+                stop.set()
+    finally:
+        stop.set()
+        th.join(5)
+        flood.kill()
+        flood.join()
+        vehicle.close()
+        src.close()
+    honest = [d.data for d in got if d.sender == me]
+    st = src.stats
+    assert st["rx_peer_sockets"] == 1 and st["rx_kernel_dropped"] > 10_000  # the flood overflowed the shared queue
+    assert honest == sent[:len(honest)] and len(sent) - len(honest) <= 8  # in order; only the last step in flight
+    junk = sum(1 for d in got if d.sender != me)
+    assert 0 < junk <= 500 * 3.5 + 1 and st["rx_junk_dropped"] > 0

@@ -175,10 +175,11 @@ def test_covert_sim_signs_and_covert_run_verifies_end_to_end(tmp_path, monkeypat
         c = c.get("counters", c)
         if phrase == "vehicle-passphrase":
             assert c["decoder_vehicle_verified"] == c["decoder_frames"] > 60 and c["decoder_unauthentic"] == 0
-            assert summary["uav_ids"] == [1, 2, 3]
+            assert summary["uav_ids"] == [1, 2, 3] and "WARNING" not in out
         else:
             assert c["decoder_vehicle_bad_signature"] == c["decoder_frames"] > 60
             assert c["decoder_vehicle_verified"] == 0 and summary["uav_ids"] == []
+            assert "WARNING: --vehicle-key: none of the" in out
 
 
 def test_a_signed_log_replays_only_with_its_key_and_then_as_it_ran(tmp_path, capsys):
