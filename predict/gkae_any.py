@@ -109,7 +109,12 @@ MIX_SMALL_L = (("swarm", (1, 16), 0.55), ("swarm", (1, 3), 0.15), ("circles", (1
 # More still at L = 2..3 (the second fine-tune: L = 2 was 0.33x cv after the first), mix="l2".
 MIX_L2 = (("swarm", (1, 16), 0.45), ("swarm", (2, 3), 0.25), ("circles", (1, 8), 0.075),
           ("waypoints", (1, 8), 0.075), ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075))
-MIXES = {"default": MIX, "small_l": MIX_SMALL_L, "l2": MIX_L2}
+# MIX_L2 made the model swarm-minded at small L (circles, loiter at L = 2 got worse): the same with
+# the trained families at L = 2..3 too, mix="l2f" (the third fine-tune).
+MIX_L2F = (("swarm", (1, 16), 0.40), ("swarm", (2, 3), 0.15), ("circles", (1, 8), 0.075),
+           ("waypoints", (1, 8), 0.075), ("loiter", (1, 8), 0.075), ("near_hover", (1, 8), 0.075),
+           ("circles", (2, 3), 0.05), ("waypoints", (2, 3), 0.05), ("loiter", (2, 3), 0.05))
+MIXES = {"default": MIX, "small_l": MIX_SMALL_L, "l2": MIX_L2, "l2f": MIX_L2F}
 HELD_OUT_FAMILIES = ("figure_eights",)
 SWARM_SPEEDS_M_S = (10.0, 30.0)
 _GROUP_RUNS = 32  # runs per (family, L, speed, dims) group
@@ -151,15 +156,20 @@ def mixture_sets(n_runs: int, sigma_m: float, horizon_steps: int, windows_per_ru
 
 
 def validation_sets(sigma_m: float, horizon_steps: int, runs: int = 64, swarm_uavs=(4, 10),
-                    families: bool = True) -> dict:
+                    families: bool = True, family_uavs=(4,)) -> dict:
     """Named validation sets (validation seeds only): the swarm at L in `swarm_uavs` (4 and 10),
-    and (families) the trained families at L = 4."""
+    and (families) the trained families at L = 4 ("circles", ...) and the other L in
+    `family_uavs` (circles and waypoints, "circles_L2", ...)."""
     from link.swarm import SwarmConfig
     from predict.data import family_seeds, make_eval_set, make_family_set, split_seeds
     out = {f"swarm_L{L}": make_eval_set(SwarmConfig(n_uavs=L), split_seeds("val", runs), sigma_m, horizon_steps,
                                          WINDOW_STEPS) for L in swarm_uavs}
     for fam in ("circles", "waypoints", "near_hover") if families else ():
         out[fam] = make_family_set(fam, family_seeds("val", runs // 2), 4, 3, sigma_m, horizon_steps, WINDOW_STEPS)
+    for L in [L for L in family_uavs if L != 4] if families else ():
+        for fam in ("circles", "waypoints"):
+            out[f"{fam}_L{L}"] = make_family_set(fam, family_seeds("val", runs // 2, 500), L, 3, sigma_m, horizon_steps,
+                                                 WINDOW_STEPS)
     return out
 
 
@@ -173,7 +183,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
               train_runs: int = 3000, windows_per_run: int = 8, sigma_m: float = 5.0, horizon_steps: int = 100,
               nodes_per_batch: int = 512, lr: float = 2e-3, sizes: dict | None = None, val_runs: int = 64,
               progress: bool = True, log=print, data_cache=None, init_from=None, mix: str = "default",
-              val_swarm_uavs=(4, 10), select_exclude=(), select_weights=None) -> dict:
+              val_swarm_uavs=(4, 10), select_exclude=(), select_weights=None, val_family_uavs=(4,)) -> dict:
     """Train the any-L GKAE; return its checkpoint dict (predict.checkpoint). Stops at `epochs` or
     `minutes` (data generation included). data_cache: a pickle file for the simulated and
     tracked data of these arguments (written when missing, read when present; the data are a
@@ -184,7 +194,8 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     returned are never worse than the start on validation. mix: a key of MIXES. val_swarm_uavs:
     the L of the swarm validation sets; select_exclude: validation sets left out of the selection
     score (still logged), e.g. ("near_hover",), whose ratio to cv is noisy (cv ~ 190 m²);
-    select_weights: {validation set: weight} in that score (a weighted mean; 1 for the others)."""
+    select_weights: {validation set: weight} in that score (a weighted mean; 1 for the others);
+    val_family_uavs: L of the family validation sets (circles, waypoints) besides 4."""
     from predict.checkpoint import FORMAT_VERSION, read_checkpoint
     if minutes <= 0 or epochs < 1:
         raise ValueError(f"minutes must be > 0 and epochs >= 1, got {minutes} and {epochs}")
@@ -201,7 +212,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     dt, H = 0.1, horizon_steps
-    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, mix_t, SWARM_SPEEDS_M_S, _GROUP_RUNS)
+    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, mix_t, SWARM_SPEEDS_M_S, _GROUP_RUNS, tuple(val_family_uavs))
     cached = None
     if data_cache is not None:
         import pickle
@@ -213,7 +224,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                 raise ValueError(f"data cache {data_cache} was made for other arguments; delete it")
     if cached is None:
         sets = mixture_sets(train_runs, sigma_m, H, windows_per_run, seed, "train", mix_t)
-        val = validation_sets(sigma_m, H, val_runs, val_swarm_uavs)
+        val = validation_sets(sigma_m, H, val_runs, val_swarm_uavs, family_uavs=val_family_uavs)
         if data_cache is not None:
             with open(data_cache, "wb") as fout:
                 pickle.dump({"key": key, "sets": sets, "val": val}, fout)
@@ -223,9 +234,10 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     val.update(validation_sets(sigma_m, H, val_runs, missing, families=False) if missing else {})
     val = {k: v for k, v in val.items() if not k.startswith("swarm_L") or int(k[7:]) in val_swarm_uavs}
     sel_w = dict(select_weights or {})
-    if "swarm_L4" not in val or any(k not in val for k in (*select_exclude, *sel_w)):
-        raise ValueError(f"val_swarm_uavs must hold 4 and select_exclude, select_weights name validation sets "
-                         f"({sorted(val)})")
+    if "swarm_L4" not in val or any(k not in val for k in select_exclude):
+        raise ValueError(f"val_swarm_uavs must hold 4 and select_exclude name validation sets ({sorted(val)})")
+    if any(k not in val for k in sel_w):
+        raise ValueError(f"select_weights name validation sets ({sorted(val)}), got {sorted(sel_w)}")
     if any(not w > 0 for w in sel_w.values()):
         raise ValueError(f"select_weights must be > 0, got {sel_w}")
     log(f"data: {len(sets)} groups, {sum(len(s) * s.hist_p.shape[2] for s in sets)} node windows, "
@@ -328,7 +340,8 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
                  "held_out_families": list(HELD_OUT_FAMILIES), "train_runs": int(train_runs),
                  "windows_per_run": int(windows_per_run), "window_steps": WINDOW_STEPS, "t0_range_s": [5.0, 50.0],
                  "tracker": "tracking.batch.track_runs", "val_swarm_uavs": [int(L) for L in val_swarm_uavs],
-                 "select_exclude": list(select_exclude), "select_weights": sel_w, "n_train_groups": len(groups),
+                 "select_exclude": list(select_exclude), "select_weights": sel_w,
+                 "val_family_uavs": [int(L) for L in val_family_uavs], "n_train_groups": len(groups),
                  "n_train_node_windows": int(sum(g[0].shape[0] * g[0].shape[1] for g in groups))},
         "horizon_steps": int(H), "dt_s": float(dt), "epochs": int(ep), "epochs_by_phase": [0, 0, int(ep)],
         "best_val_eps_m2": float(best["eps"]["swarm_L4"]), "best_val": best["eps"],

@@ -101,10 +101,25 @@ def test_fine_tune_from_a_checkpoint_starts_from_its_weights_and_never_ends_wors
         ga.train_any(minutes=0.3, epochs=1, mix="bogus", **kw)
     with pytest.raises(ValueError, match="select_exclude name validation sets"):
         ga.train_any(minutes=0.3, epochs=1, select_exclude=("hover",), **kw)
+    with pytest.raises(ValueError, match="select_weights name validation sets"):
+        ga.train_any(minutes=0.3, epochs=1, select_weights={"swarm_L7": 2.0}, **kw)
     with pytest.raises(FileNotFoundError):
         ga.train_any(minutes=0.3, epochs=1, init_from=tmp_path / "missing.pt", **kw)
     with pytest.raises(ValueError, match="held-out"):
         ga.mixture_sets(8, 5.0, 20, 2, mix=(("figure_eights", (1, 4), 1.0),))
+
+
+def test_fine_tune_with_small_l_families_in_the_mix_and_a_weighted_selection(tmp_path, monkeypatch):
+    monkeypatch.setattr(ga, "_GROUP_RUNS", 4)
+    kw = dict(train_runs=12, windows_per_run=2, horizon_steps=20, val_runs=8, progress=False)
+    path = save_checkpoint(ga.train_any(minutes=0.2, epochs=1, **kw), tmp_path / "gkae_any.pt")
+    ck = ga.train_any(minutes=0.2, epochs=1, lr=1e-12, seed=5, init_from=path, mix="l2f", val_swarm_uavs=(2, 4),
+                      val_family_uavs=(2, 4), select_exclude=("near_hover",), select_weights={"swarm_L2": 2.0}, **kw)
+    assert {"circles_L2", "waypoints_L2", "circles", "swarm_L2"} <= set(ck["best_val"])
+    assert any(m[0] == "loiter" and m[1] == [2, 3] for m in ck["data"]["mix"])
+    assert ck["data"]["select_weights"] == {"swarm_L2": 2.0} and ck["data"]["val_family_uavs"] == [2, 4]
+    ratios = {k: v for k, v in ck["best_val"].items() if k != "near_hover"}
+    assert np.isfinite(ck["best_val_score_x_cv"]) and all(v > 0 for v in ratios.values())
 
 
 def test_covert_train_init_from_reaches_the_fine_tune_and_refuses_what_it_cannot_tune(tmp_path, monkeypatch, capsys):
