@@ -282,6 +282,7 @@ class MavlinkReceiver(_Handles):
         self._junk_at = time.monotonic()
         self._tokens = (shared_per_s or 0.0) * 0.1
         self._tokens_at = time.monotonic()
+        self._paused = False
         self.rcvbuf_bytes: int | None = None
         self.admit: Callable[[int, int, Any], bool] | None = None
         try:
@@ -361,12 +362,14 @@ class MavlinkReceiver(_Handles):
         out: list[Datagram] = []
         wait = max(0.0, timeout_s)
         tokens = self._shared_tokens()
-        if tokens >= 1.0:
+        if tokens >= (64.0 if self._paused else 1.0):
+            self._paused = False
             socks = [self._sock, *self._peers.values()]
-        else:  # spent: leave the shared socket to the kernel (it drops, counted) until the budget refills
+        else:  # spent: leave the shared socket to the kernel (it drops, counted) until 64 reads refilled
             socks = list(self._peers.values())
-            wait = min(wait, (1.0 - tokens) / self.shared_per_s) if self.shared_per_s else wait
+            wait = min(wait, (64.0 - tokens) / self.shared_per_s) if self.shared_per_s else wait
             self.stats["shared_paused"] += 1
+            self._paused = True
         if self._settle:
             wait = min(wait, max(0.0, min(self._settle.values()) - time.monotonic()))
         if socks:
