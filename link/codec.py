@@ -11,7 +11,7 @@ Unit conversions live in one place, `gpi_to_enu` / `enu_to_gpi`: degE7 <-> deg, 
 cm/s NED <-> m/s ENU, cdeg <-> deg. Velocity axes are the origin's ENU axes; over a few km the
 vehicle's local NED differs from them by < 1e-3 rad, which the vehicle cannot resolve anyway.
 
-This module is ~560 lines, over the ~400 guide: the encoders, the frame scanner and the Decoder
+This module is ~630 lines, over the ~400 guide: the encoders, the frame scanner and the Decoder
 share the wire-format constants and the decoder's hot-path helpers (one module keeps the fast path
 free of cross-module look-ups, and every importer's `from link.codec import ...` as it was).
 """

@@ -22,9 +22,11 @@ and connected to that sender, so the kernel queues its datagrams apart from ever
 (`MavlinkReceiver`, `peer_sockets`). No Python reader keeps up with a sender flooding loopback
 (~350 k datagrams/s against ~270 k/s read at best); separate kernel queues make that not matter.
 
-~500 lines, over the ~400 guide: the receivers and the sender (with its bounded per-subscriber
-queues) share the connection-string parsing and socket set-up; split, each half would import the
-other's internals.
+~750 lines, over the ~400 guide: the receivers (UDP with per-sender kernel queues, budgets and
+drop counts; TCP; tlog) and the sender (with its bounded per-subscriber queues) share the
+connection-string parsing and socket set-up; split, each half would import the other's internals.
+A candidate split, not done: the UDP receive path (`_drain`, `_promote`, the budgets) into a
+module of its own behind MavlinkReceiver.
 """
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ GPS_GLOBAL_ORIGIN / home_position, or None, for `Decoder.propose_origin(*source.
 The live source bounds its input (`InputLimiter`): oversize datagrams and what a sender sends
 beyond its datagram and byte budget per second are dropped before decode and record, counted.
 
-~560 lines, over the ~400 guide: every way ticks reach the CU is here, side by side, so the live,
+~590 lines, over the ~400 guide: every way ticks reach the CU is here, side by side, so the live,
 replay and file sources stay one contract (SourceTick, stats, home, done) that the loop relies on.
 A truth side channel (the simulated swarm's `--truth-out`, JSON over UDP; APIS.md) is optional.
 """
