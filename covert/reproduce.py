@@ -55,8 +55,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="base seed of the test/validation seed blocks (0..9)")
     parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, default=None, help="write PNG and CSV figures into this folder")
-    parser.add_argument("--figures", choices=("all", "headline", "fig6b"), default="all",
-                        help="headline: only L=4, N=25, λ=0.6 and the allocator frontier (a few minutes)")
+    parser.add_argument("--figures", choices=("all", "headline", "fig6b", "l4"), default="all",
+                        help="headline: only L=4, N=25, λ=0.6 and the allocator frontier (a few minutes); l4: "
+                             "those and Figs. 5 and 6a (all L = 4); fig6b: the (L, V_max) cells alone; all: everything")
     parser.add_argument("--predictors", default="auto",
                         help="comma-separated predictor names; auto = gkae,lstm_ae,cv,ct,oracle (with "
                              "--figures all, also every other learned predictor that has a checkpoint)")
@@ -391,7 +392,7 @@ def _run(args, eng: Engine) -> int:
 
     if args.predictors == "auto":
         names = list(PREDICTORS)
-        if args.figures == "all":
+        if args.figures in ("all", "l4"):
             names += [n for n in LEARNED if n not in names and n in available(4, 3)]
     else:
         names = [n.strip() for n in args.predictors.split(",") if n.strip()]
@@ -423,9 +424,10 @@ def _run(args, eng: Engine) -> int:
     summary, rows, frontier = run_headline(args, test, val, preds, net_cfg, progress, cfg.v_max_m_s, engine=eng,
                                            turn_rad_s=cfg.theta_max_rad / cfg.dt_s)
     f5 = f6a = f6b = None
-    if args.figures == "all":
+    if args.figures in ("all", "l4"):
         f5 = fig5_rows(test, preds, args.lambda_)
         f6a = fig6a_rows(test, {k: v for k, v in preds.items() if k in ("gkae", "cv", "oracle")})
+    if args.figures == "all":
         f6b = fig6b_rows(args, args.lambda_, progress, engine=eng)
     files = write_plots(args.plots, rows, frontier, f5, f6a, f6b) if args.plots else []
     out = {"config": {"runs": args.runs, "val_runs": args.val_runs, "seed": args.seed, "sigma_m": args.sigma,

@@ -38,20 +38,25 @@ def test_headline_outputs(tmp_path):
 
 
 def test_all_figures(tmp_path):
-    rc = main(["reproduce", "covert", "--runs", "6", "--val-runs", "12", "--figures", "all", "--predictors",
+    """`--figures l4` (headline, Figs. 5 and 6a) and `--figures fig6b` together make what `all` makes."""
+    rc = main(["reproduce", "covert", "--runs", "6", "--val-runs", "12", "--figures", "l4", "--predictors",
                "cv,oracle", "--json", str(tmp_path / "c.json"), "--plots", str(tmp_path), "--no-progress"])
     assert rc == 0
+    assert not (tmp_path / "fig6b_pdet_vs_uavs.csv").exists()
+    assert main(["reproduce", "covert", "--runs", "6", "--figures", "fig6b", "--json", str(tmp_path / "b.json"),
+                 "--plots", str(tmp_path), "--no-progress"]) == 0
     for stem in ("fig5_pdet_vs_nodes", "fig6a_pdet_vs_horizon", "fig6b_pdet_vs_uavs", "frontier"):
         assert (tmp_path / f"{stem}.png").stat().st_size > 10_000
         assert len(list(csv.DictReader((tmp_path / f"{stem}.csv").open()))) > 0
     d = json.loads((tmp_path / "c.json").read_text())
     f5 = d["figures"]["fig5"]
-    assert {r[1] for r in f5} == {5, 10, 25, 50, 100}
+    assert {r[1] for r in f5} == {5, 10, 25, 50, 100} and d["figures"]["fig6b"] is None
+    f6b = json.loads((tmp_path / "b.json").read_text())["figures"]["fig6b"]
     cells = {(L, v) for L in range(2, 8) for v in (10.0, 20.0, 30.0)}
-    assert {(r[0], r[1]) for r in d["figures"]["fig6b"]} == cells
-    assert {(r[0], r[1]) for r in d["figures"]["fig6b"] if r[2] == "oracle"} == cells
+    assert {(r[0], r[1]) for r in f6b} == cells
+    assert {(r[0], r[1]) for r in f6b if r[2] == "oracle"} == cells
     if default_checkpoint("gkae", 4, 3).is_file():  # the any-L GKAE serves every L and speed
-        assert {(r[0], r[1]) for r in d["figures"]["fig6b"] if r[2] == "gkae"} == cells
+        assert {(r[0], r[1]) for r in f6b if r[2] == "gkae"} == cells
 
 
 @pytest.mark.parametrize("argv, msg", [
