@@ -136,8 +136,6 @@ def allocators(margin: Margin, case: str, variants=(), only: str = ""):
         kw = _kwargs(spec)
         out[f"adaptive-online, default margin, {spec}"] = (
             lambda kw=kw: wrap(OnlineAdaptiveAllocator(Margin.linear(), online=OnlineMargin(Margin.linear(), **kw))))
-        out[f"adaptive-online, {spec}"] = (
-            lambda kw=kw: wrap(OnlineAdaptiveAllocator(margin, online=OnlineMargin(margin, **kw))))
     keep = [x.strip() for x in only.split(";") if x.strip()]
     return {k: v for k, v in out.items() if not keep or any(x in k for x in keep)}
 

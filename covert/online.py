@@ -17,7 +17,9 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
 
 With bounded scores this keeps the long-run share of scored plans detected at the target on any
 stream (the quantile-tracking argument: |mean err − target| ≤ (log-range of α + η) / (η · T),
-plus a term for the feedback delay of up to H plans);
+plus a term for the feedback delay of up to H plans; a detection at step k is known k ticks
+late, so the plans made meanwhile are already out: a burst; `jump` lifts α at the first known
+detection to what that plan needed, which shortens the bursts but cannot undo them);
 (count="current" compares with the α in force instead: a burst of overlapping plans then counts
 once, which holds a weaker rate.) Radii are r_k = α · s_k; warm-started
 from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound).
@@ -105,12 +107,15 @@ class OnlineMargin:
     offset in its running mean (1: the report itself is the truth); count: a plan is a detection
     when its score exceeds the α it was made with ("issued": the plans' own detection rate is
     held) or the α in force when the score is seen ("current": a burst of overlapping plans that
-    all see one surprise counts once; more power, more detections)."""
+    all see one surprise counts once; more power, more detections); jump: on a detection, α goes at
+    once to at least (1 + jump) × the α the missed plan needed (0: the ACI step alone). lr = 0.05 and
+    jump = 0.25 were chosen on tuning runs (bench/covert_offswarm.py --seed-offset 700), not on the
+    table's runs."""
 
-    def __init__(self, base: Margin, target: float | None = None, lr: float = 0.03, lr_shape: float = 0.02,
+    def __init__(self, base: Margin, target: float | None = None, lr: float = 0.05, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
-                 jump: float = 0.0, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+                 jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -291,9 +296,9 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
     online: OnlineMargin | None = None
     name: str = "adaptive-online"
     target: float | None = None
-    lr: float = 0.03
+    lr: float = 0.05
     lr_shape: float = 0.02
-    jump: float = 0.0
+    jump: float = 0.25
 
     def __post_init__(self) -> None:
         super().__post_init__()

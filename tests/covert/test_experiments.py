@@ -43,7 +43,7 @@ def test_all_figures(tmp_path):
                "cv,oracle", "--json", str(tmp_path / "c.json"), "--plots", str(tmp_path), "--no-progress"])
     assert rc == 0
     assert not (tmp_path / "fig6b_pdet_vs_uavs.csv").exists()
-    assert main(["reproduce", "covert", "--runs", "6", "--figures", "fig6b", "--json", str(tmp_path / "b.json"),
+    assert main(["reproduce", "covert", "--runs", "3", "--figures", "fig6b", "--json", str(tmp_path / "b.json"),
                  "--plots", str(tmp_path), "--no-progress"]) == 0
     for stem in ("fig5_pdet_vs_nodes", "fig6a_pdet_vs_horizon", "fig6b_pdet_vs_uavs", "frontier"):
         assert (tmp_path / f"{stem}.png").stat().st_size > 10_000

@@ -119,3 +119,17 @@ def test_a_margin_too_wide_shrinks_and_gives_power_back():
     early = np.mean([r[3] for r in rows[20:100]])
     late = np.mean([r[3] for r in rows[-100:]])
     assert late > early + 0.05, (early, late)
+
+
+def test_a_known_detection_lifts_alpha_to_what_the_plan_needed():
+    """jump: at a detection α goes at once to (1 + jump) × the missed plan's score; without it, one ACI step."""
+    base = Margin.linear(H, DT)
+    jumpy, plain = OnlineMargin(base, jump=0.25), OnlineMargin(base, jump=0.0)
+    for ol in (jumpy, plain):
+        ol._update(True, 3.0)
+    assert jumpy.alpha == pytest.approx(3.75)
+    assert plain.alpha == pytest.approx(np.exp(plain.lr * (1 - plain.target)))
+    jumpy._update(True, 0.5)  # a plan that needed less than the α in force: only the ACI step up
+    assert jumpy.alpha == pytest.approx(3.75 * np.exp(jumpy.lr * (1 - jumpy.target)))
+    with pytest.raises(ValueError, match="jump"):
+        OnlineMargin(base, jump=-1.0)
