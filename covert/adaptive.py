@@ -27,6 +27,9 @@ from the forecast itself (steps 1 and 2), so the set is grown by r_h,1 + vÂ·(k â
 
 The margins are calibrated offline in `covert.calibration` (split conformal on validation runs):
 whatever the bounds assume, the calibrated P_det holds on held-out runs of the calibration's kind.
+The kinematic bound assumes vehicles that never slow down or turn faster than turn_rad_s (the
+swarm): a margin file with turn_rad_s is for such vehicles only (a hovering or slower vehicle is
+outside the set's inner radius). The online learner (covert.online) drops it and learns without.
 
 Margins are per step, shared by the UAVs; `worst_case_distance_m` and `run_scores` also take
 per-UAV radii (B, L, H), e.g. from a forecast's spread.

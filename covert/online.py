@@ -22,7 +22,8 @@ late, so the plans made meanwhile are already out: a burst; `jump` lifts α at t
 detection to what that plan needed, which shortens the bursts but cannot undo them);
 (count="current" compares with the α in force instead: a burst of overlapping plans then counts
 once, which holds a weaker rate.) Radii are r_k = α · s_k; warm-started
-from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound).
+from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound;
+its kinematic bound, turn_rad_s, is dropped: it holds for the swarm's vehicles only, covert.adaptive).
 
 `OnlineAdaptiveAllocator` is the AdaptiveAllocator with such a margin: `observe` feeds it,
 `allocate` uses the current margin and remembers the plan, `margin_record(t_ns)` is the `/margin`
