@@ -210,9 +210,10 @@ def test_a_signed_log_replays_only_with_its_key_and_then_as_it_ran(tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--vehicle-key" in err[0]
     assert not (tmp_path / "replay.mcap").exists()
-    rc = main(["replay", str(tmp_path / "signed.mcap"), "--log", str(tmp_path / "replay.mcap"), "--quiet",
-               "--no-plot", "--vehicle-passphrase", "vehicle-passphrase", "--batch", "1"])
-    assert rc == 0
+    for batch in ("1", "10"):  # tick by tick, and pipelined (the decoder in a forked child)
+        rc = main(["replay", str(tmp_path / "signed.mcap"), "--log", str(tmp_path / f"replay{batch}.mcap"), "--quiet",
+                   "--no-plot", "--vehicle-passphrase", "vehicle-passphrase", "--batch", batch])
+        assert rc == 0
 
     def counters(path):
         last = [m.data for m in read_log(path, topics=["/cu/stats"])][-1]
@@ -224,8 +225,9 @@ def test_a_signed_log_replays_only_with_its_key_and_then_as_it_ran(tmp_path, cap
 
     live = counters(tmp_path / "signed.mcap")
     assert live["decoder_vehicle_unsigned"] > 10 and live["decoder_vehicle_verified"] > 10
-    assert counters(tmp_path / "replay.mcap") == live
-    assert tracks(tmp_path / "replay.mcap") == tracks(tmp_path / "signed.mcap")
+    for batch in ("1", "10"):
+        assert counters(tmp_path / f"replay{batch}.mcap") == live
+        assert tracks(tmp_path / f"replay{batch}.mcap") == tracks(tmp_path / "signed.mcap")
 
 
 @pytest.mark.parametrize("argv,message", [
