@@ -79,7 +79,10 @@ def _run_tracker(p, v, radar_cfg):
                 ep.append(np.array([t.p_enu_m for t in uav]) - p[b, k])
                 ev.append(np.array([t.v_enu_m_s for t in uav]) - v[b, k])
             g.append(gospa(ts.positions(), p[b, k], c=20.0))
-    rm = lambda e: float(np.sqrt(np.mean(np.sum(np.square(e), axis=-1))))  # noqa: E731
+
+    def rm(e):
+        return float(np.sqrt(np.mean(np.sum(np.square(e), axis=-1))))
+
     return rm(ep), rm(ev), np.array(n_tracks), g, tr
 
 
