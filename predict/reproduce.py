@@ -195,8 +195,9 @@ def write_speed_sweep(sweep: dict, outdir) -> None:
     for i, (v, by_L) in enumerate(sweep.items()):
         Ls = sorted(by_L, key=int)
         for name in sorted({m for r in by_L.values() for m in r}):
-            e = [by_L[L][name]["eps_mean_m2"] for L in Ls]
-            ax.errorbar([int(L) for L in Ls], e, [by_L[L][name]["ci95_m2"] for L in Ls], marker="o", ms=3,
+            e = np.array([by_L[L][name]["eps_mean_m2"] for L in Ls])
+            c = np.array([by_L[L][name]["ci95_m2"] for L in Ls])
+            ax.errorbar([int(L) for L in Ls], e, [np.minimum(c, 0.9 * e), c], marker="o", ms=3,  # log axis
                         capsize=2, ls=styles.get(name, "--"), color=f"C{i}", label=f"{name}, V_max {v} m/s")
             for L in Ls:
                 r, cv = by_L[L][name], by_L[L].get("cv", {}).get("eps_mean_m2")

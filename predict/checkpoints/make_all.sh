@@ -23,6 +23,25 @@ ck = train_any("gkae", minutes=21, epochs=1000, seed=1, train_runs=2400, windows
                mix="small_l", val_swarm_uavs=(2, 4, 10), select_exclude=("near_hover",))
 save_checkpoint(ck, "predict/checkpoints/gkae_any.pt")
 PY
+# then two more fine-tunes for L = 2 (it was 0.33x cv): (a) 30 min on fresh data (seed block 2) with
+# the swarm at L = 2..3 weighted up (MIX_L2), selection on the swarm at L = 2 (weight 2), 4, 10 and
+# circles, waypoints: 47 epochs, best at 45 (data 3 min); (b) 14 min from (a) on seed block 3 with the
+# trained families at L = 2..3 too (MIX_L2F: (a) had made circles, loiter at L = 2 worse) and circles,
+# waypoints at L = 2 in the selection: 12 epochs, best at 11 (data 8.5 min on the loaded machine).
+nice -n 10 python - <<'PY'
+import torch
+from predict.checkpoint import save_checkpoint
+from predict.gkae_any import train_any
+torch.set_num_threads(1)
+common = dict(epochs=1000, train_runs=2400, windows_per_run=8, sigma_m=5.0, val_runs=64, nodes_per_batch=512,
+              val_swarm_uavs=(2, 4, 10), select_exclude=("near_hover",), select_weights={"swarm_L2": 2.0})
+a = train_any("gkae", minutes=30, seed=2, lr=5e-4, init_from="predict/checkpoints/gkae_any.pt", mix="l2", **common)
+save_checkpoint(a, "predict/checkpoints/gkae_any_l2.pt")
+b = train_any("gkae", minutes=14, seed=3, lr=3e-4, init_from="predict/checkpoints/gkae_any_l2.pt", mix="l2f",
+              val_family_uavs=(2, 4), **common)
+save_checkpoint(b, "predict/checkpoints/gkae_any.pt")
+PY
+rm -f $D/gkae_any_l2.pt
 # gkae_l4: the fixed-L GKAE that was the default before (the same weights, renamed from gkae_L4_*d.pt)
 $T --method gkae_l4        --dims 3 --uavs 4 --minutes 55 --epochs 600 --train-runs 6000 --out $D/gkae_l4_L4_3d.pt
 $T --method gkae_l4        --dims 2 --uavs 4 --minutes 10 --epochs 400 --out $D/gkae_l4_L4_2d.pt

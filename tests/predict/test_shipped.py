@@ -6,7 +6,7 @@ from predict.data import make_eval_set, split_seeds
 from predict.metrics import summarise
 from predict.registry import available, default_checkpoint, get_predictor
 
-RATIO = 0.45  # measured 0.29-0.37 at these L on these seeds (0.37 at L = 2, where cv is best)
+RATIO = 0.3  # issue 14's done-when; measured 0.23-0.25 at these L on these seeds (0.25 at L = 2)
 
 
 @pytest.mark.parametrize("L,dims", [(2, 3), (4, 3), (7, 3), (4, 2)])
