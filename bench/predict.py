@@ -7,7 +7,7 @@ not change the cost). The batched rows time the guard and gkae as a pipelined re
 (one model call per candidate for --batch ticks). --families adds the off-swarm table
 (predict.reproduce.families_table).
 
-    python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1] [--batch 10]
+    python bench/predict.py [--uavs 4,16,64] [--calls 200] [--threads 1] [--batch 10] [--blas-threads 1]
                             [--families circles,figure_eights,waypoints,near_hover --family-runs 20]
 """
 from __future__ import annotations
@@ -76,8 +76,10 @@ def _guard_scoring_ms(g, sets, L: int) -> float:
     """ms per tick of the guard's `serve` alone, from its candidates' forecasts made beforehand."""
     import numpy as np
     made = []
+    names = g.active(L) if hasattr(g, "active") else g.names
     for ts in sets:
-        fcs = [g.candidate(n, L).forecast(ts, 100, 0.1) for n in g.active(L)]
+        fcs = [(g.candidate(n, L) if hasattr(g, "candidate") else g.candidates[n]).forecast(ts, 100, 0.1)
+               for n in names]
         made.append((ts, np.stack([f.p_enu_m for f in fcs]), [f.spread_m for f in fcs]))
     g.reset()
     dts = []
@@ -94,10 +96,20 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=10, help="ticks per forecast_windows call in the batched rows")
+    ap.add_argument("--blas-threads", type=int, default=None,
+                    help="numpy's BLAS threads (OPENBLAS_NUM_THREADS, set before numpy loads; default: as the "
+                         "environment says). On a busy 2-core machine an idle OpenBLAS thread spinning after numpy's "
+                         "small matrix products slows the models' calls by up to ~3x; 1 avoids it")
     ap.add_argument("--families", default=None, help="comma list of link.families for the off-swarm table")
     ap.add_argument("--family-runs", type=int, default=20)
     ap.add_argument("--family-uavs", type=int, default=4)
     args = ap.parse_args()
+    if args.blas_threads is not None:
+        import os
+        if "numpy" in sys.modules:
+            raise SystemExit("--blas-threads must be set before numpy is imported")
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[var] = str(args.blas_threads)
     _fix_path()
     import torch
 
@@ -151,6 +163,13 @@ def main() -> None:
     row = [_guard_scoring_ms(_predictor("guard", L), sets[L], L) for L in Ls]
     print(f"{'guard scoring':<16}" + "".join(f"{x:>10.3f}" for x in row)
           + "   (its own part: scoring, choice, mix, spread; the candidates' forecasts made beforehand)")
+    from tests.predict.guard_reference import ReferenceGuard  # the per-UAV loop it replaced, same inputs
+    row = []
+    for L in Ls:
+        g = _predictor("guard", L)
+        row.append(_guard_scoring_ms(ReferenceGuard({n: g.candidate(n, L) for n in g.active(L)}), sets[L], L))
+    print(f"{'  per-UAV loop':<16}" + "".join(f"{x:>10.3f}" for x in row)
+          + "   (the same, scored by the earlier per-UAV Python loop: tests/predict/guard_reference.py)")
     if args.families:
         from predict.reproduce import families_table, print_families
         fams = [f.strip() for f in args.families.split(",") if f.strip()]
