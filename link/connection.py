@@ -247,7 +247,7 @@ class MavlinkReceiver(_Handles):
     64 KB datagrams cost a 2 KB copy each; one it admits anyway is dropped (`truncated`).
     """
 
-    SETTLE_S = 0.1
+    SETTLE_S = 0.02  # a datagram in flight during connect() lands within microseconds, milliseconds under load
 
     def __init__(self, conn: str, max_batch: int = 4096, peer_sockets: bool = True, max_peers: int = 64,
                  peer_idle_s: float = 30.0, shared_per_s: float | None = 20_000.0,
