@@ -28,7 +28,11 @@ own fallback (covert.cu.node.NodeConfig.safe_min_w = 0 W, "do not transmit"). Ev
 A UAV that is freshly tracked but whose forecast is not to be trusted gets its ball too, grown
 from its current track: missing from the forecast (no forecast this tick, or the predictor left it
 out), or a track still in its start-up phase ('tentative': its velocity is not known yet; e.g.
-the first second after a stall) unless trust_tentative=True. Modes: "normal" (the inner
+the first second after a stall) unless trust_tentative=True. A UAV heard but not tracked (a new
+sysid before its track is confirmed, a report the tracker did not take) is a ball too, from its
+last reported position, for `heard_keep_s` after that report: the tick's identified position
+reports reach `observe` (`observes_reports`), and such balls never move the memory of a tracked
+UAV. Modes: "normal" (the inner
 plan as is), "reach" (limited by some UAVs' balls), "startup", "blind". Each tick's `tick_stats`
 says which mode served it and why (mode, reason, blind, known, unheard: the UAVs not freshly
 heard, reach: the UAVs allocated by their balls, limited: node-steps the balls lowered,
@@ -108,7 +112,8 @@ class FailSafeAllocator:
     def __init__(self, inner, *, vmax_m_s: float = VMAX_M_S, speed_margin: float = 1.5,
                  forget_s: float = FORGET_S, expect_uavs: int | None = None, blind_after_s: float = 1.0,
                  stale_after_s: float = 0.5, pos_sigmas: float = 3.0, min_alt_m: float | None = None,
-                 trust_tentative: bool = False, horizon_steps: int = 100, dt_s: float = 0.1):
+                 trust_tentative: bool = False, horizon_steps: int = 100, dt_s: float = 0.1,
+                 report_sigma_m: float = 5.0, heard_keep_s: float = 5.0):
         checks = [
             (np.isfinite(vmax_m_s) and vmax_m_s > 0, f"vmax must be a speed > 0 m/s, got {vmax_m_s}"),
             (np.isfinite(speed_margin) and speed_margin >= 1, f"speed_margin must be >= 1, got {speed_margin}"),
@@ -117,6 +122,8 @@ class FailSafeAllocator:
             (blind_after_s > 0, f"blind_after_s must be > 0 s, got {blind_after_s}"),
             (stale_after_s > 0, f"stale_after_s must be > 0 s, got {stale_after_s}"),
             (pos_sigmas >= 0, f"pos_sigmas must be >= 0, got {pos_sigmas}"),
+            (report_sigma_m >= 0 and heard_keep_s > 0,
+             f"report_sigma_m >= 0 m and heard_keep_s > 0 s, got {report_sigma_m}, {heard_keep_s}"),
             (int(horizon_steps) >= 1 and dt_s > 0, f"horizon_steps >= 1 and dt_s > 0, got {horizon_steps}, {dt_s}"),
         ]
         for ok, msg in checks:
@@ -134,9 +141,12 @@ class FailSafeAllocator:
         self.pos_sigmas, self.min_alt_m = float(pos_sigmas), min_alt_m
         self.horizon_steps, self.dt_s = int(horizon_steps), float(dt_s)
         self.trust_tentative = bool(trust_tentative)
+        self.report_sigma_m, self.heard_keep_s = float(report_sigma_m), float(heard_keep_s)
         self.seen: dict[int, _Seen] = {}
+        self.heard: dict[int, _Seen] = {}  # reported without a fresh track (see _remember_heard)
+        self._reports: list = []
         self.last_fresh_ns: int | None = None
-        self.stats: Counter = Counter({m: 0 for m in MODES} | {"forgotten": 0})
+        self.stats: Counter = Counter({m: 0 for m in MODES} | {"forgotten": 0, "heard_untracked": 0})
         self.tick_stats: dict = {}
 
     # --- what the CU saw ----------------------------------------------------------------------
@@ -188,13 +198,14 @@ class FailSafeAllocator:
         return "normal", ""
 
     # --- limits -------------------------------------------------------------------------------
-    def reach_limits_w(self, nodes: Nodes, uavs, t0_ns: int, horizon_steps: int, dt_s: float) -> np.ndarray:
-        """(N, H) watts safe against the reachable balls of the remembered UAVs `uavs` at
-        t0 + k·dt (k = 1..H); P_max where `uavs` is empty."""
+    def reach_limits_w(self, nodes: Nodes, uavs, t0_ns: int, horizon_steps: int, dt_s: float,
+                       heard=()) -> np.ndarray:
+        """(N, H) watts safe against the reachable balls of the remembered UAVs `uavs` (and of the
+        heard-but-not-tracked UAVs `heard`) at t0 + k·dt (k = 1..H); P_max where both are empty."""
         N, H = len(nodes), int(horizon_steps)
-        if not uavs:
+        s = [self.seen[u] for u in uavs] + [self.heard[u] for u in heard]
+        if not s:
             return np.full((N, H), self.p_max_w)
-        s = [self.seen[u] for u in uavs]
         p = np.stack([x.p_enu_m for x in s])  # (G, 3)
         r0 = self.pos_sigmas * np.array([x.sigma_m for x in s])  # (G,)
         v = np.maximum(self.vmax_m_s, self.speed_margin * np.array([x.v_seen_m_s for x in s]))
@@ -211,18 +222,44 @@ class FailSafeAllocator:
         return safe_minimum_w(nodes, self.min_alt_m, self.p_max_w, self.p_det_w, self.eta)
 
     # --- the verbs ----------------------------------------------------------------------------
-    @property
-    def observes_reports(self) -> bool:
-        return bool(getattr(self.inner, "observes_reports", False))
+    observes_reports = True  # the heard-but-not-yet-tracked UAVs come from the tick's reports
 
     def observe(self, t_ns: int, tracks, reports=None) -> None:
-        """Pass the tick's tracks (and position reports) to an inner allocator that learns from
-        them (covert.online)."""
+        """Keep the tick's identified position reports (for `allocate_tick`: a sysid heard but not
+        yet tracked is a UAV there) and pass tracks (and reports) to an inner allocator that learns
+        from them (covert.online)."""
+        self._reports = list(reports or ())
         if hasattr(self.inner, "observe"):
-            if self.observes_reports:
+            if getattr(self.inner, "observes_reports", False):
                 self.inner.observe(t_ns, tracks, reports)
             else:
                 self.inner.observe(t_ns, tracks)
+
+    def _remember_heard(self, t_ns: int, tracked: set[int]) -> list[int]:
+        """The identified UAVs reported without a fresh track (a new sysid before its track is
+        confirmed, a report the tracker did not take): each is a ball from its last reported
+        position (`report_sigma_m`), kept `heard_keep_s` after its last such report, so a vehicle
+        heard is never a vehicle ignored. Kept apart from `seen`: a report the tracker rejected
+        (a spoofed jump) never moves the memory of a tracked UAV, it only adds a ball. Returns the
+        UAVs with such a ball this tick."""
+        for r in self._reports:
+            uav = int(getattr(r, "sysid", 0))
+            if uav <= 0 or uav in tracked:
+                continue
+            p = np.asarray(r.p_enu_m, float).reshape(3)
+            if not np.all(np.isfinite(p)):
+                continue
+            v = np.asarray(getattr(r, "v_enu_m_s", (0.0, 0.0, 0.0)), float).reshape(3)
+            speed = float(np.linalg.norm(v)) if np.all(np.isfinite(v)) else 0.0
+            prev = self.heard.get(uav)
+            self.heard[uav] = _Seen(p.copy(), int(t_ns), self.report_sigma_m,
+                                    max(speed, prev.v_seen_m_s if prev else 0.0))
+        self._reports = []
+        for u in [u for u, h in self.heard.items()
+                  if u in tracked or (t_ns - h.t_ns) * 1e-9 > self.heard_keep_s]:
+            del self.heard[u]
+        self.stats["heard_untracked"] += len(self.heard)
+        return sorted(self.heard)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
         """The one-verb Allocator form: without the tracks nothing is known to be heard, so the
@@ -234,6 +271,7 @@ class FailSafeAllocator:
         safe minimum at start-up and while blind. forecast may be None."""
         t_ns = int(t_ns)
         fresh, trusted = self._remember(t_ns, tracks)
+        heard = self._remember_heard(t_ns, fresh)
         forgotten = self._forget(t_ns)
         mode, reason = self._mode(t_ns, tracks)
         if forecast is not None:
@@ -252,17 +290,20 @@ class FailSafeAllocator:
                 power, lam, label, safe_w = base.power_w, base.lambda_, base.allocator, base.safe_w
             else:
                 power = np.full((len(nodes), H), self.p_max_w)
-            if reach:
-                lim = self.reach_limits_w(nodes, reach, t0, H, dt)
+            if reach or heard:
+                lim = self.reach_limits_w(nodes, reach, t0, H, dt, heard)
                 limited = int(np.count_nonzero(lim < power))
                 power = np.minimum(power, lim)
                 why = [f"not freshly heard: {unheard}"] if unheard else []
                 if len(reach) > len(unheard):
                     why.append(f"forecast missing or untrusted: {sorted(set(reach) - set(unheard))}")
+                if heard:
+                    why.append(f"heard, not tracked: {heard}")
                 mode, reason = "reach", "reachable sets for " + "; ".join(why)
         self.stats[mode] += 1
         self.tick_stats = {"mode": mode, "reason": reason, "blind": mode == "blind", "known": len(self.seen),
-                           "unheard": unheard, "reach": reach, "limited": limited, "forgotten": forgotten}
+                           "unheard": unheard, "reach": reach, "heard": heard, "limited": limited,
+                           "forgotten": forgotten}
         return PowerPlan(t0, lam, nodes.ids, power, dt, label, safe_w)
 
     def margin_record(self, t_ns: int) -> dict | None:

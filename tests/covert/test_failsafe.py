@@ -32,9 +32,10 @@ def swarm_truth(seed: int, seconds: float, n_uavs: int = 4):
 
 
 def run_stream(truth_p, truth_v, allocator, heard=None, predictor="ct", nodes=NODES, sigma_m=5.0, seed=0,
-               n_ticks=None):
+               n_ticks=None, reports=False):
     """Per tick: (t_s, plan, detected against truth, used power fraction, allocator tick_stats).
-    heard: (T,) or (T, L) bool, False where no report arrives (a stall, a UAV not yet heard)."""
+    heard: (T,) or (T, L) bool, False where no report arrives (a stall, a UAV not yet heard).
+    reports: pass the tick's position reports to the allocator too, as the CU's loop does."""
     T = truth_p.shape[0] - H
     n_ticks = T if n_ticks is None else n_ticks
     L = truth_p.shape[1]
@@ -47,9 +48,10 @@ def run_stream(truth_p, truth_v, allocator, heard=None, predictor="ct", nodes=NO
         t_ns = T0_NS + int(round(i * DT * 1e9))
         ids = np.flatnonzero(heard[i])
         reps = truth_reports(t_ns, truth_p[i, ids], truth_v[i, ids], ids + 1)
-        tracks = tracker.step(t_ns, radar.observe(t_ns, reps))
+        observed = radar.observe(t_ns, reps)
+        tracks = tracker.step(t_ns, observed)
         fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)  # as the loop: empty (L = 0) without tracks
-        plan = tick_allocator(allocator, t_ns, tracks, fc, nodes)
+        plan = tick_allocator(allocator, t_ns, tracks, fc, nodes, observed if reports else None)
         true = np.swapaxes(truth_p[i + 1:i + 1 + H], 0, 1)  # (L, H, 3) at t + k·dt
         true_w = safe_power_w(nodes.p_enu_m, true)
         det = bool(detected_run(true_w, plan.power_w, DT, 0.1))
@@ -78,6 +80,34 @@ def test_startup_gets_the_safe_minimum_until_the_picture_is_established():
     st = fs.tick_stats  # no forecast: both fresh UAVs are allocated by their reachable sets
     assert st["mode"] == "reach" and st["reach"] == [1, 2] and st["unheard"] == []
     assert plan.power_w.max() > 0  # ...and it is no longer the safe minimum
+
+
+def test_a_uav_heard_but_not_yet_tracked_is_never_ignored():
+    """A second vehicle appears mid-run: its first reports come before its track is confirmed (3
+    reports), and a node sits right below where it appears. The plans must keep that node quiet
+    from the first report on (before the fix they ignored the vehicle until it was tracked)."""
+    p, v = swarm_truth(3, 6.0, n_uavs=2)
+    first = 20
+    heard = np.ones((p.shape[0] - H, 2), bool)
+    heard[:first, 1] = False
+    below = p[first, 1] * np.array([1.0, 1.0, 0.0])
+    nodes = Nodes(np.arange(26), np.vstack([NODES.p_enu_m, below]))
+    out = run_stream(p, v, FailSafeAllocator(FixedLambdaAllocator(1.0)), heard=heard, nodes=nodes,
+                     n_ticks=first + 6, reports=True)
+    st = out[first][4]
+    assert st["heard"] == [2] and st["mode"] == "reach", st  # heard, not yet a track: a ball
+    assert "heard, not tracked" in st["reason"]
+    def safe_against_uav2(i):  # (N, H) the truly safe power against the new vehicle's true path
+        return safe_power_w(nodes.p_enu_m, p[i + 1:i + 1 + H, 1][None])
+
+    for i in range(first, first + 6):
+        over = out[i][1].power_w > safe_against_uav2(i) + 1e-12
+        assert not over.any(), f"tick {i}: {over.sum()} node-steps louder than the new vehicle allows"
+    # shown only the tracks (as before), the same first tick ignores the vehicle: the node below is loud
+    before = run_stream(p, v, FailSafeAllocator(FixedLambdaAllocator(1.0)), heard=heard, nodes=nodes,
+                        n_ticks=first + 1, reports=False)
+    assert before[first][4]["heard"] == []
+    assert (before[first][1].power_w > safe_against_uav2(first) + 1e-12).any()
 
 
 def test_safe_minimum_respects_a_floor_altitude():
