@@ -212,7 +212,7 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     dt, H = 0.1, horizon_steps
-    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, mix_t, SWARM_SPEEDS_M_S, _GROUP_RUNS, tuple(val_family_uavs))
+    key = (train_runs, windows_per_run, sigma_m, H, seed, val_runs, mix_t, SWARM_SPEEDS_M_S, _GROUP_RUNS)  # val sets missing from a cache are made below
     cached = None
     if data_cache is not None:
         import pickle
@@ -232,6 +232,9 @@ def train_any(method: str = "gkae", minutes: float = 30.0, epochs: int = 1000, s
         sets, val = cached["sets"], cached["val"]
     missing = [L for L in val_swarm_uavs if f"swarm_L{L}" not in val]  # a cache made for other val L
     val.update(validation_sets(sigma_m, H, val_runs, missing, families=False) if missing else {})
+    missing_f = [L for L in val_family_uavs if L != 4 and f"circles_L{L}" not in val]
+    val.update({k: v for k, v in validation_sets(sigma_m, H, val_runs, (), family_uavs=missing_f).items()
+                if k.endswith(tuple(f"_L{L}" for L in missing_f))} if missing_f else {})
     val = {k: v for k, v in val.items() if not k.startswith("swarm_L") or int(k[7:]) in val_swarm_uavs}
     sel_w = dict(select_weights or {})
     if "swarm_L4" not in val or any(k not in val for k in select_exclude):
