@@ -10,8 +10,9 @@ scored against the vehicles' true positions over its 10 s horizon on the 0.1 s g
 - swarm: held-out test seeds of the training swarm (predict.data.split_seeds("test"), from the
   500th on);
 - circles, figure_eights: link.families on its held-out seeds (from 20500 on; the online
-  learner's two settings, bias_ewma and lr, were chosen looking at runs 20010-20011 and test
-  seeds 100-101, so the table's runs were never looked at before);
+  learner's settings bias_ewma and (last session) lr were chosen looking at runs 20010-20011 and
+  test seeds 100-101, this session's lr = 0.05 and jump = 0.25 at --seed-offset 700, so the
+  table's runs, from 500 on, were never looked at before);
 - circles_radar, figure_eights_radar: the same runs seen by a radar only (no reported velocity,
   so the tracker must infer it: it lags the manoeuvres);
 - stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
@@ -22,6 +23,9 @@ swarm runs, target 1%, unless --margin); adaptive-online warm-started from the s
 (covert.online, target 1%), also learning from the tracks only (no reports); and both again from
 the CU's default, uncalibrated linear margin (Margin.linear: what `--allocator adaptive` uses
 without --margin). The stall case also runs the bare adaptive allocator (no fail-safe).
+--online-variants adds rows of the online learner from the default margin with other
+OnlineMargin settings (e.g. 'lr=0.03,jump=0', the previous defaults); --only keeps the allocators
+whose names contain one of its ';'-separated substrings; --seed-offset moves every case's runs.
 Columns: plans scored, P_det (Wilson 95%), used power fraction (mean min(P_tx, P_true)/P_true,
 start-up and blind ticks included, where the nodes are told 0 W), plans issued while blind and
 how many of them are detections, and the online α at the end.
