@@ -4,8 +4,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from covert.detection import (detected, detected_run, detected_steps, first_detection_s, grid_steps, pdet,
-                              power_fraction, wilson)
+from covert.detection import (
+    detected,
+    detected_run,
+    detected_steps,
+    first_detection_s,
+    grid_steps,
+    pdet,
+    power_fraction,
+    wilson,
+)
 from covert.power import FixedLambdaAllocator, safe_power_w
 
 

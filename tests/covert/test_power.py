@@ -19,8 +19,8 @@ def algorithm2(nodes_p, uav_p, p_max_w=20.0, p_det_w=1e-6, eta=1.0):
     for k in range(H):
         for n in range(N):
             max_dist_inv = 0.0
-            for l in range(L):
-                d = np.linalg.norm(uav_p[l, k] - nodes_p[n])
+            for u in range(L):
+                d = np.linalg.norm(uav_p[u, k] - nodes_p[n])
                 max_dist_inv = max(max_dist_inv, d ** (-eta))
             out[n, k] = min(p_max_w, p_det_w / max_dist_inv)
     return out
