@@ -37,7 +37,9 @@ class CUConfig:
     `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
     (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint. adaptive-online: the adaptive allocator whose margin learns
-    online (covert.online), warm-started from margin_file. failsafe (default on): covert.failsafe
+    online (covert.online), warm-started from margin_file. swarm_kinematics: use a margin file's kinematic bound
+    (covert.adaptive: vehicles at exactly V_max turning at most θ_max, the simulated swarm only); off, the
+    bound is dropped with a warning (fail safe: a hovering or slower vehicle breaks it). failsafe (default on): covert.failsafe
     wraps the allocator (UAVs no longer heard are balls growing at >= vmax_m_s, dropped after
     forget_s, loudly; the safe minimum 0 W at start-up, until expect_uavs UAVs are known, and blind).
     on_sink_error: a sink (the MCAP log) fails mid-run (disk full, I/O error): "stop" (default:
@@ -68,6 +70,7 @@ class CUConfig:
     allocator: str = "fixed"
     lambda_: float = 0.5
     margin_file: str | None = None
+    swarm_kinematics: bool = False
     failsafe: bool = True
     vmax_m_s: float = 30.0
     forget_s: float = 300.0

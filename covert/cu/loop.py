@@ -36,6 +36,7 @@ Protocols, the records the halves pass on, and the halves themselves read best s
 """
 from __future__ import annotations
 
+import sys
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -217,6 +218,11 @@ class CentralUnit:
                 allocator = FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
             else:
                 margin = Margin.load(cfg.margin_file) if cfg.margin_file else None
+                if margin is not None and margin.turn_rad_s is not None and not cfg.swarm_kinematics:
+                    print(f"warning: --margin {cfg.margin_file}: its kinematic bound (V_max {margin.v_max_m_s:g} m/s, "
+                          f"turns <= {margin.turn_rad_s:g} rad/s) holds only for the simulated swarm's vehicles; "
+                          "dropped (pass --swarm-kinematics to use it)", file=sys.stderr)
+                    margin = replace(margin, turn_rad_s=None, heading_rad=0.0)
                 kind = OnlineAdaptiveAllocator if cfg.allocator == "adaptive-online" else AdaptiveAllocator
                 allocator = kind(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
             if cfg.failsafe:

@@ -271,3 +271,32 @@ def test_cli_flags_reach_the_config():
     assert config_from_args(ap.parse_args(["--no-failsafe"])).failsafe is False
     with pytest.raises(ValueError, match="expect_uavs"):
         config_from_args(ap.parse_args(["--expect-uavs", "0"]))
+
+
+def test_the_cu_drops_a_margin_files_swarm_kinematics_unless_told(tmp_path, capsys):
+    """A margin calibrated with the swarm's kinematic bound (exactly V_max, turns <= θ_max) is wrong
+    for a hovering vehicle: the node right below it would be told more than is safe. covert run
+    drops that bound by default, saying so; --swarm-kinematics keeps it."""
+    from covert.cu.config import CUConfig
+    from covert.cu.loop import CentralUnit
+    from predict.types import Forecast
+
+    m = Margin(DT, np.linspace(5, 40, H), np.full(H, 10.0), alpha=1.0, target=0.01, quantile=0.99,
+               v_max_m_s=20.0, turn_rad_s=0.6, heading_rad=0.1)
+    path = tmp_path / "margin.json"
+    m.save(path)
+    hover = np.array([250.0, 250.0, 80.0])
+    nodes = Nodes(np.arange(2), np.array([[250.0, 250.0, 0.0], [0.0, 0.0, 0.0]]))
+    # the vehicle hovers: its forecast (and its truth) stays where it is
+    fc = Forecast(T0_NS, "hold", DT, (1,), np.repeat(hover[None, None], H, axis=1))
+    true_w = safe_power_w(nodes.p_enu_m, np.repeat(hover[None, None], H, axis=1))
+    plans = {}
+    for told in (False, True):
+        cfg = CUConfig(predictor="cv", allocator="adaptive", margin_file=str(path), swarm_kinematics=told)
+        cu = CentralUnit.from_config(cfg, nodes)
+        inner = cu.allocator.inner
+        assert (inner.margin.turn_rad_s is not None) == told
+        plans[told] = inner.allocate(fc, nodes).power_w
+    assert "kinematic bound" in capsys.readouterr().err
+    assert np.all(plans[False] <= true_w + 1e-12)  # dropped: never louder than the hovering UAV allows
+    assert np.any(plans[True][0] > true_w[0])  # kept: the node below the hovering UAV is told too much

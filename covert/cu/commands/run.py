@@ -29,7 +29,7 @@ _FLAG_FIELDS = {
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
     "passphrase": "passphrase", "vehicle_key": "vehicle_key", "vehicle_passphrase": "vehicle_passphrase",
-    "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
+    "swarm_kinematics": "swarm_kinematics", "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
     "expect_uavs": "expect_uavs",
     "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
@@ -54,6 +54,9 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--allocator", choices=ALLOCATORS, default=None, help=f"power allocator (default {d.allocator})")
     g.add_argument("--margin", default=None, metavar="JSON",
                    help="calibrated margin of the adaptive allocator (covert.adaptive.Margin; default its linear margin)")
+    g.add_argument("--swarm-kinematics", action="store_const", const=True, default=None,
+                   help="use the margin file's kinematic bound (vehicles at exactly V_max turning at most θ_max: "
+                        "the simulated swarm only; default: dropped, with a warning)")
     g.add_argument("--vmax", type=float, default=None, metavar="M/S",
                    help=f"fail-safe: least top speed of a UAV no longer heard (default {d.vmax_m_s:g})")
     g.add_argument("--forget-s", type=float, default=None, metavar="S",
