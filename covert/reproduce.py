@@ -193,8 +193,10 @@ def run_headline(args, test: Scene, val: Scene, preds: dict, net_cfg, progress: 
     summary: dict = {"fixed": {}, "fixed_calibrated": {}, "adaptive": {}, "adaptive_margin_only": {}}
     rows, frontier = [], []
     shared = (setup, tn, vn, true_t, true_v, val.true_p, net_cfg)
+    names = list(preds)
+    longest = [i for i, nm in enumerate(names) if nm in FRONTIER_PREDICTORS]  # they also make the frontier rows
     parts = (engine or Engine()).map(headline_one, [(name, *preds[name]) for name in preds], shared=shared,
-                                     progress=progress, desc="allocators")
+                                     progress=progress, desc="allocators", first=longest)
     for name, (entries, r, f, margins) in zip(preds, parts):
         for key, entry in entries.items():
             summary[key][name] = entry

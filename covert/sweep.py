@@ -162,10 +162,14 @@ class Engine:
                 "block_runs": self.block_runs}
 
     def map(self, fn: Callable, tasks: Sequence[tuple], shared: tuple = (), progress: bool = False,
-            desc: str = "tasks") -> list:
+            desc: str = "tasks", first: Sequence[int] = ()) -> list:
         """[fn(*shared, *task) for task in tasks], the tasks run serially or as Ray tasks (one CPU
-        each); the list is in task order whatever order they finish in."""
+        each); the list is in task order whatever order they finish in. first: indices of the
+        tasks to submit before the others (the longest ones: less idle time at the end on Ray);
+        it changes when a task runs, never what it returns."""
         tasks = [tuple(t) for t in tasks]
+        lead = [i for i in dict.fromkeys(int(i) for i in first) if 0 <= i < len(tasks)]
+        order = lead + [i for i in range(len(tasks)) if i not in set(lead)]
         if self.kind == "serial":
             it: Any = tasks
             if progress:
@@ -176,7 +180,8 @@ class Engine:
         ray = self._ray
         remote = ray.remote(num_cpus=1)(fn)
         refs = tuple(ray.put(s) for s in shared)
-        futures = [remote.remote(*refs, *t) for t in tasks]
+        by_index = {i: remote.remote(*refs, *tasks[i]) for i in order}
+        futures = [by_index[i] for i in range(len(tasks))]
         if progress:
             from tqdm import tqdm
             pending = list(futures)

@@ -51,6 +51,8 @@ def test_serial_map_keeps_task_order_and_shares_inputs():
     assert eng.kind == "serial" and eng.config() == {"engine": "serial", "workers": 1, "ray_address": None,
                                                       "block_runs": BLOCK_RUNS}
     assert eng.map(_square_plus, [(3,), (1,), (2,)], shared=(10,)) == [19, 11, 14]
+    # `first` changes when a task runs, never the order of the results
+    assert eng.map(_square_plus, [(3,), (1,), (2,)], shared=(10,), first=(2, 9, 2)) == [19, 11, 14]
 
 
 @pytest.mark.parametrize("kw, msg", [({"workers": 0}, "--workers must be an integer >= 1"),
@@ -104,9 +106,10 @@ def _json_without_engine(path):
 
 
 def test_covert_reproduce_same_json_on_local_ray_with_2_workers(tmp_path):
-    """The sweep (seed blocks of 16 runs, one task per predictor) serially and as Ray tasks."""
+    """The sweep (seed blocks of 16 runs, one task per predictor) serially and as Ray tasks (oracle,
+    a frontier predictor, submitted before ct: the results stay in the order given)."""
     argv = ["reproduce", "covert", "--runs", "32", "--val-runs", "32", "--figures", "headline", "--block-runs", "16",
-            "--predictors", "cv,oracle", "--no-progress"]
+            "--predictors", "ct,oracle", "--no-progress"]
     assert main([*argv, "--json", str(tmp_path / "serial.json")]) == 0
     assert main([*argv, "--json", str(tmp_path / "ray.json"), "--workers", "2"]) == 0
     serial, serial_cfg, s_eng = _json_without_engine(tmp_path / "serial.json")
@@ -114,7 +117,7 @@ def test_covert_reproduce_same_json_on_local_ray_with_2_workers(tmp_path):
     assert (s_eng["engine"], s_eng["workers"], r_eng["engine"], r_eng["workers"]) == ("serial", 1, "ray-local", 2)
     assert serial_cfg == ray_cfg and serial_cfg["block_runs"] == 16
     assert serial == on_ray
-    assert serial["fixed"]["cv"]["runs"] == 32 and set(serial["adaptive"]) == {"cv", "oracle"}
+    assert serial["fixed"]["ct"]["runs"] == 32 and list(serial["adaptive"]) == ["ct", "oracle"]
 
 
 def test_engine_module_reports_missing_ray_cleanly(monkeypatch):
