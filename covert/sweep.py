@@ -168,8 +168,6 @@ class Engine:
         tasks to submit before the others (the longest ones: less idle time at the end on Ray);
         it changes when a task runs, never what it returns."""
         tasks = [tuple(t) for t in tasks]
-        lead = [i for i in dict.fromkeys(int(i) for i in first) if 0 <= i < len(tasks)]
-        order = lead + [i for i in range(len(tasks)) if i not in set(lead)]
         if self.kind == "serial":
             it: Any = tasks
             if progress:
@@ -180,6 +178,8 @@ class Engine:
         ray = self._ray
         remote = ray.remote(num_cpus=1)(fn)
         refs = tuple(ray.put(s) for s in shared)
+        lead = [i for i in dict.fromkeys(int(i) for i in first) if 0 <= i < len(tasks)]
+        order = lead + [i for i in range(len(tasks)) if i not in set(lead)]
         by_index = {i: remote.remote(*refs, *tasks[i]) for i in order}
         futures = [by_index[i] for i in range(len(tasks))]
         if progress:

@@ -191,16 +191,7 @@ class CUConfig:
     def signing_key(self, warn=None) -> bytes | None:
         """The 32-byte signing key: from the key file (FileNotFoundError / ValueError, one line, if it
         is missing or malformed; `warn(line)` if others can read it) or the passphrase; None if neither."""
-        if self.key:
-            key = load_key_file(self.key)
-            w = key_file_warning(self.key)
-            if w and warn is not None:
-                warn(f"covert: WARNING: {w}")
-            return key
-        if self.passphrase:
-            return key_from_passphrase(self.passphrase)
-        return None
-
+        return _key(self.key, self.passphrase, warn)
 
     def vehicle_signing_key(self, warn=None) -> bytes | None:
         """The 32-byte key telemetry must be signed with (--vehicle-key FILE or
@@ -209,15 +200,21 @@ class CUConfig:
         if GIVEN in (self.vehicle_key, self.vehicle_passphrase):
             raise ValueError("the log was recorded with signed telemetry (--vehicle-key): give the same "
                              "--vehicle-key FILE or --vehicle-passphrase to replay it as it ran")
-        if self.vehicle_key:
-            key = load_key_file(self.vehicle_key)
-            w = key_file_warning(self.vehicle_key)
-            if w and warn is not None:
-                warn(f"covert: WARNING: {w}")
-            return key
-        if self.vehicle_passphrase:
-            return key_from_passphrase(self.vehicle_passphrase)
-        return None
+        return _key(self.vehicle_key, self.vehicle_passphrase, warn)
+
+
+def _key(key_file: str | None, passphrase: str | None, warn) -> bytes | None:
+    """A signing key from a key file (warning through `warn` if others can read it) or else a
+    passphrase; None if neither is given."""
+    if key_file:
+        key = load_key_file(key_file)
+        w = key_file_warning(key_file)
+        if w and warn is not None:
+            warn(f"covert: WARNING: {w}")
+        return key
+    if passphrase:
+        return key_from_passphrase(passphrase)
+    return None
 
 
 GIVEN = "<given>"  # what a log records for a key or passphrase

@@ -22,7 +22,7 @@ import struct
 import tempfile
 from pathlib import Path
 
-from covert.cu.commands import CliError
+from covert.cu.commands import CliError, check_writable_file
 from covert.cu.summary import SummaryAccumulator, format_table, is_fix_topic
 from link.mcap_io import read_log, read_metadata, require_cu_log
 
@@ -91,24 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check_json_out(path) -> Path:
     """A file the JSON can be written to (its folder is made); CliError in one line if not."""
-    p = Path(path)
-    try:
-        if p.is_dir():
-            raise IsADirectoryError(21, "is a folder, expected a file path")
-        if p.parent.exists() and not p.parent.is_dir():
-            raise NotADirectoryError(20, f"{str(p.parent)!r} is not a folder")
-        p.parent.mkdir(parents=True, exist_ok=True)
-        existed = p.exists()
-        with open(p, "a") as f:  # append: an existing file keeps its bytes until the figures are written
-            if not p.is_file():  # a device: a real write shows whether it takes data (/dev/full does not)
-                f.write("\n")
-                f.flush()
-        if not existed and p.is_file():
-            p.unlink()
-    except OSError as e:
-        raise CliError(f"--json {str(p)!r}: cannot write there ({e.strerror or e}); expected a writable file path") \
-            from None
-    return p
+    return check_writable_file(path, "--json")
 
 
 def check_plots_dir(path) -> Path:

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from covert import reproduce as covert_reproduce
+from covert.cu.commands import check_writable_file
 from predict import reproduce as predict_reproduce
 
 NAME = "reproduce"
@@ -38,21 +39,7 @@ def _check_outputs(args) -> None:
         raise ValueError(f"--sigma must be a finite number >= 0 m, got {sigma}")
     js = getattr(args, "json", None)
     if js:
-        p = Path(js)
-        try:
-            if p.is_dir():
-                raise IsADirectoryError(21, "is a folder, expected a .json file path")
-            for up in p.parents:
-                if up.exists() and not up.is_dir():
-                    raise NotADirectoryError(20, f"{str(up)!r} is a file, not a folder")
-            os.makedirs(p.parent if str(p.parent) else ".", exist_ok=True)
-            existed = p.exists()
-            with open(p, "a"):
-                pass
-            if not existed:
-                p.unlink()
-        except OSError as e:
-            raise ValueError(f"--json {str(js)!r}: cannot write there ({e.strerror or e})") from None
+        check_writable_file(js, "--json")
     plots = getattr(args, "plots", None)
     if plots:
         d = Path(plots)

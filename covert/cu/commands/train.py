@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
+
+from covert.cu.commands import check_writable_file
 
 NAME = "train"
 HELP = "train a predictor (gkae, gkae_paper, gkae_positions, rnn, gru, lstm, bilstm, lstm_ae) to a checkpoint"
@@ -40,27 +41,8 @@ def add_arguments(parser) -> None:
 
 
 def check_out(path) -> Path:
-    """Probe that a checkpoint can be written at `path` before training (one-line ValueError):
-    its folder is created, and the file opened (a new one with a byte written, then removed)."""
-    p = Path(path)
-    try:
-        if p.is_dir():
-            raise IsADirectoryError(21, "is a folder, expected a .pt file path")
-        for up in p.parents:
-            if up.exists() and not up.is_dir():
-                raise NotADirectoryError(20, f"{str(up)!r} is a file, not a folder")
-        os.makedirs(p.parent if str(p.parent) else ".", exist_ok=True)
-        if p.exists():
-            with open(p, "ab"):
-                pass
-        else:
-            with open(p, "wb") as f:
-                f.write(b"\0")
-                f.flush()
-            p.unlink()
-    except OSError as e:
-        raise ValueError(f"--out {str(path)!r}: cannot write the checkpoint there ({e.strerror or e})") from None
-    return p
+    """Probe that a checkpoint can be written at `path` before training (one-line CliError)."""
+    return check_writable_file(path, "--out", "the checkpoint ")
 
 
 def _check_args(args) -> None:
