@@ -34,8 +34,10 @@ class CUConfig:
     link.codec.Decoder). nodes_*: uniform ground nodes over [0, area_m]^2 unless nodes_file is given
     (CSV id,e_m,n_m[,u_m] in ENU metres; CSV [id,]lat,lon[,alt] or GeoJSON points, placed once the
     origin is known: covert.cu.geonodes). checkpoints: extra checkpoint files of
-    `predictor` (each for its own L), used before the shipped ones. margin_file: a calibrated covert.adaptive.Margin
-    (JSON) for the adaptive allocator (None: its default linear margin). fallback_predictor serves any number of UAVs for
+    `predictor` (each for its own L), used before the shipped ones. margin_file: the adaptive allocators' margin
+    (covert.cu.margins): a calibrated covert.adaptive.Margin JSON file, "shipped" (default: calibrated
+    for the shipped GKAE on the simulated swarm) or "linear"/None (the uncalibrated linear margin).
+    allocator (default adaptive-online): "fixed" is the paper's Algorithm 2 (one λ, no margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint. adaptive-online: the adaptive allocator whose margin learns
     online (covert.online), warm-started from margin_file. swarm_kinematics: use a margin file's kinematic bound
     (covert.adaptive: vehicles at exactly V_max turning at most θ_max, the simulated swarm only); off, the
@@ -67,9 +69,9 @@ class CUConfig:
     checkpoints: tuple = ()
     fallback_predictor: str = "ct"
     torch_threads: int = 1
-    allocator: str = "fixed"
+    allocator: str = "adaptive-online"
     lambda_: float = 0.5
-    margin_file: str | None = None
+    margin_file: str | None = "shipped"
     swarm_kinematics: bool = False
     failsafe: bool = True
     vmax_m_s: float = 30.0

@@ -36,7 +36,6 @@ Protocols, the records the halves pass on, and the halves themselves read best s
 """
 from __future__ import annotations
 
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -44,10 +43,11 @@ from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Protocol
 
-from covert.adaptive import AdaptiveAllocator, Margin
+from covert.adaptive import AdaptiveAllocator
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
 from covert.cu.geonodes import GeoNodes
+from covert.cu.margins import load_margin
 from covert.cu.publish import PowerPublisher, PublishError
 from covert.cu.sinks import LogRec, tick_records
 from covert.failsafe import FailSafeAllocator, tick_allocator
@@ -217,12 +217,8 @@ class CentralUnit:
             if cfg.allocator == "fixed":
                 allocator = FixedLambdaAllocator(cfg.lambda_, cfg.p_max_w, cfg.p_det_w, cfg.eta)
             else:
-                margin = Margin.load(cfg.margin_file) if cfg.margin_file else None
-                if margin is not None and margin.turn_rad_s is not None and not cfg.swarm_kinematics:
-                    print(f"warning: --margin {cfg.margin_file}: its kinematic bound (V_max {margin.v_max_m_s:g} m/s, "
-                          f"turns <= {margin.turn_rad_s:g} rad/s) holds only for the simulated swarm's vehicles; "
-                          "dropped (pass --swarm-kinematics to use it)", file=sys.stderr)
-                    margin = replace(margin, turn_rad_s=None, heading_rad=0.0)
+                margin = load_margin(cfg.margin_file, dt_s=cfg.dt_s, horizon_steps=cfg.horizon_steps,
+                                     vmax_m_s=cfg.vmax_m_s, swarm_kinematics=cfg.swarm_kinematics)
                 kind = OnlineAdaptiveAllocator if cfg.allocator == "adaptive-online" else AdaptiveAllocator
                 allocator = kind(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
             if cfg.failsafe:

@@ -15,12 +15,12 @@ import time
 from contextlib import ExitStack, closing
 from pathlib import Path
 
-from covert.adaptive import Margin
 from covert.cu.commands import RunStopped
 from covert.cu.config import CUConfig
 from covert.cu.driver import run_loop
 from covert.cu.geonodes import GeoNodes, load_nodes_file
 from covert.cu.loop import CentralUnit
+from covert.cu.margins import check_margin
 from covert.cu.publish import check_node_ids
 from covert.cu.sinks import FoxgloveSink, McapSink, Sink, SummarySink, summary_record
 from covert.cu.summary import SummaryAccumulator, format_table
@@ -61,14 +61,7 @@ def preflight(cfg: CUConfig, nodes: Nodes | GeoNodes, warn=None) -> None:
     for c in cfg.checkpoints:
         if not Path(c).is_file():
             raise FileNotFoundError(f"checkpoint {c!r} does not exist")
-    if cfg.margin_file:
-        try:
-            Margin.load(cfg.margin_file)
-        except OSError as e:
-            raise ValueError(f"--margin {cfg.margin_file!r}: {e.strerror or e}") from None
-        except (ValueError, KeyError, TypeError) as e:
-            raise ValueError(f"--margin {cfg.margin_file!r} is not a margin file (covert.adaptive.Margin JSON): "
-                             f"{e}") from None
+    check_margin(cfg.margin_file)
     cfg.signing_key(warn)
     cfg.vehicle_signing_key(warn)
     if cfg.publish:

@@ -66,7 +66,7 @@ def _cu(**kw):
 
 
 def test_every_tick_has_tracks_forecast_and_plan_and_counts_bad_bytes():
-    cu, cfg = _cu()
+    cu, cfg = _cu(allocator="fixed")
     ticks = [cu.tick(st.t_ns, st.datagrams, st.truth) for st in _scene(40, lambda k: [1, 2, 3, 4], garbage_every=7)]
     for t in ticks:
         assert t.tracks is not None and t.forecast is not None and t.plan is not None

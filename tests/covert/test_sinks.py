@@ -61,7 +61,7 @@ class _Collect:
 
 
 def _cu():
-    cfg = CUConfig(predictor="cv", horizon_steps=10, nodes_n=5)
+    cfg = CUConfig(predictor="cv", horizon_steps=10, nodes_n=5, allocator="fixed")  # no /margin topic
     return CentralUnit.from_config(cfg, Nodes.uniform(5, 500.0, seed=1)), cfg
 
 

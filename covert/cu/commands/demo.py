@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from covert.cu.commands.run import add_cu_arguments, config_from_args, foxglove_address
+from covert.cu.margins import allocator_label
 from covert.cu.session import default_log, make_nodes, preflight, run_session, sigterm_as_interrupt
 from link.geodesy import Origin
 from link.mcap_io import check_log_path
@@ -75,7 +76,7 @@ def run(args) -> int:
         return source
 
     print(f"covert demo: {args.uavs} UAVs ({dims}D, seed {args.seed}) for {args.duration:g} s at speedup "
-          f"{args.speedup:g}; predictor {cfg.predictor}, {len(nodes)} nodes, lambda {cfg.lambda_:g}; log {log}",
+          f"{args.speedup:g}; predictor {cfg.predictor}, {len(nodes)} nodes, allocator {allocator_label(cfg)}; log {log}",
           flush=True)
     run_meta = {"command": "demo", "uavs": args.uavs, "sim_dims": dims, "seed": args.seed,
                 "duration_s": args.duration, "speedup": args.speedup}

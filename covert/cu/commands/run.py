@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from covert.cu.config import ALLOCATORS, ON_ERROR, CUConfig, load_toml
+from covert.cu.margins import allocator_label
 from covert.cu.session import default_log, make_nodes, preflight, run_session, sigterm_as_interrupt
 from link.mcap_io import check_log_path
 from link.signing import PASSPHRASE_ENV, VEHICLE_PASSPHRASE_ENV
@@ -50,10 +51,14 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
     g.add_argument("--fallback-predictor", default=None,
                    help=f"serves any number of UAVs the predictor has no checkpoint for (default {d.fallback_predictor})")
     g.add_argument("--lambda", dest="lambda_", type=float, default=None, metavar="X",
-                   help=f"descaling factor of the fixed allocator, in (0, 1] (default {d.lambda_})")
-    g.add_argument("--allocator", choices=ALLOCATORS, default=None, help=f"power allocator (default {d.allocator})")
+                   help=f"descaling factor of --allocator fixed (the paper's Algorithm 2), in (0, 1]; given alone it "
+                   f"selects that allocator (default {d.lambda_})")
+    g.add_argument("--allocator", choices=ALLOCATORS, default=None, help=f"power allocator (default {d.allocator}: calibrated margins that keep learning "
+                   "from the stream; fixed: one λ for every node)")
     g.add_argument("--margin", default=None, metavar="JSON",
-                   help="calibrated margin of the adaptive allocator (covert.adaptive.Margin; default its linear margin)")
+                   help="margin of the adaptive allocators: a calibrated margin file (covert.adaptive.Margin JSON), "
+                        "'shipped' (default: calibrated for the shipped GKAE on the simulated swarm) or 'linear' "
+                        "(uncalibrated)")
     g.add_argument("--swarm-kinematics", action="store_const", const=True, default=None,
                    help="use the margin file's kinematic bound (vehicles at exactly V_max turning at most θ_max: "
                         "the simulated swarm only; default: dropped, with a warning)")
@@ -150,6 +155,11 @@ def config_from_args(args, **override) -> CUConfig:
     if hasattr(args, "vehicle_key") and not values.get("vehicle_key") and not values.get("vehicle_passphrase") \
             and os.environ.get(VEHICLE_PASSPHRASE_ENV):
         values["vehicle_passphrase"] = os.environ[VEHICLE_PASSPHRASE_ENV]
+    if "lambda_" in values:  # λ is the fixed allocator's: given alone, it asks for that allocator
+        allocator = values.setdefault("allocator", "fixed")
+        if allocator != "fixed":
+            raise ValueError(f"--lambda {values['lambda_']:g} is the descaling factor of --allocator fixed; "
+                             f"--allocator {allocator} sizes its margins from --margin instead (give one of the two)")
     values.update(override)
     return CUConfig.from_dict(values)
 
@@ -216,7 +226,8 @@ def run(args) -> int:
     # CU starts; its own clock, as fast as possible
     source = file_source(args.source, cfg.rate_hz, args.duration) if from_file else make_source
     what = f"reading {args.source}" if from_file else f"waiting for MAVLink on {args.source}"
-    print(f"covert run: {what}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, {len(nodes)} nodes, log {log}"
+    print(f"covert run: {what}; {cfg.rate_hz:g} Hz, predictor {cfg.predictor}, {len(nodes)} nodes, "
+          f"allocator {allocator_label(cfg)}, log {log}"
           + (f", publishing to {cfg.publish}" if cfg.publish else "")
           + (", only signed telemetry" if cfg.vehicle_key or cfg.vehicle_passphrase else ""), flush=True)
     total = int(args.duration * cfg.rate_hz) if args.duration else None
