@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -23,6 +24,10 @@ class _Parser(argparse.ArgumentParser):
 
 
 _ORDER = ["demo", "sim", "run", "replay", "evaluate", "train", "reproduce", "recover", "node"]
+# the per-tick commands work on arrays of a few UAVs: OpenBLAS's threads only spin against the
+# loop on a busy machine (the guard took 3x as long in one measured stretch), so one thread unless
+# the environment says otherwise (set before numpy is first imported)
+_ONE_BLAS_THREAD = ("demo", "sim", "run", "replay", "node")
 
 
 def _command_names() -> list[str]:
@@ -52,6 +57,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     first = next((a for a in argv if not a.startswith("-")), None)
+    if first in _ONE_BLAS_THREAD and "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     parser = build_parser(only=first if first in _command_names() else None)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
