@@ -22,8 +22,13 @@ per Δt, constant altitude) is, m steps after forecast step 1, inside an annular
 step-1 heading (chord between the full-turn chord 2R·sin(mθ/2)-ish and m·v·Δt, at most (m + 1)θ/2
 off the heading) and inside the box of its least forward and most sideways progress
 (`kinematic_distance_m`, exact for the discrete dynamics). The step-1 position and heading come
-from the forecast itself (steps 1 and 2), so the set is grown by r_h,1 + v·(k − 1)·Δt·heading_rad
-(position and heading error); a third lower bound beside the cylinder and the reach ball.
+from the forecast itself (steps 1 and 2), so the set is grown by r_h,1 for the position error and,
+for a heading error of heading_rad, either grown further by v·(k − 1)·Δt·heading_rad
+(Margin.heading_mode "grow", the files of earlier sessions) or turned by up to ±heading_rad about
+its anchor ("rotate", what `covert.calibration.Calibrator` makes now: a turned set moves along its
+arc, so it widens the sector instead of thickening the annulus; validation gkae 0.778 -> 0.785
+used power at the same P_det, bench/covert_margins.py); a third lower bound beside the cylinder
+and the reach ball.
 
 The margins are calibrated offline in `covert.calibration` (split conformal on validation runs):
 whatever the bounds assume, the calibrated P_det holds on held-out runs of the calibration's kind.
@@ -46,6 +51,12 @@ from covert.power import ETA, P_DET_W, P_MAX_W, check_power_params, power_from_d
 from covert.types import Nodes, PowerPlan, check_positions
 
 _BLOCK_ELEMS = 1 << 19
+HEADING_MODES = ("grow", "rotate")
+
+
+def check_heading_mode(mode: str) -> None:
+    if mode not in HEADING_MODES:
+        raise ValueError(f"heading_mode must be one of {HEADING_MODES}, got {mode!r}")
 
 
 def reach_m(H: int, dt_s: float, v_max_m_s: float, vz_max_m_s: float):
@@ -71,11 +82,18 @@ def kinematic_sets(H: int, dt_s: float, speed_m_s: float, turn_rad_s: float) -> 
             "beta": np.minimum((m + 1) * th / 2, np.pi)}
 
 
-def kinematic_distance_m(nodes_p, uav_p, speed_m_s: float, turn_rad_s: float, dt_s: float = 0.1):
+def kinematic_distance_m(nodes_p, uav_p, speed_m_s: float, turn_rad_s: float, dt_s: float = 0.1,
+                         rotate_rad: float = 0.0):
     """Horizontal distance from each node to each UAV's kinematic set at each step (a lower bound
     on its true horizontal distance when the forecast's step-1 position and heading are right), and
     the step-1 vertical distance. nodes_p (B, N, 3), uav_p (B, L, H >= 2, 3). Returns
-    ((B, N, L, H), (B, N, L)) metres."""
+    ((B, N, L, H), (B, N, L)) metres.
+
+    rotate_rad > 0: the distance to the union of the sets turned by up to ±rotate_rad about the
+    anchor (a heading error): the sector's half-angle grows by rotate_rad, and the box is tested
+    at the node's own angle ± rotate_rad (its least forward and sideways offsets over that arc), so
+    the result stays a lower bound for any heading within ±rotate_rad, and never below the set's
+    distance less r_out·rotate_rad (the "grow" bound). rotate_rad = 0: the set itself."""
     u = np.asarray(uav_p, float)
     w = np.asarray(nodes_p, float)
     H = u.shape[2]
@@ -87,18 +105,33 @@ def kinematic_distance_m(nodes_p, uav_p, speed_m_s: float, turn_rad_s: float, dt
     q = w[:, :, None, :2] - p1[:, None, :, :2]  # (B, N, L, 2)
     x = (q[..., 0] * e[:, None, :, 0] + q[..., 1] * e[:, None, :, 1])[..., None]
     y = np.abs(q[..., 1] * e[:, None, :, 0] - q[..., 0] * e[:, None, :, 1])[..., None]
-    d_box = np.hypot(np.maximum(np.maximum(k["x_min"] - x, x - k["r_out"]), 0.0), np.maximum(y - k["y_max"], 0.0))
     r, phi = np.hypot(x, y), np.arctan2(y, x)
-    rho = np.clip(r * np.cos(phi - k["beta"]), k["r_in"], k["r_out"])
-    d_edge = np.hypot(x - rho * np.cos(k["beta"]), y - rho * np.sin(k["beta"]))
-    d_sec = np.where(phi <= k["beta"], np.maximum(np.maximum(k["r_in"] - r, r - k["r_out"]), 0.0), d_edge)
+    beta = k["beta"]
+    if rotate_rad > 0:
+        if not (np.isfinite(rotate_rad) and rotate_rad <= np.pi):
+            raise ValueError(f"rotate_rad must be in [0, pi], got {rotate_rad}")
+        lo, hi = np.maximum(phi - rotate_rad, 0.0), np.minimum(phi + rotate_rad, np.pi)
+        x_near, x_far = r * np.cos(lo), r * np.cos(hi)  # the node's forward offset over the arc: [x_far, x_near]
+        y_in = r * np.minimum(np.sin(lo), np.sin(hi))  # its least sideways offset (sin is concave on [0, pi])
+        beta = np.minimum(beta + rotate_rad, np.pi)
+    else:
+        x_near = x_far = x
+        y_in = y
+    d_box = np.hypot(np.maximum(np.maximum(k["x_min"] - x_near, x_far - k["r_out"]), 0.0),
+                     np.maximum(y_in - k["y_max"], 0.0))
+    if rotate_rad > 0:  # the set lies within r_out of its anchor, so a turned set is within r_out·ε of it
+        d0 = np.hypot(np.maximum(np.maximum(k["x_min"] - x, x - k["r_out"]), 0.0), np.maximum(y - k["y_max"], 0.0))
+        d_box = np.maximum(d_box, d0 - k["r_out"] * rotate_rad)
+    rho = np.clip(r * np.cos(phi - beta), k["r_in"], k["r_out"])
+    d_edge = np.hypot(x - rho * np.cos(beta), y - rho * np.sin(beta))
+    d_sec = np.where(phi <= beta, np.maximum(np.maximum(k["r_in"] - r, r - k["r_out"]), 0.0), d_edge)
     dz = np.abs(w[:, :, None, 2] - p1[:, None, :, 2])
     return np.maximum(d_box, d_sec), dz
 
 
 def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: float | None = None,
                           vz_max_m_s: float = 0.0, dt_s: float = 0.1, turn_rad_s: float | None = None,
-                          heading_rad: float = 0.0) -> np.ndarray:
+                          heading_rad: float = 0.0, heading_mode: str = "grow") -> np.ndarray:
     """Nearest worst-case distance from each node to the UAV cylinders.
 
     nodes_p: (N, 3) or (B, N, 3); uav_p: (L, H, 3) or (B, L, H, 3) ENU m; radius_h_m, radius_z_m:
@@ -109,8 +142,10 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
     UAV's distance is also bounded below by the distance to that grown step-1 cylinder, and the
     larger of the two lower bounds is used.
 
-    turn_rad_s (optional, with v_max_m_s): the kinematic set (`kinematic_distance_m`) grown by
-    r_h,1 + v·(k − 1)·dt·heading_rad is a third lower bound.
+    turn_rad_s (optional, with v_max_m_s): the kinematic set (`kinematic_distance_m`) is a third
+    lower bound, for a heading error of heading_rad: heading_mode "grow" grows the set by
+    r_h,1 + v·(k − 1)·dt·heading_rad; "rotate" takes the union of the set turned by up to
+    ±heading_rad about its anchor, grown by r_h,1 only (tighter: a turned set moves along its arc).
     """
     w = check_positions(nodes_p, "node positions")
     u = check_positions(uav_p, "UAV positions")
@@ -129,6 +164,8 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
     if np.isnan(rh).any() or np.isnan(rz).any() or (rh < 0).any() or (rz < 0).any():
         raise ValueError("margin radii must be >= 0 metres (no NaN)")
     reach = v_max_m_s is not None
+    check_heading_mode(heading_mode)
+    rotate = heading_mode == "rotate"
     if v_max_m_s is not None:
         if not (np.isfinite(v_max_m_s) and v_max_m_s >= 0 and np.isfinite(vz_max_m_s) and vz_max_m_s >= 0):
             raise ValueError(f"v_max_m_s and vz_max_m_s must be >= 0, got {v_max_m_s}, {vz_max_m_s}")
@@ -156,8 +193,9 @@ def worst_case_distance_m(nodes_p, uav_p, radius_h_m, radius_z_m, v_max_m_s: flo
                 dz = np.maximum(np.abs(diff[..., :1, 2]) - rz2[b0:b1, None], 0.0)
                 d2 = np.maximum(d2, dh * dh + dz * dz)
             if v_max_m_s is not None and turn_rad_s is not None and H > 1:
-                dk, dzk = kinematic_distance_m(w[b0:b1, n0:n1], u[b0:b1], v_max_m_s, turn_rad_s, dt_s)
-                grow = rh[b0:b1, None, :, :1] + v_max_m_s * np.arange(H) * dt_s * heading_rad  # (b, 1, L, H)
+                dk, dzk = kinematic_distance_m(w[b0:b1, n0:n1], u[b0:b1], v_max_m_s, turn_rad_s, dt_s,
+                                               heading_rad if rotate else 0.0)
+                grow = rh[b0:b1, None, :, :1] + (0.0 if rotate else v_max_m_s * np.arange(H) * dt_s * heading_rad)
                 dh = np.maximum(dk - grow, 0.0)
                 dz = np.maximum(dzk[..., None] - rz2[b0:b1, None], 0.0)
                 d2 = np.maximum(d2, dh * dh + dz * dz)
@@ -173,6 +211,8 @@ class Margin:
     quantile, n_runs, predictor: the calibration that chose alpha (None if set by hand).
     v_max_m_s, vz_max_m_s: the UAVs' top horizontal / vertical speed used as a reach bound
     (`worst_case_distance_m`); None: no reach bound. Calibrated together with the radii.
+    turn_rad_s, heading_rad, heading_mode: the kinematic bound and its heading error (rad);
+    heading_mode "grow" (files without the field) or "rotate" (`worst_case_distance_m`).
     """
 
     dt_s: float
@@ -188,6 +228,7 @@ class Margin:
     vz_max_m_s: float = 0.0
     turn_rad_s: float | None = None
     heading_rad: float = 0.0
+    heading_mode: str = "grow"
 
     def __post_init__(self) -> None:
         rh = np.asarray(self.radius_h_m, float).ravel()
@@ -203,6 +244,9 @@ class Margin:
                                                 and self.heading_rad >= 0):
             raise ValueError(f"turn_rad_s needs v_max_m_s and must be >= 0 rad/s with heading_rad >= 0, got "
                              f"{self.turn_rad_s}, {self.heading_rad} (v_max_m_s {self.v_max_m_s})")
+        check_heading_mode(self.heading_mode)
+        if self.heading_mode == "rotate" and self.heading_rad > np.pi:
+            raise ValueError(f"heading_rad must be <= pi with heading_mode 'rotate', got {self.heading_rad}")
         object.__setattr__(self, "radius_h_m", rh)
         object.__setattr__(self, "radius_z_m", rz)
 
@@ -222,14 +266,16 @@ class Margin:
                 "radius_z_m": np.round(self.radius_z_m, 4).tolist(), "alpha": self.alpha,
                 "target": self.target, "confidence": self.confidence, "quantile": self.quantile,
                 "n_runs": self.n_runs, "predictor": self.predictor, "v_max_m_s": self.v_max_m_s,
-                "vz_max_m_s": self.vz_max_m_s, "turn_rad_s": self.turn_rad_s, "heading_rad": self.heading_rad}
+                "vz_max_m_s": self.vz_max_m_s, "turn_rad_s": self.turn_rad_s, "heading_rad": self.heading_rad,
+                "heading_mode": self.heading_mode}
 
     @classmethod
     def from_json(cls, d: dict) -> Margin:
         return cls(float(d["dt_s"]), np.asarray(d["radius_h_m"], float), np.asarray(d["radius_z_m"], float),
                    float(d.get("alpha", 1.0)), d.get("target"), d.get("confidence"), d.get("quantile"),
                    int(d.get("n_runs", 0)), d.get("predictor", ""), d.get("v_max_m_s"),
-                   float(d.get("vz_max_m_s", 0.0)), d.get("turn_rad_s"), float(d.get("heading_rad", 0.0)))
+                   float(d.get("vz_max_m_s", 0.0)), d.get("turn_rad_s"), float(d.get("heading_rad", 0.0)),
+                   str(d.get("heading_mode", "grow")))
 
     def save(self, path) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
@@ -279,7 +325,7 @@ class AdaptiveAllocator:
         m = self._margin()
         rh, rz = self._radii(H, m.dt_s if dt_s is None else dt_s)
         d = worst_case_distance_m(nodes_p, pred_p, rh, rz, m.v_max_m_s, m.vz_max_m_s, m.dt_s, m.turn_rad_s,
-                                  m.heading_rad)
+                                  m.heading_rad, m.heading_mode)
         return power_from_distance_w(d, self.p_max_w, self.p_det_w, self.eta)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:

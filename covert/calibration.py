@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, reach_m
+from covert.adaptive import AdaptiveAllocator, Margin, check_heading_mode, kinematic_distance_m, reach_m
 from covert.detection import clopper_pearson_upper, grid_steps, power_fraction
 from covert.power import ETA, P_DET_W, P_MAX_W, min_distance_m, power_from_distance_w, safe_power_w
 from covert.types import check_positions
@@ -60,7 +60,8 @@ def _alpha_bound(rho, zz, a, b, d):
 def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: float = 0.1,
                p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
                v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, chunk_runs: int = 64,
-               turn_rad_s: float | None = None, heading_scale: float = 0.0) -> np.ndarray:
+               turn_rad_s: float | None = None, heading_scale: float = 0.0,
+               heading_mode: str = "grow") -> np.ndarray:
     """Per run: the smallest α at which no node is detected on the grid (exact). (B,)
 
     pred_p, true_p: (B, L, H, 3); nodes_p: (N, 3) or (B, N, 3); s_h, s_z: (H,) or (B, L, H) m.
@@ -70,8 +71,12 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
     reach bound (v_max_m_s) a UAV's worst-case distance is the larger of two lower bounds, so
     its α_l is the larger of the two α's. With turn_rad_s too, the kinematic set
     (covert.adaptive.kinematic_distance_m) grown by α·(s_h,1 + v·(k − 1)·dt·heading_scale) is a
-    third bound (the margin's heading_rad is α·heading_scale).
+    third bound (the margin's heading_rad is α·heading_scale). heading_mode "rotate": the set is
+    turned by up to ±heading_scale rad (fixed, not scaled by α; the margin's heading_rad is
+    heading_scale) and grown by α·s_h,1 only.
     """
+    check_heading_mode(heading_mode)
+    rotate = heading_mode == "rotate"
     pred_p = check_positions(pred_p, "predicted positions")
     B, L, H, _ = pred_p.shape
     idx = grid_steps(H, dt_s, grid_s)
@@ -98,8 +103,9 @@ def run_scores(pred_p, true_p, nodes_p, s_h, s_z, dt_s: float = 0.1, grid_s: flo
             a1 = _alpha_bound(rho1, z1, sh_all[b0:b1, None, :, :1], sz_all[b0:b1, None, :, :1], dt)
             al = np.maximum(al, a1)
             if turn_rad_s is not None and H > 1:
-                dk, dzk = kinematic_distance_m(nodes_p[b0:b1], pred_p[b0:b1], v_max_m_s, turn_rad_s, dt_s)
-                a_k = sh_all[b0:b1, None, :, :1] + v_max_m_s * (idx * dt_s) * heading_scale  # (b, 1, L, K)
+                dk, dzk = kinematic_distance_m(nodes_p[b0:b1], pred_p[b0:b1], v_max_m_s, turn_rad_s, dt_s,
+                                               heading_scale if rotate else 0.0)
+                a_k = sh_all[b0:b1, None, :, :1] + (0.0 if rotate else v_max_m_s * (idx * dt_s) * heading_scale)
                 zk = np.maximum(dzk[..., None] - gz, 0.0)
                 al = np.maximum(al, _alpha_bound(dk[..., idx], zk, a_k, sz_all[b0:b1, None, :, :1], dt))
         per_nk = np.where(capped[b0:b1], 0.0, al.min(axis=2))  # (b, N, K)
@@ -160,14 +166,16 @@ class Calibrator:
     target leaves A's nodes the most power); the rest (set B) only choose α, with the
     Clopper-Pearson rule of `choose_alpha`. So the shape is chosen without looking at the runs
     that certify P_det, and the bound on held-out P_det stays honest. Set B is scored only for
-    the shapes chosen (lazily).
+    the shapes chosen (lazily). heading_mode (the kinematic bound's heading error, see
+    `run_scores`): "rotate" (default: the heading scale is a fixed heading error in rad, the set
+    turned by it) or "grow" (the previous sessions' margins: grown by α·scale·v·(k − 1)·dt).
     """
 
     def __init__(self, pred_p, true_p, nodes_p, quantiles=(0.9, 0.97, 0.99, 0.995, 1.0),
                  dt_s: float = 0.1, grid_s: float = 0.1, predictor: str = "", select_frac: float = 1 / 3,
                  p_max_w: float = P_MAX_W, p_det_w: float = P_DET_W, eta: float = ETA,
                  v_max_m_s: float | None = None, vz_max_m_s: float = 0.0, turn_rad_s: float | None = None,
-                 heading_scales=(0.05, 0.1, 0.2)):
+                 heading_scales=(0.05, 0.1, 0.2), heading_mode: str = "rotate"):
         pred_p = check_positions(pred_p, "predicted positions")
         true_p = check_positions(true_p, "true positions")
         B = pred_p.shape[0]
@@ -185,6 +193,8 @@ class Calibrator:
         self.power = (p_max_w, p_det_w, eta)
         self.reach = (v_max_m_s, vz_max_m_s)
         self.turn_rad_s = turn_rad_s
+        check_heading_mode(heading_mode)
+        self.heading_mode = heading_mode
         self.true_w = safe_power_w(nodes_p, true_p, *self.power)
         psis = (0.0,) if turn_rad_s is None else tuple(float(x) for x in heading_scales)
         self.shapes: dict = {}  # (q, heading scale) -> (s_h, s_z, {split: scores})
@@ -196,7 +206,8 @@ class Calibrator:
 
     def _scores(self, sl: slice, s_h, s_z, psi: float) -> np.ndarray:
         return run_scores(self.pred_p[sl], self.true_p[sl], self.nodes_p[sl], s_h, s_z, self.dt_s, self.grid_s,
-                          *self.power, *self.reach, turn_rad_s=self.turn_rad_s, heading_scale=psi)
+                          *self.power, *self.reach, turn_rad_s=self.turn_rad_s, heading_scale=psi,
+                          heading_mode=self.heading_mode)
 
     @property
     def n_select(self) -> int:
@@ -214,8 +225,9 @@ class Calibrator:
         if split not in scores:
             scores[split] = self._scores(sl, s_h, s_z, shape[1])
         a = choose_alpha(scores[split], target, confidence)
+        heading = shape[1] if self.heading_mode == "rotate" else a * shape[1]
         return Margin(self.dt_s, a * s_h, a * s_z, a, target, confidence, shape[0], len(scores[split]),
-                      self.predictor, *self.reach, self.turn_rad_s, a * shape[1])
+                      self.predictor, *self.reach, self.turn_rad_s, heading, self.heading_mode)
 
     def fraction(self, m: Margin, split: str = "A") -> float:
         sl = self.A if split == "A" else self.B
