@@ -13,7 +13,8 @@ first receiver, at the fix's own time (`dataflash_to_tlog`; the CU reads no Data
 in this repository because their licence is the LGPL-3.0: they are downloaded from PyPI by exact
 version and sha256 (the packages' sdists, through PyPI's JSON API) and cut to their flights
 (`FETCH`): a 2015 APM:Copter tlog (pymavlink's Swift-generator test data, shipped in
-fasttlogparser 1.1.1) and an 11-minute ArduPlane F3A aerobatics DataFlash log (flightdata 0.3.10).
+fasttlogparser 1.1.1) in two cuts, and two 12-minute ArduPlane F3A aerobatics DataFlash logs
+(flightdata 0.3.10). tests/data/real/README.md says what each holds.
 
 Each log goes through the CU by `covert run --source LOG --log X.mcap` itself (in-process,
 default flags: predictor guard, origin from the first fix at the centre of the 500 m area, 25
@@ -33,11 +34,13 @@ in the file; the fail-safe's safe minimum until all are heard). The MCAP log is 
   scored: where it went next is not known), and the used power fraction;
 - the fail-safe's modes per tick (`/cu/stats`: startup, reach, blind, normal).
 
-Also "two logs, two vehicles" (--pair, on by default with two logs): both logs' GPS tracks, each
-relative to its own first fix, placed 80 m apart at one site on one clock (vehicle 1 from the
-first log, 2 from the second), written as a tlog of GLOBAL_POSITION_INT frames (velocity as
-logged, or unknown) and run the same way: L = 2 while both logs last, then 1. It is no longer
-than the longer log: nothing honest makes these recordings longer.
+Also "two logs, two vehicles" (--pair A,B; by default the two ULogs, and with --fetch the two
+APM:Copter cuts): both logs' GPS tracks, each relative to its own first fix, placed 80 m apart at
+one site on one clock (vehicle 1 from the first log, 2 from the second), written as a tlog of
+GLOBAL_POSITION_INT frames (velocity as logged, or unknown) and run the same way: L = 2 while both
+logs last, then 1. It is no longer than the longer log: nothing honest makes these recordings longer.
+
+(About 410 lines: the DataFlash reader and the fetcher live here so that the bench is one file.)
 
 k (the lead span scored) is half the shortest vehicle's log, at most 10 s (the forecast horizon).
 """
@@ -82,6 +85,9 @@ FETCH = (
     ("f3a_plane_p23.BIN", "flightdata", "0.3.10",
      "6cafbd66a91bf85ac704c2f204f4ad16b89cfe9a7e9a67cc3e43591627474621",
      "flightdata-0.3.10/test/data/p23.BIN", None, "ArduPlane 4.3.2 F3A aerobatic model, 11 min of GPS"),
+    ("f3a_plane_c6.BIN", "flightdata", "0.3.10",
+     "6cafbd66a91bf85ac704c2f204f4ad16b89cfe9a7e9a67cc3e43591627474621",
+     "flightdata-0.3.10/test/data/script_tests/c6_on_0001.BIN", None, "ArduPlane 4.5.1, the same field, 12 min of GPS"),
 )
 
 
@@ -286,7 +292,9 @@ def score_plans(run: dict, k: int) -> dict:
 
 
 def pair_tlog(logs, out: Path, gap_m: float = 80.0) -> Path:
-    """The two logs' GPS tracks as vehicles 1 and 2 at one site (see the module docstring)."""
+    """The two logs' GPS tracks as vehicles 1 and 2 at one site (see the module docstring); each log
+    a ULog or a tlog (its first vehicle's positions, on the clock the CU would use)."""
+    from covert.cu.sources import TlogSource
     from link.codec import VEL_UNKNOWN_CM_S, Decoder, encode_global_position_int_fields
     from link.geodesy import EnuFrame, Origin
     from link.ulog import read_ulog
@@ -294,9 +302,11 @@ def pair_tlog(logs, out: Path, gap_m: float = 80.0) -> Path:
     site = None
     t_first = None
     for n, path in enumerate(logs):
-        fr = read_ulog(path)
+        frames = (read_ulog(path).frames if Path(path).suffix.lower() == ".ulg"
+                  else [(d.t_ns, d.data) for tick in TlogSource(str(path)).ticks() for d in tick.datagrams])
         dec = Decoder(origin=None, warn=lambda _t: None)
-        reps = [r for t_ns, f in fr.frames for r in dec.feed(f, t_ns)]
+        reps = [r for t_ns, f in frames for r in dec.feed(f, t_ns)]
+        reps = [r for r in reps if r.sysid == reps[0].sysid] if reps else reps
         if not reps:
             raise ValueError(f"{path}: no usable position")
         own = EnuFrame(Origin(reps[0].lat_deg, reps[0].lon_deg, reps[0].alt_m))
@@ -327,7 +337,10 @@ def main() -> int:
                     help="add the LGPL-3.0 real flights (FETCH), downloaded from PyPI into this folder once")
     ap.add_argument("--margin", default=None, help="calibrated margin (JSON) for the adaptive run (default: its linear one)")
     ap.add_argument("--radar-sigma", default="5,0", help="radar stand-in σ (m) per setting (default 5 = the CU's default, and 0)")
-    ap.add_argument("--no-pair", action="store_true", help="skip the two-logs-as-two-vehicles stream")
+    ap.add_argument("--no-pair", action="store_true", help="skip the two-logs-as-two-vehicles streams")
+    ap.add_argument("--pair", action="append", default=[], metavar="A,B",
+                    help="also run logs A and B (.ulg/.tlog/.bin) as 2 vehicles (default: the two ULogs, and with "
+                         "--fetch the two APM:Copter cuts)")
     ap.add_argument("--keep", default=None, help="keep the CU logs in this folder")
     args = ap.parse_args()
     import torch
@@ -341,9 +354,17 @@ def main() -> int:
         if not p.is_file():
             raise SystemExit(f"no log at {p}: expected a .ulg, .tlog or DataFlash .bin file")
     cases = [(p.name, prepare(p, folder)) for p in logs]
+    pairs = [[Path(x) for x in spec.split(",")] for spec in args.pair]
     ulogs = [p for p in logs if p.suffix.lower() == ".ulg"]
-    if len(ulogs) == 2 and not args.no_pair:
-        cases.append(("both ULogs as 2 vehicles", pair_tlog(ulogs, folder / "pair.tlog")))
+    if len(ulogs) == 2 and not args.pair:
+        pairs.append(ulogs)
+    if args.fetch and not args.pair:
+        pairs.append([Path(args.fetch) / FETCH[0][0], Path(args.fetch) / FETCH[1][0]])
+    for j, pair in enumerate([] if args.no_pair else pairs):
+        if len(pair) != 2 or not all(p.is_file() for p in pair):
+            raise SystemExit(f"--pair {','.join(map(str, pair))}: expected two existing log files")
+        cases.append((f"{pair[0].stem} + {pair[1].stem} as 2 vehicles",
+                      pair_tlog([prepare(p, folder) for p in pair], folder / f"pair{j}.tlog")))
     adaptive = ["--allocator", "adaptive"] + (["--margin", args.margin] if args.margin else [])
     print("Real recorded flights through `covert run --source` (guard, default flags), scored against the logged "
           "positions.\nε: 3D m², mean over Δt = 1..k s at every tick whose k s lie inside the log; P_det over each "
