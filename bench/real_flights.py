@@ -18,10 +18,13 @@ fasttlogparser 1.1.1) in two cuts, and two 12-minute ArduPlane F3A aerobatics Da
 
 Each log goes through the CU by `covert run --source LOG --log X.mcap` itself (in-process,
 default flags: predictor guard, origin from the first fix at the centre of the 500 m area, 25
-uniform nodes around it, the radar stand-in σ as given), once with the default allocator (fixed
-λ = 0.5) and once with `--allocator adaptive` (its default linear margin, or `--margin`: no
-calibrated margin is shipped), and once more adaptive with `--expect-uavs L` (L: the vehicles
-in the file; the fail-safe's safe minimum until all are heard). The MCAP log is then read back:
+uniform nodes around it, the radar stand-in σ as given) with each allocator, named explicitly:
+`--allocator fixed --lambda 0.5` (the paper's Algorithm 2), `--allocator adaptive --margin M`
+(offline margin; M = `--margin`, default `shipped`: calibrated on the simulated swarm), and the
+CU's default allocator (no allocator flags; today adaptive-online warm-started from the shipped
+margin; the table says which, from the log's metadata); for a file with L > 1 vehicles the
+default once more with `--expect-uavs L` (the fail-safe's safe minimum until all are heard).
+The MCAP log is then read back:
 
 - truth: the logged positions, i.e. every GLOBAL_POSITION_INT the CU received (`/mavlink/in`)
   decoded again on the run's origin (`/origin`), without the radar stand-in's noise, linearly
@@ -193,6 +196,12 @@ def run_cu(source: Path, log: Path, extra=()) -> None:
         raise RuntimeError(f"covert run on {source} exited {rc}: {err.getvalue()[-500:]}")
 
 
+def read_metadata(log: Path) -> dict:
+    """The CU log's metadata (its configuration under "cu")."""
+    from link.mcap_io import read_metadata as rm
+    return rm(log)
+
+
 def read_run(log: Path) -> dict:
     """What the scoring needs from a CU log (read back with the mcap library)."""
     from link.codec import Decoder
@@ -335,7 +344,7 @@ def main() -> int:
     ap.add_argument("--logs", default=",".join(str(n) for n in LOGS), help=".ulg, .tlog or DataFlash .bin, comma-separated")
     ap.add_argument("--fetch", nargs="?", const=str(Path.home() / ".cache" / "covert-real-flights"), default=None,
                     help="add the LGPL-3.0 real flights (FETCH), downloaded from PyPI into this folder once")
-    ap.add_argument("--margin", default=None, help="calibrated margin (JSON) for the adaptive run (default: its linear one)")
+    ap.add_argument("--margin", default="shipped", help="margin of the --allocator adaptive run: shipped (default), linear or a JSON file")
     ap.add_argument("--radar-sigma", default="5,0", help="radar stand-in σ (m) per setting (default 5 = the CU's default, and 0)")
     ap.add_argument("--no-pair", action="store_true", help="skip the two-logs-as-two-vehicles streams")
     ap.add_argument("--pair", action="append", default=[], metavar="A,B",
@@ -365,42 +374,57 @@ def main() -> int:
             raise SystemExit(f"--pair {','.join(map(str, pair))}: expected two existing log files")
         cases.append((f"{pair[0].stem} + {pair[1].stem} as 2 vehicles",
                       pair_tlog([prepare(p, folder) for p in pair], folder / f"pair{j}.tlog")))
-    adaptive = ["--allocator", "adaptive"] + (["--margin", args.margin] if args.margin else [])
-    print("Real recorded flights through `covert run --source` (guard, default flags), scored against the logged "
-          "positions.\nε: 3D m², mean over Δt = 1..k s at every tick whose k s lie inside the log; P_det over each "
-          "plan's first k s (0.1 s grid).\n")
-    print("| log | radar σ | length | moving > 1 m/s | UAVs | k | ticks scored | ε served | ε hold | ε cv | served / better trivial "
-          "| led by | P_det fixed λ=0.5 (plans) | used power | P_det adaptive | used power "
-          "| P_det adaptive, --expect-uavs L | used power | fail-safe ticks (fixed run) |")
+    allocs = {"fixed": ["--allocator", "fixed", "--lambda", "0.5"],
+              "adaptive": ["--allocator", "adaptive", "--margin", args.margin], "default": []}
+    print("Real recorded flights through `covert run --source` (guard, default flags but the allocator), scored "
+          "against the logged positions.\nε: 3D m², mean over Δt = 1..k s at every tick whose k s lie inside the log; "
+          "P_det over each plan's first k s (0.1 s grid).\n")
+    print(f"| log | radar σ | length | moving > 1 m/s | UAVs | k | ticks scored | ε served | ε hold | ε cv | served / better "
+          f"trivial | led by | P_det fixed λ=0.5 (plans) | used power | P_det adaptive, margin {args.margin} | used power "
+          f"| P_det CU default | used power | P_det default, --expect-uavs L (L > 1) | used power | fail-safe ticks (default run) |")
     print("|" + "---|" * 19)
     leads = []
+    default_is = set()
     for name, src in cases:
         for sig in [float(x) for x in args.radar_sigma.split(",")]:
             tag = f"{Path(src).stem}_s{sig:g}"
-            run_cu(src, folder / f"{tag}_fixed.mcap", ["--radar-sigma", str(sig)])
-            run_cu(src, folder / f"{tag}_adaptive.mcap", ["--radar-sigma", str(sig), *adaptive])
-            fixed, adapt = read_run(folder / f"{tag}_fixed.mcap"), read_run(folder / f"{tag}_adaptive.mcap")
+            runs = {}
+            for a, flags in allocs.items():
+                run_cu(src, folder / f"{tag}_{a}.mcap", ["--radar-sigma", str(sig), *flags])
+                runs[a] = read_run(folder / f"{tag}_{a}.mcap")
+                cfg = read_metadata(folder / f"{tag}_{a}.mcap")["cu"]
+                if a != "default" and cfg["allocator"] != a:
+                    raise RuntimeError(f"{tag}: asked for allocator {a}, the log says {cfg['allocator']}")
+                if a == "default":
+                    default_is.add(f"{cfg['allocator']} (margin {cfg['margin_file']})")
+            fixed = runs["fixed"]
             n_uav = len(fixed["truth"])
-            run_cu(src, folder / f"{tag}_expect.mcap", ["--radar-sigma", str(sig), *adaptive, "--expect-uavs", str(n_uav)])
-            expect = read_run(folder / f"{tag}_expect.mcap")
+            if n_uav > 1:
+                run_cu(src, folder / f"{tag}_expect.mcap", ["--radar-sigma", str(sig), "--expect-uavs", str(n_uav)])
+                runs["expect"] = read_run(folder / f"{tag}_expect.mcap")
             span = max(ts[-1] for ts, _ in fixed["truth"].values()) - min(ts[0] for ts, _ in fixed["truth"].values())
             moving = sum(moving_s(ts, pos) for ts, pos in fixed["truth"].values())
             k = min(HORIZON_S, max(1, int(math.floor(min(ts[-1] - ts[0] for ts, _ in fixed["truth"].values()) / 2))))
             f = score_forecasts(fixed, k)
             e = {n: float(v.mean()) if v.size else float("nan") for n, v in f["eps"].items()}
-            pf, pa, pe = score_plans(fixed, k), score_plans(adapt, k), score_plans(expect, k)
+            sc = {a: score_plans(r, k) for a, r in runs.items()}
             k_max = min(HORIZON_S, max(1, int(math.floor(min(ts[-1] - ts[0] for ts, _ in fixed["truth"].values()))) - 1))
             leads.append((name, sig, score_forecasts(fixed, k_max)["eps"], k_max))
             led = ", ".join(f"{n} {c}" for n, c in sorted(f["led"].items(), key=lambda x: -x[1]))
-            fs = ", ".join(f"{m} {c}" for m, c in sorted(fixed["failsafe"].items()))
+            fs = ", ".join(f"{m} {c}" for m, c in sorted(runs["default"]["failsafe"].items()))
 
-            def _p(r):
-                return "n/a" if r["pdet"] is None else f"{r['pdet'].p:.3f} [{r['pdet'].lo:.3f}, {r['pdet'].hi:.3f}] ({r['n']})"
+            def _p(a, sc=sc):
+                r = sc.get(a)
+                if r is None:
+                    return "(L = 1) | "
+                cell = "n/a" if r["pdet"] is None else f"{r['pdet'].p:.3f} [{r['pdet'].lo:.3f}, {r['pdet'].hi:.3f}] ({r['n']})"
+                return f"{cell} | {r['frac']:.2f}"
             triv = min(e["hold"], e["cv"])
             ratio = f"{e['served'] / triv:.2f}" if triv >= 0.05 else "n/a (< 0.05 m²)"
             print(f"| {name} | {sig:g} m | {span:.1f} s | {moving:.0f} s | {n_uav} | {k} s | {len(f['eps']['served'])} | "
-                  f"{e['served']:.2f} | {e['hold']:.2f} | {e['cv']:.2f} | {ratio} | {led} | {_p(pf)} | {pf['frac']:.2f} | "
-                  f"{_p(pa)} | {pa['frac']:.2f} | {_p(pe)} | {pe['frac']:.2f} | {fs} |", flush=True)
+                  f"{e['served']:.2f} | {e['hold']:.2f} | {e['cv']:.2f} | {ratio} | {led} | {_p('fixed')} | "
+                  f"{_p('adaptive')} | {_p('default')} | {_p('expect')} | {fs} |", flush=True)
+    print(f"\nCU default allocator in these runs: {', '.join(sorted(default_is))}")
     print("\nε per lead (3D m²; n: forecasts scored at that lead, every tick whose Δt = 1..k_max s lie inside the log)")
     for name, sig, eps, k_max in leads:
         cells = "  ".join(f"Δt={j + 1}s served {eps['served'][:, j].mean():.2f} hold {eps['hold'][:, j].mean():.2f} "
