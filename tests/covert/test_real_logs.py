@@ -1,7 +1,9 @@
 """The CU on a real recorded flight: an ArduCopter's DataFlash log (tests/data/real, MIT; its README
 says where it comes from), run through `covert run --source` as the tlog of its GPS fixes that is
-committed beside it, and checked against the positions read from the original .BIN by pymavlink's
-own DFReader (an independent reader), on the origin the run recorded."""
+committed beside it with the CU's default flags (but --radar-sigma 0: the autopilot's positions go
+straight to the tracker), and checked against the positions read from the original .BIN by
+pymavlink's own DFReader (an independent reader), on the origin the run recorded. The longer real
+flights (LGPL, not in the repository) are measured by `python bench/real_flights.py --fetch`."""
 from __future__ import annotations
 
 import contextlib
