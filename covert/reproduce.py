@@ -43,7 +43,8 @@ V_SWEEP = (10.0, 20.0, 30.0)
 LAMBDA_SWEEP = (0.1, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 TARGET_SWEEP = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 KIN_QUANTILES = (0.99, 1.0)  # the adaptive margins' shapes with the kinematic bound: error quantile q
-KIN_HEADING_SCALES = (0.1, 0.2)  # ... and its heading error per unit α (rad), chosen on validation set A
+KIN_HEADING_SCALES = (0.2,)  # ... and its heading error (rad; the set turned by it, Margin.heading_mode 'rotate'):
+# fixed, chosen on validation seeds (bench/covert_margins.py); set A picking among (0.1, 0.2) chose 0.1 by chance
 VAL_SKIP = 10_000  # calibration skips the first validation seeds, which the predictors' training used
 _NODE_STREAM = 0xC0FE  # second word of each run's node-layout generator seed
 
