@@ -5,9 +5,19 @@ tracks). `OnlineMargin` keeps every plan it was asked to remember (the forecast,
 margin shape it was made with; only plans made from confirmed, fresh tracks) and, tick by tick
 (`observe(t_ns, tracks, reports=None)`), scores the steps that have come due:
 
-- the shape, per horizon step k and shared by the swarm: s_h,k and s_z,k track the q-quantile of
-  the horizontal / vertical forecast error at step k by online quantile tracking (the P part of a
-  conformal PID controller, Angelopoulos et al. 2023):  log s_k += η_s · (1{e_k > s_k} − (1 − q));
+- the shape, per horizon step k and shared by the swarm (shape="window", the default): s_h,k and
+  s_z,k are the q-quantile of the last `window` horizontal / vertical errors seen at step k (the
+  offline calibration's shape, covert.calibration.error_scales, on the stream's own errors), once
+  there are `min_samples`; a step not yet seen enough keeps its prior, widened to the learned step
+  below it times the prior's growth from there (the earliest evidence: a step-j error bounds the
+  later steps, whose errors are known only later), and the shape never falls with k. The old
+  learner, shape="track", moves s_k by online quantile tracking (the P part of a conformal PID
+  controller, Angelopoulos et al. 2023): log s_k += η_s · (1{e_k > s_k} − (1 − q)); at q = 0.99 it
+  moves too slowly for a 10 s horizon, so α took up the shape's errors and overshot;
+- the truth's own noise is not forecast error: with the reports, the truth is the track corrected by
+  the running mean of (report − track), whose noise the learner estimates from that difference's
+  running variance (σ_m = sd · sqrt(g / (2 − g)), g = bias_ewma); errors are shrunk in quadrature by
+  noise_sigmas · σ_m, and the true distance in the score grows by it (without reports, 0);
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
@@ -23,7 +33,9 @@ detection to what that plan needed, which shortens the bursts but cannot undo th
 (count="current" compares with the α in force instead: a burst of overlapping plans then counts
 once, which holds a weaker rate.) Radii are r_k = α · s_k; warm-started
 from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound;
-its kinematic bound, turn_rad_s, is dropped: it holds for the swarm's vehicles only, covert.adaptive).
+its kinematic bound, turn_rad_s, is dropped: it holds for the swarm's vehicles only, covert.adaptive);
+from an uncalibrated margin (n_runs 0, e.g. Margin.linear, the CU's default) α starts at
+cold_alpha × its α: with no evidence yet about the late steps, the first bursts are the costly ones.
 
 `OnlineAdaptiveAllocator` is the AdaptiveAllocator with such a margin: `observe` feeds it,
 `allocate` uses the current margin and remembers the plan, `margin_record(t_ns)` is the `/margin`
@@ -64,6 +76,7 @@ class _Pending:
     s_z: np.ndarray
     score: float = 0.0
     alpha: float = 0.0  # the α the plan was made with
+    counted: bool = False  # its detection has been counted (it stays to the end for the shape)
     done: set = field(default_factory=set)
 
 
@@ -109,14 +122,19 @@ class OnlineMargin:
     when its score exceeds the α it was made with ("issued": the plans' own detection rate is
     held) or the α in force when the score is seen ("current": a burst of overlapping plans that
     all see one surprise counts once; more power, more detections); jump: on a detection, α goes at
-    once to at least (1 + jump) × the α the missed plan needed (0: the ACI step alone). lr = 0.05 and
-    jump = 0.25 were chosen on tuning runs (bench/covert_offswarm.py --seed-offset 700), not on the
-    table's runs."""
+    once to at least (1 + jump) × the α the missed plan needed (0: the ACI step alone); shape, window,
+    min_samples: the per-step shape (module docstring; "track": the old quantile tracking at lr_shape);
+    cold_alpha: α's start factor from an uncalibrated base (n_runs 0); noise_sigmas: how many of the
+    truth's estimated noise σ an error is shrunk by (0: none). lr = 0.05 and jump = 0.25 (last
+    session), window = 800, cold_alpha = 1.5 and noise_sigmas = 2 were chosen on tuning runs
+    (bench/covert_offswarm.py --seed-offset 700), not on the table's runs."""
 
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.05, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
-                 jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0):
+                 jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0,
+                 shape: str = "window", window: int = 800, min_samples: int = 50, cold_alpha: float = 1.5,
+                 noise_sigmas: float = 2.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -128,7 +146,11 @@ class OnlineMargin:
                   (0 < alpha_range[0] <= 1 <= alpha_range[1], f"alpha_range must hold 1, got {alpha_range}"),
                   (0 < bias_ewma <= 1, f"bias_ewma must be in (0, 1], got {bias_ewma}"),
                   (count in ("issued", "current"), f"count must be 'issued' or 'current', got {count!r}"),
-                  (np.isfinite(jump) and jump >= 0, f"jump must be >= 0 (0: off), got {jump}")]
+                  (np.isfinite(jump) and jump >= 0, f"jump must be >= 0 (0: off), got {jump}"),
+                  (shape in ("window", "track"), f"shape must be 'window' or 'track', got {shape!r}"),
+                  (window >= 1 and min_samples >= 1, f"window and min_samples must be >= 1, got {window}, {min_samples}"),
+                  (cold_alpha >= 1, f"cold_alpha must be >= 1, got {cold_alpha}"),
+                  (np.isfinite(noise_sigmas) and noise_sigmas >= 0, f"noise_sigmas must be >= 0, got {noise_sigmas}")]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -136,16 +158,26 @@ class OnlineMargin:
         self.stale_after_s = float(stale_after_s)
         self.power = (p_max_w, p_det_w, eta)
         a0 = float(base.alpha) if base.alpha > 0 else 1.0
-        self.log_alpha = np.log(a0)
+        cold = float(cold_alpha) if base.n_runs == 0 and base.target is None else 1.0  # uncalibrated: wider
+        self.log_alpha = np.log(a0 * cold)
         self.log_range = (np.log(a0 * alpha_range[0]), np.log(a0 * alpha_range[1]))
         self.s_h = np.maximum(base.radius_h_m / a0, 0.01)
         self.s_z = np.maximum(base.radius_z_m / a0, 0.01)
+        self._prior = (self.s_h.copy(), self.s_z.copy())
+        self.shape, self.window, self.min_samples = shape, int(window), int(min_samples)
+        self.noise_sigmas = float(noise_sigmas)
+        H = self.s_h.shape[0]
+        self._eh = np.full((H, self.window), -np.inf)  # per step, the last `window` errors seen (ring buffers)
+        self._ez = np.full((H, self.window), -np.inf)
+        self._since = 0  # scoring ticks since the shape was last refreshed
+        self._n = np.zeros(H, np.int64)
+        self._noise: dict[int, tuple[float, float]] = {}
         self.pending: list[_Pending] = []
         self.scored = 0
         self.missed = 0
         self.skipped = 0  # plans not learned from: made from tracks not yet confirmed, or coasting
         self._trusted: set[int] = set()
-        self._bias: dict[int, np.ndarray] = {}
+        self._bias: dict[int, tuple] = {}  # per UAV: running mean and variance of (report − track)
         self.bias_ewma = float(bias_ewma)
         self.count = count
         self.jump = float(jump)
@@ -187,8 +219,9 @@ class OnlineMargin:
         if not seen:
             return None
         y = np.stack([truth[uav[i]] for i in seen])  # (l, 3)
+        nh, nz = (np.array([self._noise.get(uav[i], (0.0, 0.0))[j] for i in seen]) * self.noise_sigmas for j in (0, 1))
         w = ps[0].nodes_p  # (N, 3)
-        d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
+        d_true = (np.linalg.norm(w[:, None] - y[None], axis=-1) + np.hypot(nh, nz)[None]).min(axis=1)  # (N,)
         capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
         b = np.arange(len(ps))
         pred = np.stack([p.pred for p in ps])  # (B, L, H, 3)
@@ -209,13 +242,41 @@ class OnlineMargin:
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
             al = np.maximum(al, _alpha_bound(rho1, z1, sh1, sz1, dt))
         scores = np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)  # (B,)
-        if self.lr_shape > 0:  # per-step quantile tracking of the seen UAVs' errors (ks are distinct)
-            e = pk[:, seen] - y[None]  # (B, l, 3)
-            over_h = np.mean(np.hypot(e[..., 0], e[..., 1]) > self.s_h[ks][:, None], axis=1)
-            over_z = np.mean(np.abs(e[..., 2]) > self.s_z[ks][:, None], axis=1)
+        e = pk[:, seen] - y[None]  # (B, l, 3) the seen UAVs' errors, less what the truth's own noise explains
+        eh = np.sqrt(np.maximum(e[..., 0] ** 2 + e[..., 1] ** 2 - nh[None] ** 2, 0.0))
+        ez = np.sqrt(np.maximum(e[..., 2] ** 2 - nz[None] ** 2, 0.0))
+        if self.lr_shape > 0 and self.shape == "window":
+            for j, k in enumerate(ks):
+                slot = (self._n[k] + np.arange(eh.shape[1])) % self.window
+                self._eh[k, slot], self._ez[k, slot] = eh[j], ez[j]
+                self._n[k] += eh.shape[1]
+        elif self.lr_shape > 0:  # per-step quantile tracking of the seen UAVs' errors (ks are distinct)
+            over_h = np.mean(eh > self.s_h[ks][:, None], axis=1)
+            over_z = np.mean(ez > self.s_z[ks][:, None], axis=1)
             self.s_h[ks] = np.maximum(0.01, self.s_h[ks] * np.exp(self.lr_shape * (over_h - (1 - self.q))))
             self.s_z[ks] = np.maximum(0.01, self.s_z[ks] * np.exp(self.lr_shape * (over_z - (1 - self.q))))
         return scores
+
+    def _refresh_shape(self) -> None:
+        """shape="window": s_k is the q-quantile of the last `window` errors at step k once it has
+        `min_samples`; a step without enough yet keeps its prior, widened to the learned step below it
+        times the prior's growth from there (evidence only widens the steps not yet seen); then
+        non-decreasing in k (an error seen at step j bounds the later steps from below)."""
+        H = self._n.shape[0]
+        n = np.minimum(self._n, self.window)
+        ok = n >= self.min_samples
+        if not ok.any():
+            return
+        pos = self.window - n + np.maximum(np.ceil(self.q * n).astype(int) - 1, 0)  # empty slots are -inf: first
+        for s, buf, prior in ((self.s_h, self._eh, self._prior[0]), (self.s_z, self._ez, self._prior[1])):
+            if (n >= self.window).all():  # the steady state: one order statistic for every step
+                learned = np.partition(buf, pos[0], axis=1)[:, pos[0]]
+            else:
+                learned = np.take_along_axis(np.sort(buf, axis=1), np.minimum(pos, self.window - 1)[:, None], 1)[:, 0]
+            last = np.maximum.accumulate(np.where(ok, np.arange(H), -1))  # the learned step at or below k
+            below = np.maximum(last, 0)
+            extra = np.where(last >= 0, learned[below] * prior / prior[below], prior)
+            s[:] = np.maximum.accumulate(np.maximum(0.01, np.where(ok, learned, np.maximum(prior, extra))))
 
     def _update(self, err: bool, score: float = 0.0) -> None:
         self.scored += 1
@@ -230,13 +291,21 @@ class OnlineMargin:
         track), which is the tracker's lag plus report noise averaged down (EWMA, `bias_ewma`);
         the report alone for a UAV without a fresh track; the track alone without reports."""
         out = dict(fresh)
+        self._noise = {}
+        g = self.bias_ewma
         for u, y in reported.items():
             if u in fresh:
-                b = self._bias.get(u)
+                b, var = self._bias.get(u, (None, None))
                 d = y - fresh[u]
-                b = d if b is None else b + self.bias_ewma * (d - b)
-                self._bias[u] = b
+                if b is None:
+                    b, var = d, np.zeros(3)
+                else:
+                    var = (1 - g) * (var + g * (d - b) ** 2)  # EWMA variance of (report − track) per axis
+                    b = b + g * (d - b)
+                self._bias[u] = (b, var)
                 out[u] = fresh[u] + b
+                sd = np.sqrt(var * g / (2 - g))  # the running mean's own noise: the truth's noise here
+                self._noise[u] = (float(np.hypot(sd[0], sd[1])), float(sd[2]))
             else:
                 out[u] = y
         for u in [u for u in self._bias if u not in fresh]:
@@ -267,16 +336,22 @@ class OnlineMargin:
             scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
             for p, s in zip(ps, () if scores is None else scores):
                 p.score = max(p.score, float(s))
+        self._since += bool(groups)
+        if self._since >= 5 and self.lr_shape > 0 and self.shape == "window":  # every 5 scoring ticks
+            self._since = 0
+            self._refresh_shape()
         keep = []
         for p in sorted(self.pending, key=lambda x: x.t_ns):
-            if p.score > (p.alpha if self.count == "issued" else self.alpha):  # known detected now
-                self._update(True, p.score)
-                continue
+            if not p.counted and p.score > (p.alpha if self.count == "issued" else self.alpha):
+                self._update(True, p.score)  # known detected now
+                p.counted = True
+                if self.lr_shape == 0:
+                    continue
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
-                if p.done:  # came due in full without a detection
+                if p.done and not p.counted:  # came due in full without a detection
                     self._update(False)
                 continue
-            keep.append(p)
+            keep.append(p)  # a detected plan too: its later errors are the shape's largest
         self.pending = keep
 
     def record(self, t_ns: int) -> dict:

@@ -110,12 +110,19 @@ def test_off_swarm_the_margin_grows_until_the_detection_rate_is_held():
     assert np.mean([r[3] for r in rows[late]]) > 0.05  # and it still transmits (paying for the bad start)
 
 
-def test_a_margin_too_wide_shrinks_and_gives_power_back():
+@pytest.mark.parametrize("shape", ["track", "window"])
+def test_a_margin_too_wide_shrinks_and_gives_power_back(shape):
+    """The old learner (shape="track", ACI α) narrows α; the window shape narrows the radii themselves."""
     _, p, v = family_runs("swarm", n_uavs=4, duration_s=50 + H * DT, dt_s=DT, seed=20003, dims=3)
     wide = Margin.linear(H, DT, r0_m=150.0, growth_m_s=30.0, r_z_m=100.0)
-    online = OnlineAdaptiveAllocator(wide, target=0.02)
+    kw = dict(shape="track", cold_alpha=1.0) if shape == "track" else {}
+    online = OnlineAdaptiveAllocator(wide, online=OnlineMargin(wide, target=0.02, **kw))
     rows = run_stream(p, v, FailSafeAllocator(online), predictor="ct", nodes=NODES)
-    assert online.online.alpha < 0.8  # narrowed from 1
+    if shape == "track":
+        assert online.online.alpha < 0.8  # narrowed from 1
+    else:
+        r = online.online.margin().radius_h_m
+        assert r.mean() < 0.5 * wide.radius_h_m.mean() and r[0] < 0.5 * wide.radius_h_m[0], r[[0, 49, 99]]
     early = np.mean([r[3] for r in rows[20:100]])
     late = np.mean([r[3] for r in rows[-100:]])
     assert late > early + 0.05, (early, late)
@@ -124,7 +131,7 @@ def test_a_margin_too_wide_shrinks_and_gives_power_back():
 def test_a_known_detection_lifts_alpha_to_what_the_plan_needed():
     """jump: at a detection α goes at once to (1 + jump) × the missed plan's score; without it, one ACI step."""
     base = Margin.linear(H, DT)
-    jumpy, plain = OnlineMargin(base, jump=0.25), OnlineMargin(base, jump=0.0)
+    jumpy, plain = OnlineMargin(base, jump=0.25, cold_alpha=1.0), OnlineMargin(base, jump=0.0, cold_alpha=1.0)
     for ol in (jumpy, plain):
         ol._update(True, 3.0)
     assert jumpy.alpha == pytest.approx(3.75)
@@ -133,3 +140,81 @@ def test_a_known_detection_lifts_alpha_to_what_the_plan_needed():
     assert jumpy.alpha == pytest.approx(3.75 * np.exp(jumpy.lr * (1 - jumpy.target)))
     with pytest.raises(ValueError, match="jump"):
         OnlineMargin(base, jump=-1.0)
+
+
+OLD = dict(shape="track", cold_alpha=1.0, noise_sigmas=0.0)  # the learner before the window shape
+
+
+def test_the_window_shape_is_the_quantile_seen_and_widens_the_steps_not_yet_seen():
+    """A hovering UAV forecast 100 m from where it is: every seen step's shape becomes 100 m (the
+    q-quantile of what was seen, its floor), the steps not yet seen enough are widened to 100 m times
+    the prior's growth, and the shape never falls with the step."""
+    base = Margin.linear(H, DT)
+    ol = OnlineMargin(base, window=200, min_samples=20, cold_alpha=1.0, noise_sigmas=0.0)
+    p0 = np.array([[250.0, 250.0, 100.0]])
+    for i in range(61):
+        t = T0_NS + i * 10**8
+        ol.observe(t, _tracks(t, p0 + [100.0, 0.0, 0.0]))
+        ol.remember(Forecast(t, "x", DT, (1,), np.repeat(p0[:, None], H, axis=1)), NODES)
+    ol._refresh_shape()
+    n = np.minimum(ol._n, ol.window)
+    learned = np.flatnonzero(n >= 20)
+    assert learned.max() == 40 and np.allclose(ol.s_h[learned], 100.0), ol.s_h[learned]
+    prior = base.radius_h_m
+    assert np.allclose(ol.s_h[41:], 100.0 * prior[41:] / prior[40])  # widened from the last learned step
+    assert np.all(np.diff(ol.s_h) >= 0) and np.allclose(ol.s_z[learned], 0.01)  # no vertical error: the floor
+
+
+def test_report_noise_is_estimated_and_not_learned_as_forecast_error():
+    """Reports with radar noise (σ = 5 m) around a perfectly forecast UAV: the learner estimates its
+    truth's own noise from the (report − track) spread and, with noise_sigmas, keeps it out of the
+    shape; without, the shape grows to the noise."""
+    from tracking.radar import RadarConfig, RadarModel, truth_reports
+    base = Margin.linear(H, DT, r0_m=1.0, growth_m_s=0.1, r_z_m=1.0)
+    shapes = {}
+    for ns in (0.0, 2.0):
+        radar = RadarModel(RadarConfig(sigma_m=5.0, seed=7))
+        ol = OnlineMargin(base, window=400, min_samples=50, noise_sigmas=ns, lr=1e-3)
+        p0 = np.array([[250.0, 250.0, 100.0]])
+        for i in range(200):
+            t = T0_NS + i * 10**8
+            ol.observe(t, _tracks(t, p0), radar.observe(t, truth_reports(t, p0, np.zeros((1, 3)))))
+            ol.remember(Forecast(t, "x", DT, (1,), np.repeat(p0[:, None], H, axis=1)), NODES)
+        ol._refresh_shape()
+        g = ol.bias_ewma
+        want = 5.0 * np.sqrt(g / (2 - g))
+        assert ol._noise[1][1] == pytest.approx(want, rel=0.35) and ol._noise[1][0] == pytest.approx(want * 2**0.5, rel=0.35)
+        shapes[ns] = (ol.s_h[:50].mean(), ol.s_z[:50].mean())
+    assert shapes[0.0][0] > 2 * want and shapes[0.0][1] > 1.5 * want  # the noise, learned as error
+    assert shapes[2.0][0] < 0.6 * shapes[0.0][0] and shapes[2.0][1] < 0.8 * shapes[0.0][1], shapes
+
+
+def test_delayed_detection_bursts_are_held_from_the_default_margin():
+    """A swarm stream, the ct forecast, the CU's default (uncalibrated) margin and the reports as the CU
+    passes them: the old learner (slow per-step quantile tracking, ACI α from 1) meets its late-step
+    errors only as bursts of plans already issued and ends above 2 % against the true paths; the
+    window shape and the cold start hold it under 2 % with power to spare."""
+    _, p, v = family_runs("swarm", n_uavs=4, duration_s=60 + H * DT, dt_s=DT, seed=20006, dims=3)
+    out = {}
+    for name, kw in (("old", OLD), ("new", {})):
+        al = OnlineAdaptiveAllocator(Margin.linear(), online=OnlineMargin(Margin.linear(), **kw))
+        rows = run_stream(p, v, FailSafeAllocator(al, expect_uavs=4), predictor="ct", nodes=NODES, reports=True)
+        out[name] = (np.mean([r[2] for r in rows]), np.mean([r[3] for r in rows]), al.online.miss_rate)
+    assert out["old"][0] > 0.02, out  # the stream has the bursts
+    assert out["new"][0] <= 0.02 and out["new"][2] <= 0.02 and out["new"][1] > 0.45, out
+
+
+def test_report_noise_does_not_starve_an_easy_stream():
+    """Circles, cv, a margin far too narrow, the reports (σ = 5 m) passed as the CU does: the old learner
+    counted the noise as forecast error and ended near 1 % used power; now the plans keep at least
+    half of what the tracks alone would give, and stay undetected."""
+    _, p, v = family_runs("circles", n_uavs=3, duration_s=70 + H * DT, dt_s=DT, seed=20002, dims=3)
+    narrow = Margin.linear(H, DT, r0_m=2.0, growth_m_s=1.0, r_z_m=3.0)
+    late = slice(400, None)
+    used = {}
+    for reports in (False, True):
+        online = OnlineAdaptiveAllocator(narrow, target=0.02)
+        rows = run_stream(p, v, FailSafeAllocator(online), predictor="cv", nodes=NODES, reports=reports)
+        used[reports] = np.mean([r[3] for r in rows[late]])
+        assert np.mean([r[2] for r in rows[late]]) < 0.02
+    assert used[True] > 0.2 and used[True] > 0.5 * used[False], used
