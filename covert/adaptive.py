@@ -26,9 +26,9 @@ from the forecast itself (steps 1 and 2), so the set is grown by r_h,1 for the p
 for a heading error of heading_rad, either grown further by v·(k − 1)·Δt·heading_rad
 (Margin.heading_mode "grow", the files of earlier sessions) or turned by up to ±heading_rad about
 its anchor ("rotate", what `covert.calibration.Calibrator` makes now: a turned set moves along its
-arc, so it widens the sector instead of thickening the annulus; validation gkae 0.778 -> 0.785
-used power at the same P_det, bench/covert_margins.py); a third lower bound beside the cylinder
-and the reach ball.
+arc, so it widens the sector instead of thickening the annulus; gkae's used power at the same
+P_det 0.778 -> 0.785 on validation, 0.777 -> 0.785 held out, logs/covert/headline_s5.txt); a
+third lower bound beside the cylinder and the reach ball.
 
 The margins are calibrated offline in `covert.calibration` (split conformal on validation runs):
 whatever the bounds assume, the calibrated P_det holds on held-out runs of the calibration's kind.
