@@ -196,6 +196,19 @@ def run_cu(source: Path, log: Path, extra=()) -> None:
         raise RuntimeError(f"covert run on {source} exited {rc}: {err.getvalue()[-500:]}")
 
 
+def code_version() -> str:
+    """HEAD and the code folders with uncommitted changes (the working tree may be shared)."""
+    import subprocess
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "covert", "link", "predict", "tracking"],
+                               cwd=ROOT, capture_output=True, text=True).stdout.split()
+    except OSError:
+        return "unknown (no git)"
+    changed = sorted({x for x in dirty[1::2]})
+    return head + (f" + uncommitted {', '.join(changed)}" if changed else "")
+
+
 def read_metadata(log: Path) -> dict:
     """The CU log's metadata (its configuration under "cu")."""
     from link.mcap_io import read_metadata as rm
@@ -351,6 +364,8 @@ def main() -> int:
                     help="also run logs A and B (.ulg/.tlog/.bin) as 2 vehicles (default: the two ULogs, and with "
                          "--fetch the two APM:Copter cuts)")
     ap.add_argument("--keep", default=None, help="keep the CU logs in this folder")
+    ap.add_argument("--allocators", default="fixed,adaptive,default",
+                    help="which allocator runs (of fixed, adaptive, default; the first given also scores the forecasts)")
     args = ap.parse_args()
     import torch
     torch.set_num_threads(1)
@@ -374,14 +389,19 @@ def main() -> int:
             raise SystemExit(f"--pair {','.join(map(str, pair))}: expected two existing log files")
         cases.append((f"{pair[0].stem} + {pair[1].stem} as 2 vehicles",
                       pair_tlog([prepare(p, folder) for p in pair], folder / f"pair{j}.tlog")))
-    allocs = {"fixed": ["--allocator", "fixed", "--lambda", "0.5"],
-              "adaptive": ["--allocator", "adaptive", "--margin", args.margin], "default": []}
+    every = {"fixed": ["--allocator", "fixed", "--lambda", "0.5"],
+             "adaptive": ["--allocator", "adaptive", "--margin", args.margin], "default": []}
+    wanted = [a for a in args.allocators.split(",") if a]
+    if not wanted or any(a not in every for a in wanted):
+        raise SystemExit(f"--allocators {args.allocators}: expected a comma-separated subset of {','.join(every)}")
+    allocs = {a: every[a] for a in wanted}
+    print(f"code: {code_version()}")
     print("Real recorded flights through `covert run --source` (guard, default flags but the allocator), scored "
           "against the logged positions.\nε: 3D m², mean over Δt = 1..k s at every tick whose k s lie inside the log; "
           "P_det over each plan's first k s (0.1 s grid).\n")
     print(f"| log | radar σ | length | moving > 1 m/s | UAVs | k | ticks scored | ε served | ε hold | ε cv | served / better "
           f"trivial | led by | P_det fixed λ=0.5 (plans) | used power | P_det adaptive, margin {args.margin} | used power "
-          f"| P_det CU default | used power | P_det default, --expect-uavs L (L > 1) | used power | fail-safe ticks (default run) |")
+          f"| P_det CU default | used power | P_det default, --expect-uavs L (L > 1) | used power | fail-safe ticks (last run) |")
     print("|" + "---|" * 19)
     leads = []
     default_is = set()
@@ -397,9 +417,9 @@ def main() -> int:
                     raise RuntimeError(f"{tag}: asked for allocator {a}, the log says {cfg['allocator']}")
                 if a == "default":
                     default_is.add(f"{cfg['allocator']} (margin {cfg['margin_file']})")
-            fixed = runs["fixed"]
+            fixed = runs[wanted[0]]  # the forecasts and the truth do not depend on the allocator
             n_uav = len(fixed["truth"])
-            if n_uav > 1:
+            if n_uav > 1 and "default" in allocs:
                 run_cu(src, folder / f"{tag}_expect.mcap", ["--radar-sigma", str(sig), "--expect-uavs", str(n_uav)])
                 runs["expect"] = read_run(folder / f"{tag}_expect.mcap")
             span = max(ts[-1] for ts, _ in fixed["truth"].values()) - min(ts[0] for ts, _ in fixed["truth"].values())
@@ -411,12 +431,12 @@ def main() -> int:
             k_max = min(HORIZON_S, max(1, int(math.floor(min(ts[-1] - ts[0] for ts, _ in fixed["truth"].values()))) - 1))
             leads.append((name, sig, score_forecasts(fixed, k_max)["eps"], k_max))
             led = ", ".join(f"{n} {c}" for n, c in sorted(f["led"].items(), key=lambda x: -x[1]))
-            fs = ", ".join(f"{m} {c}" for m, c in sorted(runs["default"]["failsafe"].items()))
+            fs = ", ".join(f"{m} {c}" for m, c in sorted(runs[wanted[-1]]["failsafe"].items()))
 
             def _p(a, sc=sc):
                 r = sc.get(a)
                 if r is None:
-                    return "(L = 1) | "
+                    return "(L = 1) | " if a == "expect" and "default" in sc else "not run | "
                 cell = "n/a" if r["pdet"] is None else f"{r['pdet'].p:.3f} [{r['pdet'].lo:.3f}, {r['pdet'].hi:.3f}] ({r['n']})"
                 return f"{cell} | {r['frac']:.2f}"
             triv = min(e["hold"], e["cv"])

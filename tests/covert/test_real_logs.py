@@ -53,7 +53,10 @@ def test_the_committed_tlog_is_the_dataflash_logs_own_fixes(fixes):
     assert np.abs(tl[:, 3] - fixes[:, 3]).max() < 1.01e-3  # mm
 
 
-def test_the_cu_tracks_the_real_copter_and_no_plan_is_a_detection(tmp_path, fixes):
+def run_and_score(tmp_path, fixes, flags):
+    """`covert run --source TLOG FLAGS`, read back: (tracking errors (n, 3) m, per-plan detected flags,
+    per-plan used power fractions), all against the .BIN's own fixes on the run's origin; a plan is
+    scored only where its whole horizon lies inside the log."""
     from covert.cu.cli import main as cli
     from covert.detection import detected_run, power_fraction
     from covert.power import safe_power_w
@@ -61,7 +64,7 @@ def test_the_cu_tracks_the_real_copter_and_no_plan_is_a_detection(tmp_path, fixe
     from link.mcap_io import read_log
     log = tmp_path / "real.mcap"
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        rc = cli(["run", "--source", str(TLOG), "--log", str(log), "--no-plot", "--quiet", "--radar-sigma", "0"])
+        rc = cli(["run", "--source", str(TLOG), "--log", str(log), "--no-plot", "--quiet", *flags])
     assert rc in (0, None)
     origin = nodes = None
     ticks = []
@@ -98,10 +101,28 @@ def test_the_cu_tracks_the_real_copter_and_no_plan_is_a_detection(tmp_path, fixe
             true_w = safe_power_w(nodes, at(steps)[None])
             det.append(bool(detected_run(true_w, tx, DT, 0.1)))
             frac.append(float(power_fraction(tx, true_w).mean()))
-    err = np.array(err)
+    return np.array(err), det, frac
+
+
+def test_the_cu_tracks_the_real_copter_and_no_fixed_plan_is_a_detection(tmp_path, fixes):
+    # the autopilot's positions straight to the tracker, the paper's Algorithm 2 (fixed λ = 0.5)
+    err, det, frac = run_and_score(tmp_path, fixes, ["--radar-sigma", "0", "--allocator", "fixed", "--lambda", "0.5"])
     assert len(err) > 400  # every tick of the 50 s flight, 10 Hz
     rmse = float(np.sqrt((err ** 2).sum(-1).mean()))
     assert rmse < 1.0, f"tracking RMSE {rmse:.2f} m against the log's own fixes"
     assert len(det) > 300
     assert sum(det) == 0, f"{sum(det)} of {len(det)} plans are detections against the logged positions"
     assert np.mean(frac) > 0.3  # and not silence: the plans use the safe power
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15, not met yet: with every default (σ 5 m, adaptive-online from the "
+                   "shipped margin, 9a6b98b) P_det is 0.158 (63/400 plans) on this flight; fixed λ = 0.5 has 0/400. "
+                   "Remove this marker when it passes")
+def test_the_cu_default_keeps_pdet_within_2_percent_on_the_real_copter(tmp_path, fixes):
+    # every flag at its default (radar stand-in σ 5 m, the default allocator): issue 15's bar
+    err, det, frac = run_and_score(tmp_path, fixes, [])
+    rmse = float(np.sqrt((err ** 2).sum(-1).mean()))
+    assert rmse < 4.0, f"tracking RMSE {rmse:.2f} m against the log's own fixes (radar σ 5 m)"
+    assert len(det) > 300
+    assert np.mean(det) <= 0.02, f"P_det {np.mean(det):.3f} ({sum(det)} of {len(det)} plans) against the logged positions"
+    assert np.mean(frac) >= 0.5, f"used power {np.mean(frac):.2f}"
