@@ -10,9 +10,10 @@ scored against the vehicles' true positions over its 10 s horizon on the 0.1 s g
 - swarm: held-out test seeds of the training swarm (predict.data.split_seeds("test"), from the
   500th on);
 - circles, figure_eights: link.families on its held-out seeds (from 20500 on; the online
-  learner's settings bias_ewma and (last session) lr were chosen looking at runs 20010-20011 and
-  test seeds 100-101, this session's lr = 0.05 and jump = 0.25 at --seed-offset 700, so the
-  table's runs, from 500 on, were never looked at before);
+  learner's settings bias_ewma and (two sessions ago) lr were chosen looking at runs 20010-20011
+  and test seeds 100-101; lr = 0.05 and jump = 0.25 (fourth session), the window shape's window,
+  cold_alpha and noise_sigmas (fifth) at --seed-offset 700, so the table's runs, from 500 on,
+  were never tuned on);
 - circles_radar, figure_eights_radar: the same runs seen by a radar only (no reported velocity,
   so the tracker must infer it: it lags the manoeuvres);
 - stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
@@ -24,7 +25,8 @@ swarm runs, target 1%, unless --margin); adaptive-online warm-started from the s
 the CU's default, uncalibrated linear margin (Margin.linear: what `--allocator adaptive` uses
 without --margin). The stall case also runs the bare adaptive allocator (no fail-safe).
 --online-variants adds rows of the online learner from the default margin with other
-OnlineMargin settings (e.g. 'lr=0.03,jump=0', the previous defaults); --only keeps the allocators
+OnlineMargin settings (e.g. 'shape=track,cold_alpha=1,noise_sigmas=0': the fourth session's learner,
+lr 0.05 and jump 0.25; add 'lr=0.03,jump=0' for the third's); --only keeps the allocators
 whose names contain one of its ';'-separated substrings; --seed-offset moves every case's runs.
 Columns: plans scored, P_det (Wilson 95%), used power fraction (mean min(P_tx, P_true)/P_true,
 start-up and blind ticks included, where the nodes are told 0 W), plans issued while blind and
@@ -114,6 +116,7 @@ def score(ticks, nodes, allocator, reports: bool = True):
     rows = []
     for t_ns, tracks, fc, true_w, observed in ticks:
         plan = tick_allocator(allocator, t_ns, tracks, fc, nodes, observed if reports else None)
+        assert plan is not None  # None only without nodes
         det = bool(detected_run(true_w, plan.power_w, DT, 0.1))
         frac = float(power_fraction(plan.power_w, true_w).mean())
         blind = bool(getattr(allocator, "tick_stats", {}).get("blind", False))
@@ -123,13 +126,14 @@ def score(ticks, nodes, allocator, reports: bool = True):
 
 
 def _kwargs(spec: str) -> dict:
-    """'lr=0.1,jump=0.2' -> {'lr': 0.1, 'jump': 0.2} (OnlineMargin's keyword arguments)."""
+    """'lr=0.1,jump=0.2,shape=track' -> {'lr': 0.1, 'jump': 0.2, 'shape': 'track'} (OnlineMargin's keyword
+    arguments; count and shape are words, the rest numbers)."""
     out = {}
     for item in filter(None, (x.strip() for x in spec.split(","))):
         k, sep, v = item.partition("=")
         if not sep:
             raise SystemExit(f"--online-variants: expected KEY=VALUE items, got {item!r}")
-        out[k.strip()] = v.strip() if k.strip() == "count" else float(v)
+        out[k.strip()] = v.strip() if k.strip() in ("count", "shape") else float(v)
     return out
 
 

@@ -10,7 +10,9 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   offline calibration's shape, covert.calibration.error_scales, on the stream's own errors), once
   there are `min_samples`; a step not yet seen enough keeps its prior, widened to the learned step
   below it times the prior's growth from there (the earliest evidence: a step-j error bounds the
-  later steps, whose errors are known only later), and the shape never falls with k. The old
+  later steps, whose errors are known only later), and the shape never falls with k; from a
+  calibrated warm start it never falls below the calibrated shape either (that shape was
+  calibrated with its α and reach bound: a narrower one is not covered by them). The old
   learner, shape="track", moves s_k by online quantile tracking (the P part of a conformal PID
   controller, Angelopoulos et al. 2023): log s_k += η_s · (1{e_k > s_k} − (1 − q)); at q = 0.99 it
   moves too slowly for a 10 s horizon, so α took up the shape's errors and overshot;
@@ -158,7 +160,8 @@ class OnlineMargin:
         self.stale_after_s = float(stale_after_s)
         self.power = (p_max_w, p_det_w, eta)
         a0 = float(base.alpha) if base.alpha > 0 else 1.0
-        cold = float(cold_alpha) if base.n_runs == 0 and base.target is None else 1.0  # uncalibrated: wider
+        self.calibrated = not (base.n_runs == 0 and base.target is None)
+        cold = 1.0 if self.calibrated else float(cold_alpha)  # uncalibrated: start wider
         self.log_alpha = np.log(a0 * cold)
         self.log_range = (np.log(a0 * alpha_range[0]), np.log(a0 * alpha_range[1]))
         self.s_h = np.maximum(base.radius_h_m / a0, 0.01)
@@ -261,7 +264,8 @@ class OnlineMargin:
         """shape="window": s_k is the q-quantile of the last `window` errors at step k once it has
         `min_samples`; a step without enough yet keeps its prior, widened to the learned step below it
         times the prior's growth from there (evidence only widens the steps not yet seen); then
-        non-decreasing in k (an error seen at step j bounds the later steps from below)."""
+        non-decreasing in k (an error seen at step j bounds the later steps from below). From a
+        calibrated base the learned shape never falls below the calibrated one (α may still narrow)."""
         H = self._n.shape[0]
         n = np.minimum(self._n, self.window)
         ok = n >= self.min_samples
@@ -276,6 +280,8 @@ class OnlineMargin:
             last = np.maximum.accumulate(np.where(ok, np.arange(H), -1))  # the learned step at or below k
             below = np.maximum(last, 0)
             extra = np.where(last >= 0, learned[below] * prior / prior[below], prior)
+            if self.calibrated:  # a calibrated shape goes with its α (and reach bound): the stream only widens it
+                learned = np.maximum(learned, prior)
             s[:] = np.maximum.accumulate(np.maximum(0.01, np.where(ok, learned, np.maximum(prior, extra))))
 
     def _update(self, err: bool, score: float = 0.0) -> None:
