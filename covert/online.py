@@ -18,7 +18,8 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   moves too slowly for a 10 s horizon, so α took up the shape's errors and overshot;
 - the truth's own noise is not forecast error: with the reports, the truth is the track corrected by
   the running mean of (report − track), whose noise the learner estimates from that difference's
-  running variance (σ_m = sd · sqrt(g / (2 − g)), g = bias_ewma); errors are shrunk in quadrature by
+  running mean square of successive differences (sd² = mean (Δd)² / 2 over ≈ 5 s, which a lag that drifts
+  in a turn hardly moves; σ_m = sd · sqrt(g / (2 − g)), g = bias_ewma); errors are shrunk in quadrature by
   noise_sigmas · σ_m, and the true distance in the score grows by it (without reports, 0);
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
@@ -66,6 +67,9 @@ MARGIN_SCHEMA = {
                    "skipped": {"type": "integer"}},
     "required": ["t_ns", "alpha", "radius_h_m"],
 }
+
+
+NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
 @dataclass(eq=False)
@@ -180,7 +184,7 @@ class OnlineMargin:
         self.missed = 0
         self.skipped = 0  # plans not learned from: made from tracks not yet confirmed, or coasting
         self._trusted: set[int] = set()
-        self._bias: dict[int, tuple] = {}  # per UAV: running mean and variance of (report − track)
+        self._bias: dict[int, tuple] = {}  # per UAV: running mean, noise variance, last (report − track)
         self.bias_ewma = float(bias_ewma)
         self.count = count
         self.jump = float(jump)
@@ -301,16 +305,17 @@ class OnlineMargin:
         g = self.bias_ewma
         for u, y in reported.items():
             if u in fresh:
-                b, var = self._bias.get(u, (None, None))
+                b, var, d0, n = self._bias.get(u, (None, np.zeros(3), None, 0))
                 d = y - fresh[u]
                 if b is None:
-                    b, var = d, np.zeros(3)
-                else:
-                    var = (1 - g) * (var + g * (d - b) ** 2)  # EWMA variance of (report − track) per axis
+                    b = d  # no noise known until a second report
+                else:  # the noise from successive differences: a lag that drifts (a turn) is not noise
+                    var, n = var + NOISE_EWMA * ((d - d0) ** 2 / 2 - var), n + 1
                     b = b + g * (d - b)
-                self._bias[u] = (b, var)
+                self._bias[u] = (b, var, d, n)
                 out[u] = fresh[u] + b
-                sd = np.sqrt(var * g / (2 - g))  # the running mean's own noise: the truth's noise here
+                var_n = var / (1 - (1 - NOISE_EWMA) ** n) if n else var  # the EWMA's start-up bias undone
+                sd = np.sqrt(var_n * g / (2 - g))  # the running mean's own noise: the truth's noise here
                 self._noise[u] = (float(np.hypot(sd[0], sd[1])), float(sd[2]))
             else:
                 out[u] = y

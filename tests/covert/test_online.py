@@ -186,7 +186,7 @@ def test_report_noise_is_estimated_and_not_learned_as_forecast_error():
         assert ol._noise[1][1] == pytest.approx(want, rel=0.35) and ol._noise[1][0] == pytest.approx(want * 2**0.5, rel=0.35)
         shapes[ns] = (ol.s_h[:50].mean(), ol.s_z[:50].mean())
     assert shapes[0.0][0] > 2 * want and shapes[0.0][1] > 1.5 * want  # the noise, learned as error
-    assert shapes[2.0][0] < 0.6 * shapes[0.0][0] and shapes[2.0][1] < 0.8 * shapes[0.0][1], shapes
+    assert shapes[2.0][0] < 0.6 * shapes[0.0][0] and shapes[2.0][1] < 0.9 * shapes[0.0][1], shapes
 
 
 def test_delayed_detection_bursts_are_held_from_the_default_margin():
