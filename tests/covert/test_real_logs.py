@@ -115,9 +115,9 @@ def test_the_cu_tracks_the_real_copter_and_no_fixed_plan_is_a_detection(tmp_path
     assert np.mean(frac) > 0.3  # and not silence: the plans use the safe power
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, not met yet: with every default (σ 5 m, adaptive-online from the "
-                   "shipped margin, 9a6b98b) P_det is 0.158 (63/400 plans) on this flight; fixed λ = 0.5 has 0/400. "
-                   "Remove this marker when it passes")
+@pytest.mark.xfail(strict=True, reason="issue 15, not met yet with every default (σ 5 m, adaptive-online from the "
+                   "shipped margin): at 9a6b98b P_det 0.158 (63/400 plans), at ca84bf3 P_det 0/400 but used power "
+                   "0.41 < 0.5. Remove this marker when it passes")
 def test_the_cu_default_keeps_pdet_within_2_percent_on_the_real_copter(tmp_path, fixes):
     # every flag at its default (radar stand-in σ 5 m, the default allocator): issue 15's bar
     err, det, frac = run_and_score(tmp_path, fixes, [])
