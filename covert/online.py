@@ -16,11 +16,14 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   learner, shape="track", moves s_k by online quantile tracking (the P part of a conformal PID
   controller, Angelopoulos et al. 2023): log s_k += η_s · (1{e_k > s_k} − (1 − q)); at q = 0.99 it
   moves too slowly for a 10 s horizon, so α took up the shape's errors and overshot;
-- the truth's own noise is not forecast error: with the reports, the truth is the track corrected by
-  the running mean of (report − track), whose noise the learner estimates from that difference's
-  running mean square of successive differences (sd² = mean (Δd)² / 2 over ≈ 5 s, which a lag that drifts
-  in a turn hardly moves; σ_m = sd · sqrt(g / (2 − g)), g = bias_ewma); errors are shrunk in quadrature by
-  noise_sigmas · σ_m, and the true distance in the score grows by it (without reports, 0);
+- the truth's own noise is not forecast error (noise_sigmas > 0; off by default): with the
+  reports, the truth is the track corrected by the running mean of (report − track), whose noise
+  the learner estimates from the mean square of that difference's successive differences over
+  ≈ 5 s (sd² = mean (Δd)² / 2: a lag drifting in a turn hardly moves it; σ_m = sd · sqrt(g /
+  (2 − g)), g = bias_ewma); errors are shrunk in quadrature by noise_sigmas · σ_m before they enter
+  the shape (without reports, 0). The score is left alone: granting the true distance the noise
+  hid every detection near a calibrated margin's boundary (11 % of the plans against the truth on
+  tuning circles runs);
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
@@ -32,7 +35,8 @@ With bounded scores this keeps the long-run share of scored plans detected at th
 stream (the quantile-tracking argument: |mean err − target| ≤ (log-range of α + η) / (η · T),
 plus a term for the feedback delay of up to H plans; a detection at step k is known k ticks
 late, so the plans made meanwhile are already out: a burst; `jump` lifts α at the first known
-detection to what that plan needed, which shortens the bursts but cannot undo them);
+detection to what that plan needed (at most ×2 per detection), which shortens the bursts but
+cannot undo them);
 (count="current" compares with the α in force instead: a burst of overlapping plans then counts
 once, which holds a weaker rate.) Radii are r_k = α · s_k; warm-started
 from an offline calibration (`Margin.load`: α, s = radius / α, its quantile q and reach bound;
@@ -69,6 +73,7 @@ MARGIN_SCHEMA = {
 }
 
 
+JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outlier score must not silence a run)
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
@@ -130,17 +135,20 @@ class OnlineMargin:
     all see one surprise counts once; more power, more detections); jump: on a detection, α goes at
     once to at least (1 + jump) × the α the missed plan needed (0: the ACI step alone); shape, window,
     min_samples: the per-step shape (module docstring; "track": the old quantile tracking at lr_shape);
-    cold_alpha: α's start factor from an uncalibrated base (n_runs 0); noise_sigmas: how many of the
-    truth's estimated noise σ an error is shrunk by (0: none). lr = 0.05 and jump = 0.25 (last
-    session), window = 800, cold_alpha = 1.5 and noise_sigmas = 2 were chosen on tuning runs
-    (bench/covert_offswarm.py --seed-offset 700), not on the table's runs."""
+    cold_alpha: α's start factor from an uncalibrated base (n_runs 0, no target); noise_sigmas: how
+    many of the truth's estimated noise σ an error is shrunk by before it enters the shape (0, the
+    default: none; 2 keeps radar noise out of a narrow margin, but from a calibrated warm start the
+    shape then stays at the calibrated one and the noise-driven scores push α up instead: α 36 and
+    half the power on tuning circles runs). lr = 0.05 and jump = 0.25 (last session), window = 800
+    and cold_alpha = 1.5 were chosen on tuning runs (bench/covert_offswarm.py --seed-offset 700),
+    not on the table's runs."""
 
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.05, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
                  jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0,
                  shape: str = "window", window: int = 800, min_samples: int = 50, cold_alpha: float = 1.5,
-                 noise_sigmas: float = 2.0):
+                 noise_sigmas: float = 0.0):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -228,7 +236,7 @@ class OnlineMargin:
         y = np.stack([truth[uav[i]] for i in seen])  # (l, 3)
         nh, nz = (np.array([self._noise.get(uav[i], (0.0, 0.0))[j] for i in seen]) * self.noise_sigmas for j in (0, 1))
         w = ps[0].nodes_p  # (N, 3)
-        d_true = (np.linalg.norm(w[:, None] - y[None], axis=-1) + np.hypot(nh, nz)[None]).min(axis=1)  # (N,)
+        d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
         capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
         b = np.arange(len(ps))
         pred = np.stack([p.pred for p in ps])  # (B, L, H, 3)
@@ -292,8 +300,8 @@ class OnlineMargin:
         self.scored += 1
         self.missed += int(err)
         la = self.log_alpha + self.lr * (float(err) - self.target)
-        if err and self.jump > 0 and score > 0:  # jump at once to what the missed plan needed, and a bit more
-            la = max(la, float(np.log(score * (1.0 + self.jump))))
+        if err and self.jump > 0 and score > 0:  # jump at once to what the missed plan needed, and a bit more,
+            la = max(la, min(float(np.log(score * (1.0 + self.jump))), self.log_alpha + JUMP_MAX_LOG))  # ≤ ×2
         self.log_alpha = float(np.clip(la, *self.log_range))
 
     def _truth(self, fresh: dict, reported: dict) -> dict:

@@ -129,15 +129,19 @@ def test_a_margin_too_wide_shrinks_and_gives_power_back(shape):
 
 
 def test_a_known_detection_lifts_alpha_to_what_the_plan_needed():
-    """jump: at a detection α goes at once to (1 + jump) × the missed plan's score; without it, one ACI step."""
+    """jump: at a detection α goes at once to (1 + jump) × the missed plan's score, at most doubling it;
+    without it, one ACI step."""
     base = Margin.linear(H, DT)
     jumpy, plain = OnlineMargin(base, jump=0.25, cold_alpha=1.0), OnlineMargin(base, jump=0.0, cold_alpha=1.0)
     for ol in (jumpy, plain):
-        ol._update(True, 3.0)
-    assert jumpy.alpha == pytest.approx(3.75)
+        ol._update(True, 1.5)
+    assert jumpy.alpha == pytest.approx(1.875)
     assert plain.alpha == pytest.approx(np.exp(plain.lr * (1 - plain.target)))
     jumpy._update(True, 0.5)  # a plan that needed less than the α in force: only the ACI step up
-    assert jumpy.alpha == pytest.approx(3.75 * np.exp(jumpy.lr * (1 - jumpy.target)))
+    a = 1.875 * np.exp(jumpy.lr * (1 - jumpy.target))
+    assert jumpy.alpha == pytest.approx(a)
+    jumpy._update(True, 100.0)  # one outlier score: α doubles, no more
+    assert jumpy.alpha == pytest.approx(2 * a)
     with pytest.raises(ValueError, match="jump"):
         OnlineMargin(base, jump=-1.0)
 
@@ -206,15 +210,16 @@ def test_delayed_detection_bursts_are_held_from_the_default_margin():
 
 def test_report_noise_does_not_starve_an_easy_stream():
     """Circles, cv, a margin far too narrow, the reports (σ = 5 m) passed as the CU does: the old learner
-    counted the noise as forecast error and ended near 1 % used power; now the plans keep at least
-    half of what the tracks alone would give, and stay undetected."""
+    counted the noise as forecast error and ended near 1 % used power (the window shape alone: 12 %);
+    with noise_sigmas = 2 the plans keep over 40 % of what the tracks alone would give, and stay
+    undetected."""
     _, p, v = family_runs("circles", n_uavs=3, duration_s=70 + H * DT, dt_s=DT, seed=20002, dims=3)
     narrow = Margin.linear(H, DT, r0_m=2.0, growth_m_s=1.0, r_z_m=3.0)
     late = slice(400, None)
     used = {}
     for reports in (False, True):
-        online = OnlineAdaptiveAllocator(narrow, target=0.02)
+        online = OnlineAdaptiveAllocator(narrow, online=OnlineMargin(narrow, target=0.02, noise_sigmas=2.0))
         rows = run_stream(p, v, FailSafeAllocator(online), predictor="cv", nodes=NODES, reports=reports)
         used[reports] = np.mean([r[3] for r in rows[late]])
         assert np.mean([r[2] for r in rows[late]]) < 0.02
-    assert used[True] > 0.2 and used[True] > 0.5 * used[False], used
+    assert used[True] > 0.2 and used[True] > 0.4 * used[False], used
