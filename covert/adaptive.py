@@ -295,6 +295,7 @@ class AdaptiveAllocator:
     p_det_w: float = P_DET_W
     eta: float = ETA
     name: str = "adaptive"
+    reach_floor_m_s: float | None = None  # set per tick by covert.failsafe: the reach ball's least speed
 
     def __post_init__(self) -> None:
         check_power_params(self.p_max_w, self.p_det_w, self.eta)
@@ -324,7 +325,10 @@ class AdaptiveAllocator:
         H = np.shape(pred_p)[-2]
         m = self._margin()
         rh, rz = self._radii(H, m.dt_s if dt_s is None else dt_s)
-        d = worst_case_distance_m(nodes_p, pred_p, rh, rz, m.v_max_m_s, m.vz_max_m_s, m.dt_s, m.turn_rad_s,
+        v, vz = m.v_max_m_s, m.vz_max_m_s
+        if v is not None and m.turn_rad_s is None and self.reach_floor_m_s is not None and self.reach_floor_m_s > v:
+            v, vz = float(self.reach_floor_m_s), max(vz, float(self.reach_floor_m_s))  # never the swarm's exact speed
+        d = worst_case_distance_m(nodes_p, pred_p, rh, rz, v, vz, m.dt_s, m.turn_rad_s,
                                   m.heading_rad, m.heading_mode)
         return power_from_distance_w(d, self.p_max_w, self.p_det_w, self.eta)
 

@@ -106,14 +106,17 @@ class FailSafeAllocator:
     UAVs must be known before the picture counts as established (None: one); blind_after_s: no
     fresh report of any UAV for this long means the CU is blind (s); stale_after_s: a track not
     updated for this long is not fresh (s); pos_sigmas: how many position σ of the last track
-    widen the ball; horizon_steps, dt_s: the plan's shape when there is no forecast.
+    widen the ball; horizon_steps, dt_s: the plan's shape when there is no forecast. reach_floor:
+    raise the inner adaptive allocator's reach-ball speed (`reach_floor_m_s`) each tick to that
+    same max(vmax_m_s, speed_margin · fastest speed seen), so the inner margin's reach bound holds
+    for a vehicle faster than its calibration assumed (never its swarm-only kinematic bound).
     """
 
     def __init__(self, inner, *, vmax_m_s: float = VMAX_M_S, speed_margin: float = 1.5,
                  forget_s: float = FORGET_S, expect_uavs: int | None = None, blind_after_s: float = 1.0,
                  stale_after_s: float = 0.5, pos_sigmas: float = 3.0, min_alt_m: float | None = None,
                  trust_tentative: bool = False, horizon_steps: int = 100, dt_s: float = 0.1,
-                 report_sigma_m: float = 5.0, heard_keep_s: float = 5.0):
+                 report_sigma_m: float = 5.0, heard_keep_s: float = 5.0, reach_floor: bool = False):
         checks = [
             (np.isfinite(vmax_m_s) and vmax_m_s > 0, f"vmax must be a speed > 0 m/s, got {vmax_m_s}"),
             (np.isfinite(speed_margin) and speed_margin >= 1, f"speed_margin must be >= 1, got {speed_margin}"),
@@ -136,6 +139,7 @@ class FailSafeAllocator:
         self.eta = float(getattr(inner, "eta", ETA))
         check_power_params(self.p_max_w, self.p_det_w, self.eta)
         self.vmax_m_s, self.speed_margin = float(vmax_m_s), float(speed_margin)
+        self.reach_floor = bool(reach_floor)
         self.forget_s, self.blind_after_s, self.stale_after_s = float(forget_s), float(blind_after_s), float(stale_after_s)
         self.expect_uavs = None if expect_uavs is None else int(expect_uavs)
         self.pos_sigmas, self.min_alt_m = float(pos_sigmas), min_alt_m
@@ -286,6 +290,10 @@ class FailSafeAllocator:
             power = np.repeat(self.safe_minimum_w(nodes)[:, None], H, axis=1)
         else:
             if forecast is not None:
+                if self.reach_floor and hasattr(self.inner, "reach_floor_m_s"):
+                    # the inner margin's reach ball at least as fast as any UAV could be (a plane faster than --vmax)
+                    fastest = max((x.v_seen_m_s for x in self.seen.values()), default=0.0)
+                    object.__setattr__(self.inner, "reach_floor_m_s", max(self.vmax_m_s, self.speed_margin * fastest))
                 base = self.inner.allocate(forecast, nodes)
                 power, lam, label, safe_w = base.power_w, base.lambda_, base.allocator, base.safe_w
             else:

@@ -224,7 +224,7 @@ class CentralUnit:
             if cfg.failsafe:
                 allocator = FailSafeAllocator(allocator, vmax_m_s=cfg.vmax_m_s, forget_s=cfg.forget_s,
                                               expect_uavs=cfg.expect_uavs, horizon_steps=cfg.horizon_steps,
-                                              dt_s=cfg.dt_s)
+                                              dt_s=cfg.dt_s, reach_floor=not cfg.swarm_kinematics)
         if publisher is None and cfg.publish:
             key = cfg.signing_key()
             on_error = "raise" if cfg.publish_on_error == "stop" else "continue"

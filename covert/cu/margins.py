@@ -9,9 +9,11 @@ What the CU changes on the way in, each time with one warning line on stderr:
 - a kinematic bound (turn_rad_s) is dropped unless --swarm-kinematics: it holds only for the
   simulated swarm's vehicles (covert.adaptive);
 - without --swarm-kinematics the reach bound's top speed is raised to at least --vmax (the
-  fail-safe's top speed for any vehicle): a larger speed only lowers every node's limit, so what
-  the calibration certified still holds, and a vehicle faster than the swarm (calibrated at its
-  V_max, 20 m/s) does not break it;
+  fail-safe's top speed for any vehicle), vertically too (the swarm holds its altitude, so its
+  calibration has no vertical reach; a plane climbs and dives): a larger speed only lowers every
+  node's limit, so what the calibration certified still holds, and a vehicle faster than the
+  swarm (calibrated at its V_max, 20 m/s) does not break it; the fail-safe raises it further,
+  tick by tick, to 1.5 x the fastest speed seen (covert.failsafe, `reach_floor`);
 - a margin calibrated for another tick (dt) or a shorter horizon is resampled by lead time
   (linear interpolation; held below its first lead time; beyond its last, extended at the slope
   of its last second): the radii are the calibration's at the same lead time, not certified
@@ -69,8 +71,9 @@ def load_margin(name: str | None, *, dt_s: float, horizon_steps: int, vmax_m_s: 
             f"{margin.turn_rad_s:g} rad/s) holds only for the simulated swarm's vehicles; dropped (pass "
             "--swarm-kinematics to use it)")
         margin = replace(margin, turn_rad_s=None, heading_rad=0.0)
-    if margin.v_max_m_s is not None and margin.v_max_m_s < vmax_m_s and not swarm_kinematics:
-        margin = replace(margin, v_max_m_s=float(vmax_m_s))  # looser: what was certified still holds
+    if margin.v_max_m_s is not None and not swarm_kinematics:  # looser: what was certified still holds
+        v = max(float(margin.v_max_m_s), float(vmax_m_s))
+        margin = replace(margin, v_max_m_s=v, vz_max_m_s=max(float(margin.vz_max_m_s), v))
     if abs(margin.dt_s - dt_s) > 1e-9 or margin.horizon_steps < horizon_steps:
         say(f"warning: {label} was calibrated for {margin.horizon_steps} steps of {margin.dt_s:g} s; resampled by "
             f"lead time to {horizon_steps} steps of {dt_s:g} s (not certified there; calibrate for this rate with "

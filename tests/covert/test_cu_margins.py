@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -40,6 +41,41 @@ def test_the_default_cu_runs_the_shipped_calibration_online():
     assert np.allclose(m.radius_h_m, shipped["radius_h_m"]) and m.dt_s == shipped["dt_s"]
     # the reach bound's top speed raised from the swarm's 20 m/s to --vmax (30 m/s)
     assert shipped["v_max_m_s"] == 20.0 and m.v_max_m_s == cfg.vmax_m_s == 30.0
+    # ... and vertically (the swarm's calibration has none: it holds its altitude; a plane dives)
+    assert shipped["vz_max_m_s"] == 0.0 and m.vz_max_m_s == 30.0
+    assert cu.allocator.reach_floor  # the fail-safe raises it further to 1.5 x the fastest speed seen
+
+
+def test_a_vehicle_faster_than_vmax_raises_the_reach_ball():
+    """A UAV tracked at 40 m/s (a plane, faster than --vmax 30): the inner margin's reach ball grows
+    at 1.5 x 40 m/s, so no node is told more than that ball allows; the swarm-only kinematic bound
+    (exact speed) is never touched."""
+    from covert.failsafe import FailSafeAllocator
+    from predict.types import Forecast
+    from tracking.types import Track, TrackSet
+    m = load_margin("shipped", dt_s=0.1, horizon_steps=100, vmax_m_s=30.0)
+    t0 = 1_700_000_000 * 10**9
+    nodes = Nodes(tuple(range(1, 26)), np.c_[uniform_nodes_p(25, 500.0, np.random.default_rng(2))[:, :2], np.zeros(25)])
+    p0 = np.array([250.0, 250.0, 80.0])
+    v = np.array([40.0, 0.0, 0.0])
+    pred = p0 + v * (np.arange(1, 101) * 0.1)[:, None]  # straight on: the forecast stays with it
+    plans = {}
+    for floor in (False, True):
+        fs = FailSafeAllocator(AdaptiveAllocator(m), reach_floor=floor)
+        for k in range(12):  # confirmed, fresh, fast
+            t = t0 + k * 10**8
+            tr = TrackSet(t, (Track(1, t, p0 + v * k * 0.1, v, np.eye(6), 10.0, "confirmed", t),))
+            fc = Forecast(t, "cv", 0.1, (1,), (pred + v * k * 0.1)[None])
+            plans[floor] = fs.allocate_tick(t, tr, fc, nodes)
+        assert fs.tick_stats["mode"] == "normal"
+    assert fs.inner.reach_floor_m_s == pytest.approx(60.0)
+    lo, hi = plans[True].power_w, plans[False].power_w
+    assert np.all(lo <= hi + 1e-12) and np.any(lo < 0.9 * hi)
+    kin = replace(m, turn_rad_s=0.3, v_max_m_s=20.0)  # --swarm-kinematics: the exact speed stays
+    a = AdaptiveAllocator(kin)
+    object.__setattr__(a, "reach_floor_m_s", 60.0)
+    fc = Forecast(t0, "cv", 0.1, (1,), pred[None])
+    assert np.array_equal(a.allocate(fc, nodes).power_w, AdaptiveAllocator(kin).allocate(fc, nodes).power_w)
 
 
 def test_a_faster_reach_bound_only_lowers_the_limits():
@@ -49,7 +85,6 @@ def test_a_faster_reach_bound_only_lowers_the_limits():
     pred = rng.uniform(0, 500, (8, 4, 1, 3)) + np.cumsum(rng.normal(0, 2, (8, 4, 100, 3)), axis=2)
     nodes = np.c_[uniform_nodes_p(25, 500.0, rng)[:, :2], np.zeros(25)]
     slow = AdaptiveAllocator(m).transmit_w(pred, nodes)
-    from dataclasses import replace
     fast = AdaptiveAllocator(replace(m, v_max_m_s=30.0)).transmit_w(pred, nodes)
     assert np.all(fast <= slow + 1e-12) and np.any(fast < slow * 0.99)
 
