@@ -49,7 +49,8 @@ cold_alpha × its α: with no evidence yet about the late steps, the first burst
 record of the tick. The learner's truth is what the CU sees (reports with their noise, tracks
 with their lag, both corrected as `_truth` says), not the vehicles' true positions; the bench
 (bench/covert_offswarm.py) scores against the true paths. The guarantee is on the learner's own
-count; against the truth it holds as far as what the CU sees is right.
+count; against the truth it holds as far as what the CU sees is right. (A little over 400 lines:
+the scoring, the shape and α share the pending plans' state, so they stay in one class.)
 """
 from __future__ import annotations
 
