@@ -55,6 +55,7 @@ import hashlib
 import io
 import json
 import math
+import shlex
 import struct
 import sys
 import tarfile
@@ -364,6 +365,8 @@ def main() -> int:
                     help="also run logs A and B (.ulg/.tlog/.bin) as 2 vehicles (default: the two ULogs, and with "
                          "--fetch the two APM:Copter cuts)")
     ap.add_argument("--keep", default=None, help="keep the CU logs in this folder")
+    ap.add_argument("--default-flags", default="", metavar="FLAGS",
+                    help="extra flags for the CU-default run, e.g. '--margin linear' (default none)")
     ap.add_argument("--allocators", default="fixed,adaptive,default",
                     help="which allocator runs (of fixed, adaptive, default; the first given also scores the forecasts)")
     args = ap.parse_args()
@@ -390,7 +393,7 @@ def main() -> int:
         cases.append((f"{pair[0].stem} + {pair[1].stem} as 2 vehicles",
                       pair_tlog([prepare(p, folder) for p in pair], folder / f"pair{j}.tlog")))
     every = {"fixed": ["--allocator", "fixed", "--lambda", "0.5"],
-             "adaptive": ["--allocator", "adaptive", "--margin", args.margin], "default": []}
+             "adaptive": ["--allocator", "adaptive", "--margin", args.margin], "default": shlex.split(args.default_flags)}
     wanted = [a for a in args.allocators.split(",") if a]
     if not wanted or any(a not in every for a in wanted):
         raise SystemExit(f"--allocators {args.allocators}: expected a comma-separated subset of {','.join(every)}")
@@ -444,7 +447,8 @@ def main() -> int:
             print(f"| {name} | {sig:g} m | {span:.1f} s | {moving:.0f} s | {n_uav} | {k} s | {len(f['eps']['served'])} | "
                   f"{e['served']:.2f} | {e['hold']:.2f} | {e['cv']:.2f} | {ratio} | {led} | {_p('fixed')} | "
                   f"{_p('adaptive')} | {_p('default')} | {_p('expect')} | {fs} |", flush=True)
-    print(f"\nCU default allocator in these runs: {', '.join(sorted(default_is))}")
+    print(f"\nCU default allocator in these runs: {', '.join(sorted(default_is))}"
+          + (f" (with {args.default_flags})" if args.default_flags else ""))
     print("\nε per lead (3D m²; n: forecasts scored at that lead, every tick whose Δt = 1..k_max s lie inside the log)")
     for name, sig, eps, k_max in leads:
         cells = "  ".join(f"Δt={j + 1}s served {eps['served'][:, j].mean():.2f} hold {eps['hold'][:, j].mean():.2f} "
