@@ -200,6 +200,7 @@ class CentralUnit:
         self._k = 0
         self._last_start: float | None = None
         self._counter_names: dict[tuple[str, str], str] = {}
+        self._slow_said = False  # the allocator's cost was said (once, in a notice)
 
     @classmethod
     def from_config(cls, cfg: CUConfig, nodes: Nodes | GeoNodes | None = None,
@@ -412,6 +413,13 @@ class CentralUnit:
         now = time.perf_counter()
         lat["allocate_ms"] = round((now - c) * 1e3, 4)
         c = now
+        budget_ms = 500.0 / self.cfg.rate_hz  # half a tick (of source time: a structural cost, not a speedup's)
+        if plan is not None and not self._slow_said and lat["allocate_ms"] > budget_ms and self.cfg.allocator != "fixed":
+            self._slow_said = True
+            notices = (*notices, f"warning: --allocator {self.cfg.allocator} took {lat['allocate_ms']:.0f} ms for "
+                       f"{len(tr.tracks.tracks)} UAVs x {len(plan.node)} nodes (more than half a tick): it costs about "
+                       "35 us per UAV x node per tick on one core (adaptive: a tenth of that); live, ticks will run "
+                       "late: use fewer nodes or --allocator adaptive / fixed (said once)")
         out: tuple[bytes, ...] = ()
         stop = None
         if plan is not None and self.publisher is not None:
