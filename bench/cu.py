@@ -85,8 +85,8 @@ def scene(L: int, n_ticks: int, seed: int = 1):
     return out
 
 
-def bench_ticks(L: int, N: int, n_ticks: int, warmup: int = 30, record: bool = False):
-    cfg = CUConfig(predictor="gkae", origin=str(Origin()))  # the site the scene is encoded about
+def bench_ticks(L: int, N: int, n_ticks: int, warmup: int = 30, record: bool = False, allocator: str = "fixed"):
+    cfg = CUConfig(predictor="gkae", origin=str(Origin()), allocator=allocator)  # the site the scene is encoded about
     nodes = Nodes.uniform(N, 500.0, seed=2)
     cu = CentralUnit.from_config(cfg, nodes)
     pred, label = gkae_for(L)
@@ -129,7 +129,7 @@ def gkae_checkpoint_l4(folder) -> tuple[tuple, str]:
     return (str(path),), "gkae (default width, briefly trained here)"
 
 
-def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(10, 1)):
+def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batches=(10, 1), allocator: str = "fixed"):
     """Record a 10 Hz L=4 run (the live code path) with `predictor`, then time `replay` of it for
     each --batch in `batches`. Returns {batch: (median speed of the whole replay() call, median
     speed of its tick loop alone, median CPU seconds of the call, parent and child)} (speeds in
@@ -155,7 +155,7 @@ def bench_replay(duration_s: float, repeats: int, predictor: str = "gkae", batch
     with tempfile.TemporaryDirectory() as d:
         log = Path(d) / "live.mcap"
         ckpts, label = gkae_checkpoint_l4(d) if predictor == "gkae" else ((), predictor)
-        cfg = CUConfig(predictor=predictor, checkpoints=ckpts, origin=str(Origin()))
+        cfg = CUConfig(predictor=predictor, checkpoints=ckpts, origin=str(Origin()), allocator=allocator)
         run_session(cfg, _Src(scene(4, int(duration_s * 10))), log, plot=False, quiet=True, out=lambda *a: None)
         runs = {b: [] for b in batches}
         for r in range(repeats):
@@ -187,16 +187,21 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5, help="replay repeats, median reported (default 5)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--replay-only", action="store_true", help="only the replay speed")
+    ap.add_argument("--allocator", default="fixed", choices=("fixed", "adaptive", "adaptive-online"),
+                    help="the tick-latency runs' allocator (default fixed, as the README's rows were measured; "
+                         "the CU's default is adaptive-online, measured at L=4 only: it costs ~35 µs per UAV x node)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if not args.replay_only:
         rows = []
-        for L, N, goal in ((4, 25, 20.0), (64, 1000, 100.0)):
-            lat, lat_all, label = bench_ticks(L, N, args.ticks)
-            _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True)
+        for L, N, goal in [(L, N, g) for L, N, g in ((4, 25, 20.0), (64, 1000, 100.0))
+                           if args.allocator == "fixed" or L * N <= 1000]:  # online: ~35 µs per UAV x node
+            lat, lat_all, label = bench_ticks(L, N, args.ticks, allocator=args.allocator)
+            _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True, allocator=args.allocator)
             rows.append((f"L={L:<3} N={N:<5}", label, np.percentile(lat, 50), np.percentile(lat, 99),
                          np.percentile(lat_rec, 50), np.percentile(lat_rec, 99), goal))
-        print(f"CU tick latency at 10 Hz, {args.ticks} ticks after 30 warm-up, torch threads {args.threads}")
+        print(f"CU tick latency at 10 Hz, {args.ticks} ticks after 30 warm-up, torch threads {args.threads}, "
+              f"allocator {args.allocator}")
         print(f"{'case':<14} {'predictor':<34} {'p50 ms':>8} {'p99 ms':>8} {'+log p50':>9} {'+log p99':>9} {'goal p99':>9}")
         for name, label, p50, p99, r50, r99, goal in rows:
             print(f"{name:<14} {label:<34} {p50:8.2f} {p99:8.2f} {r50:9.2f} {r99:9.2f} {goal:9.0f}  "
@@ -207,7 +212,7 @@ def main(argv=None) -> int:
     print(f"(load average at the start: {load})")
     print(f"{'predictor':<52} {'--batch':>14} {'whole':>7} {'ticks':>7} {'cpu s':>7} {'x/cpu':>7} {'goal':>6}")
     for pred in ("guard", "gkae", "ct"):  # guard: the CU default (one tick at a time, stateful)
-        res, served = bench_replay(args.replay_s, args.repeats, pred)
+        res, served = bench_replay(args.replay_s, args.repeats, pred, allocator=args.allocator)
         for b, (whole, loop, cpu, dur) in res.items():
             mode = f"{b} (pipelined)" if b > 1 else "1 (as live)"
             goal = ("ok" if whole >= 50 else "MISSED") if pred in ("gkae", "guard") and b > 1 else ""

@@ -578,7 +578,7 @@ def attack_row(name: str, kind: str | None, rate: float, seconds: float, predict
     if kind == "stuck":
         publish = f"tcpin:127.0.0.1:{free_udp_port()}"
     signed = kind is not None and kind.endswith("+signed")
-    cfg = CUConfig(predictor=predictor, nodes_n=25, lambda_=0.5, origin=str(Origin()), publish=publish,
+    cfg = CUConfig(predictor=predictor, nodes_n=25, allocator="fixed", lambda_=0.5, origin=str(Origin()), publish=publish,
                    passphrase="bench-cu" if publish else None, vehicle_passphrase=VEHICLE_PASSPHRASE if signed else None)
     log = os.path.join(folder, f"attack-{len(os.listdir(folder))}.mcap")
     procs = []
