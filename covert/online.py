@@ -149,7 +149,7 @@ class OnlineMargin:
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
                  jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0,
                  shape: str = "window", window: int = 800, min_samples: int = 50, cold_alpha: float = 1.5,
-                 noise_sigmas: float = 0.0):
+                 noise_sigmas: float = 0.0, exact_limit: int = 1000):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -182,6 +182,7 @@ class OnlineMargin:
         self._prior = (self.s_h.copy(), self.s_z.copy())
         self.shape, self.window, self.min_samples = shape, int(window), int(min_samples)
         self.noise_sigmas = float(noise_sigmas)
+        self.exact_limit = int(exact_limit)  # nodes x UAVs above which a plan's score is the O(L) bound
         H = self.s_h.shape[0]
         self._eh = np.full((H, self.window), -np.inf)  # per step, the last `window` errors seen (ring buffers)
         self._ez = np.full((H, self.window), -np.inf)
@@ -244,6 +245,38 @@ class OnlineMargin:
         pk = pred[b, :, ks]  # (B, L, 3)
         sh = np.maximum(np.stack([p.s_h for p in ps])[b, ks], 1e-9)[:, None, None]  # (B, 1, 1)
         sz = np.maximum(np.stack([p.s_z for p in ps])[b, ks], 1e-9)[:, None, None]
+        if len(w) * len(uav) > self.exact_limit:
+            scores = self._score_bound(ps, ks, pred, pk, seen, y, sh, sz)
+        else:
+            scores = self._score_exact(ps, ks, pred, pk, w, d_true, capped, sh, sz)
+        e = pk[:, seen] - y[None]  # (B, l, 3) the seen UAVs' errors, less what the truth's own noise explains
+        return self._learn_shape(ks, e, nh, nz, scores)
+
+    def _score_bound(self, ps, ks, pred, pk, seen, y, sh, sz) -> np.ndarray:
+        """Many nodes: a conservative bound on each plan's score, O(L) instead of O(N·L). Node n's
+        score is min over UAVs of the α its cylinder needs, at most the α that puts its truly nearest
+        UAV l* inside its cylinder (then that UAV's worst-case distance is at most the true one):
+        max(e_h / s_h, e_z / s_z) of l*'s error (and the same for the reach bound's grown step-1
+        cylinder), so the largest of these over the seen UAVs bounds every node's score: fail safe
+        (never fewer misses), but looser where no node lines up with the error (ground nodes under
+        UAVs at altitude: a median 0.23-0.37 of the bound in tests/covert/test_online.py), so at
+        this scale the learner widens more than it must."""
+        e = pk[:, seen] - y[None]  # (B, l, 3)
+        bound = np.maximum(np.hypot(e[..., 0], e[..., 1]) / sh[:, :, 0], np.abs(e[..., 2]) / sz[:, :, 0])
+        m = self.base
+        if m.v_max_m_s is not None:
+            e1 = pred[:, seen, 0] - y[None]  # from the step-1 forecast
+            g = (ks * m.dt_s)[:, None]
+            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None]
+            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None]
+            reach = np.maximum(np.maximum(np.hypot(e1[..., 0], e1[..., 1]) - m.v_max_m_s * g, 0.0) / sh1,
+                               np.maximum(np.abs(e1[..., 2]) - m.vz_max_m_s * g, 0.0) / sz1)
+            bound = np.maximum(bound, reach)
+        return bound.max(axis=1)
+
+    def _score_exact(self, ps, ks, pred, pk, w, d_true, capped, sh, sz) -> np.ndarray:
+        """Each plan's exact score: the largest over its nodes of the α at which it stops being
+        detected (covert.calibration._alpha_bound)."""
         diff = pk[:, None] - w[None, :, None]  # (B, N, L, 3)
         rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
         dt = d_true[None, :, None]
@@ -257,8 +290,10 @@ class OnlineMargin:
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
             al = np.maximum(al, _alpha_bound(rho1, z1, sh1, sz1, dt))
-        scores = np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)  # (B,)
-        e = pk[:, seen] - y[None]  # (B, l, 3) the seen UAVs' errors, less what the truth's own noise explains
+        return np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)  # (B,)
+
+    def _learn_shape(self, ks, e, nh, nz, scores):
+        """Move the per-step shape by the seen UAVs' errors e (B, l, 3); returns `scores`."""
         eh = np.sqrt(np.maximum(e[..., 0] ** 2 + e[..., 1] ** 2 - nh[None] ** 2, 0.0))
         ez = np.sqrt(np.maximum(e[..., 2] ** 2 - nz[None] ** 2, 0.0))
         if self.lr_shape > 0 and self.shape == "window":

@@ -417,9 +417,9 @@ class CentralUnit:
         if plan is not None and not self._slow_said and lat["allocate_ms"] > budget_ms and self.cfg.allocator != "fixed":
             self._slow_said = True
             notices = (*notices, f"warning: --allocator {self.cfg.allocator} took {lat['allocate_ms']:.0f} ms for "
-                       f"{len(tr.tracks.tracks)} UAVs x {len(plan.node)} nodes (more than half a tick): it costs about "
-                       "35 us per UAV x node per tick on one core (adaptive: a tenth of that); live, ticks will run "
-                       "late: use fewer nodes or --allocator adaptive / fixed (said once)")
+                       f"{len(tr.tracks.tracks)} UAVs x {len(plan.node)} nodes (more than half a tick): the adaptive "
+                       "allocators cost about 3.5 us per UAV x node per tick on one core; live, ticks will run late: "
+                       "use fewer nodes or --allocator fixed (said once)")
         out: tuple[bytes, ...] = ()
         stop = None
         if plan is not None and self.publisher is not None:

@@ -143,16 +143,16 @@ def test_default_cu_is_covert_on_a_held_out_swarm_stream():
 
 
 def test_an_allocation_slower_than_half_a_tick_is_said_once():
-    """The adaptive allocators cost ~35 µs per UAV x node per tick (online): 3 000 nodes under 4 UAVs
-    take more than half a 10 Hz tick; the CU says so once, in a tick notice."""
+    """The adaptive allocators cost ~3.5 µs per UAV x node per tick: 20 000 nodes under 4 UAVs take
+    more than half a 10 Hz tick; the CU says so once, in a tick notice."""
     from covert.cu.config import CUConfig as Cfg
-    cfg = Cfg(origin="-35.363261,149.16523,584.0", nodes_n=3000, predictor="cv")
-    cu = CentralUnit.from_config(cfg, nodes=Nodes(tuple(range(1, 3001)), uniform_nodes_p(3000, 500.0, np.random.default_rng(3))))
+    cfg = Cfg(origin="-35.363261,149.16523,584.0", nodes_n=20000, predictor="cv")
+    cu = CentralUnit.from_config(cfg, nodes=Nodes(tuple(range(1, 20001)), uniform_nodes_p(20000, 500.0, np.random.default_rng(3))))
     said = []
-    for st in _scene(60, lambda k: [1, 2, 3, 4], seed=7):
+    for st in _scene(20, lambda k: [1, 2, 3, 4], seed=7):
         tick = cu.tick(st.t_ns, st.datagrams, st.truth)
         said += [n for n in tick.notices if "more than half a tick" in n]
-    assert len(said) == 1 and "3000 nodes" in said[0] and "--allocator" in said[0]
+    assert len(said) == 1 and "20000 nodes" in said[0] and "--allocator" in said[0]
     fixed = CentralUnit.from_config(cfg.with_(allocator="fixed"), nodes=cu.nodes)
-    assert not any("half a tick" in n for st in _scene(30, lambda k: [1, 2, 3, 4], seed=7)
+    assert not any("half a tick" in n for st in _scene(20, lambda k: [1, 2, 3, 4], seed=7)
                    for n in fixed.tick(st.t_ns, st.datagrams, st.truth).notices)

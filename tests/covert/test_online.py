@@ -223,3 +223,37 @@ def test_report_noise_does_not_starve_an_easy_stream():
         used[reports] = np.mean([r[3] for r in rows[late]])
         assert np.mean([r[2] for r in rows[late]]) < 0.02
     assert used[True] > 0.2 and used[True] > 0.4 * used[False], used
+
+
+@pytest.mark.parametrize("reach", [False, True])
+def test_many_nodes_score_by_a_conservative_bound_that_is_nearly_exact(reach):
+    """Above exact_limit nodes x UAVs a plan's score is the O(L) bound max(e_h/s_h, e_z/s_z) (and the
+    reach ball's): never below the exact score (so never fewer misses: fail safe), and within a
+    small factor of it (here the exact score is a median 0.23-0.37 of the bound: ground nodes under
+    UAVs at 60-120 m do not line up with every error, so at that scale the learner widens more)."""
+    from covert.online import _Pending
+    rng = np.random.default_rng(8)
+    base = Margin.linear()
+    if reach:
+        from dataclasses import replace
+        base = replace(base, v_max_m_s=30.0, vz_max_m_s=30.0)
+    om = OnlineMargin(base)
+    B, L, H, N = 40, 4, 100, 2000
+    nodes = np.c_[rng.uniform(0, 500, (N, 2)), np.zeros(N)]
+    pred = np.c_[rng.uniform(100, 400, (B * L, 2)), rng.uniform(60, 120, B * L)].reshape(B, L, 1, 3) \
+        + np.cumsum(rng.normal(0, 1.5, (B, L, H, 3)), axis=2)
+    ps = [_Pending(0, (1, 2, 3, 4), pred[i], nodes, om.s_h.copy(), om.s_z.copy()) for i in range(B)]
+    ks = rng.integers(5, H, B)
+    y = pred[0, :, 0] + rng.normal(0, 25, (L, 3))  # where the UAVs really are (one truth for the group)
+    seen = [0, 1, 2, 3]
+    b = np.arange(B)
+    pk = pred[b, :, ks]
+    sh = np.maximum(np.stack([p.s_h for p in ps])[b, ks], 1e-9)[:, None, None]
+    sz = np.maximum(np.stack([p.s_z for p in ps])[b, ks], 1e-9)[:, None, None]
+    d_true = np.linalg.norm(nodes[:, None] - y[None], axis=-1).min(axis=1)
+    capped = np.zeros(N, bool)
+    exact = om._score_exact(ps, ks, pred, pk, nodes, d_true, capped, sh, sz)
+    bound = om._score_bound(ps, ks, pred, pk, seen, y, sh, sz)
+    assert np.all(bound >= exact - 1e-9)
+    assert np.median(exact / bound) > 0.15 and np.mean(exact > 0) > 0.5
+    assert OnlineMargin(base).exact_limit == 1000  # the CU's 25 nodes x 4 UAVs stay exact
