@@ -238,8 +238,6 @@ class OnlineMargin:
         y = np.stack([truth[uav[i]] for i in seen])  # (l, 3)
         nh, nz = (np.array([self._noise.get(uav[i], (0.0, 0.0))[j] for i in seen]) * self.noise_sigmas for j in (0, 1))
         w = ps[0].nodes_p  # (N, 3)
-        d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
-        capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
         b = np.arange(len(ps))
         pred = np.stack([p.pred for p in ps])  # (B, L, H, 3)
         pk = pred[b, :, ks]  # (B, L, 3)
@@ -248,6 +246,8 @@ class OnlineMargin:
         if len(w) * len(uav) > self.exact_limit:
             scores = self._score_bound(ps, ks, pred, pk, seen, y, sh, sz)
         else:
+            d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
+            capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
             scores = self._score_exact(ps, ks, pred, pk, w, d_true, capped, sh, sz)
         e = pk[:, seen] - y[None]  # (B, l, 3) the seen UAVs' errors, less what the truth's own noise explains
         return self._learn_shape(ks, e, nh, nz, scores)
