@@ -92,13 +92,17 @@ class _Pending:
     done: set = field(default_factory=set)
 
 
-def _fresh_positions(tracks, t_ns: int, stale_after_s: float) -> dict[int, np.ndarray]:
+def _fresh_positions(tracks, t_ns: int, stale_after_s: float,
+                     stale_s: dict[int, float] | None = None) -> dict[int, np.ndarray]:
+    """The confirmed tracks updated within their staleness limit: stale_s[uav] where given (a
+    rate-aware limit, e.g. covert.failsafe's), else stale_after_s."""
     out = {}
     for tr in () if tracks is None else tracks.tracks:
         if getattr(tr, "status", "confirmed") in ("coasting", "tentative"):
             continue
         last = int(getattr(tr, "last_update_ns", 0) or 0)
-        if last > 0 and (t_ns - last) * 1e-9 > stale_after_s:
+        limit = stale_after_s if stale_s is None else float(stale_s.get(int(tr.uav), stale_after_s))
+        if last > 0 and (t_ns - last) * 1e-9 > limit:
             continue
         p = np.asarray(tr.p_enu_m, float).reshape(3)
         if np.all(np.isfinite(p)):
@@ -367,15 +371,20 @@ class OnlineMargin:
             del self._bias[u]  # a restarted track has its own lag
         return out
 
-    def observe(self, t_ns: int, tracks, reports=None) -> None:
+    def observe(self, t_ns: int, tracks, reports=None, stale_s: dict[int, float] | None = None) -> None:
         """Score every pending plan's step that falls on t_ns against where the UAVs are seen now:
         with this tick's position reports (what the tracker was fed, e.g. Tick.observed), the fresh
         tracks corrected by their running offset from the reports (`_truth`); else the fresh
         confirmed tracks. The reports matter: a tracker that lags a manoeuvre it does not model
         is off by about the same amount at the forecast's start and in its later estimates, so
-        scoring against tracks alone cannot see that error."""
+        scoring against tracks alone cannot see that error. stale_s: per UAV, the staleness limit (s)
+        that replaces stale_after_s for it (None, or a UAV not in it: stale_after_s)."""
         t_ns = int(t_ns)
-        fresh = _fresh_positions(tracks, t_ns, self.stale_after_s)
+        if stale_s is not None:
+            for u, v in stale_s.items():
+                if not (np.isfinite(v) and v > 0):
+                    raise ValueError(f"stale_s[{u}] must be a finite limit > 0 s, got {v}")
+        fresh = _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s)
         self._trusted = set(fresh)
         truth = self._truth(fresh, _report_positions(reports, t_ns, self.base.dt_s))
         dt_ns = self.base.dt_s * 1e9
@@ -447,9 +456,10 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
         return self.online
 
     observes_reports = True  # the loop may pass the tick's position reports to observe
+    observes_staleness = True  # observe takes stale_s, per-UAV staleness limits (covert.failsafe's rate-aware ones)
 
-    def observe(self, t_ns: int, tracks, reports=None) -> None:
-        self._learner().observe(t_ns, tracks, reports)
+    def observe(self, t_ns: int, tracks, reports=None, stale_s: dict[int, float] | None = None) -> None:
+        self._learner().observe(t_ns, tracks, reports, stale_s=stale_s)
 
     def allocate(self, forecast, nodes: Nodes) -> PowerPlan:
         ol = self._learner()

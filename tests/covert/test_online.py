@@ -73,6 +73,28 @@ def test_plans_from_untrusted_tracks_are_not_learned_from():
     assert len(ol.pending) == 1
 
 
+def test_a_per_uav_staleness_limit_overrides_stale_after_s():
+    """stale_s: a UAV whose telemetry comes at 2.7 Hz is fresh 0.6 s after its last update under its
+    own limit (1.0 s), while the other UAV, not in stale_s, keeps stale_after_s (0.5 s); the
+    allocator passes the limits through. A bad limit is refused."""
+    last = T0_NS - 6 * 10**8  # both tracks last updated 0.6 s ago
+    ts = TrackSet(T0_NS, tuple(Track(i + 1, T0_NS, np.array([50.0 * i, 0, 100]), np.zeros(3), np.eye(6), 5.0,
+                                     "confirmed", last) for i in range(2)))
+    ol = OnlineMargin(Margin.linear(H, DT))
+    ol.observe(T0_NS, ts)
+    assert ol._trusted == set()  # 0.6 s > 0.5 s: both stale
+    ol.observe(T0_NS, ts, stale_s={1: 1.0})
+    assert ol._trusted == {1}
+    ol.observe(T0_NS, ts, stale_s={1: 1.0, 2: 0.3})
+    assert ol._trusted == {1}
+    al = OnlineAdaptiveAllocator(Margin.linear(H, DT))
+    assert al.observes_staleness
+    al.observe(T0_NS, ts, None, stale_s={1: 1.0, 2: 1.0})
+    assert al.online._trusted == {1, 2}
+    with pytest.raises(ValueError, match="stale_s"):
+        ol.observe(T0_NS, ts, stale_s={1: 0.0})
+
+
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="target"):
         OnlineMargin(Margin.linear(), target=1.5)
