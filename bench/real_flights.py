@@ -43,7 +43,13 @@ one site on one clock (vehicle 1 from the first log, 2 from the second), written
 GLOBAL_POSITION_INT frames (velocity as logged, or unknown) and run the same way: L = 2 while both
 logs last, then 1. It is no longer than the longer log: nothing honest makes these recordings longer.
 
-(About 410 lines: the DataFlash reader and the fetcher live here so that the bench is one file.)
+`--ceilings` adds a table of two hindsight references for the CU default's used power on the same
+plans (`score_ceilings`: reach balls at the true position and the flight's own top speed, and a
+per-step 99 % cylinder around the served forecast fitted on the flight itself). They use the
+logged future, so they are not allocators: they say how much power a margin of their kind could
+give on that flight at all.
+
+(About 530 lines: the DataFlash reader, the fetcher and the references live here so that the bench is one file.)
 
 k (the lead span scored) is half the shortest vehicle's log, at most 10 s (the forecast horizon).
 """
@@ -314,6 +320,84 @@ def score_plans(run: dict, k: int) -> dict:
     return {"n": len(det), "pdet": r, "frac": float(np.mean(frac)) if frac else float("nan")}
 
 
+def top_speed_m_s(truth, uav: int, over_s: float = 1.0) -> tuple[float, float, float]:
+    """A logged vehicle's top horizontal, vertical and 3D speed: the largest displacement over any
+    `over_s` of its log (0.1 s grid, linear between fixes) / over_s (m/s)."""
+    ts = truth[uav][0]
+    t = np.arange(ts[0], ts[-1] - over_s, DT)
+    if len(t) == 0:
+        return 0.0, 0.0, 0.0
+    d = truth_at(truth, uav, t + over_s) - truth_at(truth, uav, t)
+    return (float(np.nanmax(np.hypot(d[:, 0], d[:, 1]))) / over_s, float(np.nanmax(np.abs(d[:, 2]))) / over_s,
+            float(np.nanmax(np.linalg.norm(d, axis=-1))) / over_s)
+
+
+def score_ceilings(run: dict, k: int, q: float = 0.99) -> dict:
+    """Two hindsight references for the plans' used power over their first k s, on the ticks
+    score_plans scores (both use what no CU knows when it plans, so they bound from above what a
+    margin of their kind can give here; neither is an allocator):
+    - reach: each vehicle's true position at the plan's time and its own top speed over the whole log
+      (`top_speed_m_s`), i.e. the ball every UAV is known to stay in: the most any allocator that
+      knows only where a vehicle is and how fast it can go may use (P_det 0 by construction);
+    - cylinder: the served forecast widened, per step, by the q-quantile of this log's own
+      horizontal and vertical errors at that step, times the q-quantile over plans of the factor
+      that keeps every vehicle inside at every step (so q of the plans contain their vehicles),
+      and bounded by the same reach balls (covert.adaptive.worst_case_distance_m): the best one
+      shared per-step margin around this forecast does, at about P_det <= 1 - q."""
+    from covert.adaptive import worst_case_distance_m
+    from covert.detection import detected_run, pdet, power_fraction
+    from covert.power import power_from_distance_w, safe_power_w
+    H = int(round(k / DT))
+    steps = np.arange(1, H + 1) * DT
+    uavs = sorted(run["truth"])
+    vmax = np.array([top_speed_m_s(run["truth"], u) for u in uavs])  # (L, 3): horizontal, vertical, 3D
+    w = run["nodes"]
+    rows = []
+    for t, d in run["ticks"]:
+        pw, fc = d.get("/power"), d.get("/forecast")
+        if not pw or pw.get("power_w") is None or np.asarray(pw["power_w"]).shape[1] < H:
+            continue
+        truth = np.stack([truth_at(run["truth"], u, t + steps) for u in uavs])  # (L, H, 3)
+        p0 = np.stack([truth_at(run["truth"], u, np.array([t]))[0] for u in uavs])
+        if np.isnan(truth).any() or np.isnan(p0).any():
+            continue
+        pred = None
+        if fc and fc.get("uav") and set(int(u) for u in fc["uav"]) >= set(uavs):
+            P = np.asarray(fc["p_enu_m"], float).reshape(len(fc["uav"]), -1, 3)
+            if P.shape[1] >= H:
+                at = {int(u): i for i, u in enumerate(fc["uav"])}
+                pred = np.stack([P[at[u], :H] for u in uavs])
+        rows.append((truth, p0, pred))
+    if not rows:
+        return {"n": 0}
+    true_w = [safe_power_w(w, tr) for tr, _, _ in rows]
+    out = {"n": len(rows)}
+    rr = []
+    for (tr, p0, _), tw in zip(rows, true_w):
+        dist = np.linalg.norm(w[:, None] - p0[None], axis=-1)  # (N, L)
+        dh = np.maximum(dist[:, :, None] - vmax[None, :, 2, None] * steps, 0.0).min(axis=1)
+        tx = power_from_distance_w(dh)
+        rr.append((bool(detected_run(tw, tx, DT, 0.1)), float(power_fraction(tx, tw).mean())))
+    out["reach"] = (pdet([a for a, _ in rr]), float(np.mean([b for _, b in rr])))
+    fc_rows = [(i, tr, pred) for i, (tr, _, pred) in enumerate(rows) if pred is not None]
+    if fc_rows:
+        e = np.stack([pred - tr for _, tr, pred in fc_rows])  # (B, L, H, 3)
+        eh, ez = np.hypot(e[..., 0], e[..., 1]), np.abs(e[..., 2])
+        qh = np.maximum(np.quantile(eh.reshape(-1, H), q, axis=0), 0.01)
+        qz = np.maximum(np.quantile(ez.reshape(-1, H), q, axis=0), 0.01)
+        alpha = float(np.quantile(np.maximum(eh / qh, ez / qz).max(axis=(1, 2)), q))
+        cr = []
+        for i, _, pred in fc_rows:
+            dwc = worst_case_distance_m(w, pred, alpha * qh, alpha * qz, float(vmax[:, 0].max()),
+                                        float(vmax[:, 1].max()), DT)
+            tx = power_from_distance_w(dwc)
+            cr.append((bool(detected_run(true_w[i], tx, DT, 0.1)), float(power_fraction(tx, true_w[i]).mean())))
+        out["cylinder"] = (pdet([a for a, _ in cr]), float(np.mean([b for _, b in cr])))
+        out["radius_k_m"] = float(alpha * qh[-1])
+    out["vmax"] = float(vmax[:, 2].max())
+    return out
+
+
 def pair_tlog(logs, out: Path, gap_m: float = 80.0) -> Path:
     """The two logs' GPS tracks as vehicles 1 and 2 at one site (see the module docstring); each log
     a ULog or a tlog (its first vehicle's positions, on the clock the CU would use)."""
@@ -367,6 +451,8 @@ def main() -> int:
     ap.add_argument("--keep", default=None, help="keep the CU logs in this folder")
     ap.add_argument("--default-flags", default="", metavar="FLAGS",
                     help="extra flags for the CU-default run, e.g. '--margin linear' (default none)")
+    ap.add_argument("--ceilings", action="store_true",
+                    help="also print the hindsight references for the CU default's used power (score_ceilings)")
     ap.add_argument("--allocators", default="fixed,adaptive,default",
                     help="which allocator runs (of fixed, adaptive, default; the first given also scores the forecasts)")
     args = ap.parse_args()
@@ -407,6 +493,7 @@ def main() -> int:
           f"| P_det CU default | used power | P_det default, --expect-uavs L (L > 1) | used power | fail-safe ticks (last run) |")
     print("|" + "---|" * 19)
     leads = []
+    ceilings = []
     default_is = set()
     for name, src in cases:
         for sig in [float(x) for x in args.radar_sigma.split(",")]:
@@ -442,6 +529,8 @@ def main() -> int:
                     return "(L = 1) | " if a == "expect" and "default" in sc else "not run | "
                 cell = "n/a" if r["pdet"] is None else f"{r['pdet'].p:.3f} [{r['pdet'].lo:.3f}, {r['pdet'].hi:.3f}] ({r['n']})"
                 return f"{cell} | {r['frac']:.2f}"
+            if args.ceilings and "default" in sc:
+                ceilings.append((name, sig, k, sc["default"], score_ceilings(runs["default"], k)))
             triv = min(e["hold"], e["cv"])
             ratio = f"{e['served'] / triv:.2f}" if triv >= 0.05 else "n/a (< 0.05 m²)"
             print(f"| {name} | {sig:g} m | {span:.1f} s | {moving:.0f} s | {n_uav} | {k} s | {len(f['eps']['served'])} | "
@@ -449,6 +538,19 @@ def main() -> int:
                   f"{_p('adaptive')} | {_p('default')} | {_p('expect')} | {fs} |", flush=True)
     print(f"\nCU default allocator in these runs: {', '.join(sorted(default_is))}"
           + (f" (with {args.default_flags})" if args.default_flags else ""))
+    if ceilings:
+        print("\nHindsight references for the used power (score_ceilings; they use the logged future, so no CU can "
+              "reach them; over the same plans' first k s):\n")
+        print("| log | radar σ | k | top speed (3D, 1 s) | CU default: P_det, used power | reach balls at the true "
+              "position and own top speed: P_det, used power | per-step 99 % cylinder around the served forecast: "
+              "P_det, used power | its radius at k |")
+        print("|" + "---|" * 8)
+        for name, sig, k, d, c in ceilings:
+            def _c(x):
+                return "n/a" if x is None else f"{x[0].p:.3f} [{x[0].lo:.3f}, {x[0].hi:.3f}], {x[1]:.2f}"
+            dp = "n/a" if d["pdet"] is None else f"{d['pdet'].p:.3f}, {d['frac']:.2f}"
+            print(f"| {name} | {sig:g} m | {k} s | {c.get('vmax', float('nan')):.1f} m/s | {dp} | {_c(c.get('reach'))} | "
+                  f"{_c(c.get('cylinder'))} | {c.get('radius_k_m', float('nan')):.0f} m |")
     print("\nε per lead (3D m²; n: forecasts scored at that lead, every tick whose Δt = 1..k_max s lie inside the log)")
     for name, sig, eps, k_max in leads:
         cells = "  ".join(f"Δt={j + 1}s served {eps['served'][:, j].mean():.2f} hold {eps['hold'][:, j].mean():.2f} "
