@@ -373,7 +373,7 @@ def score_ceilings(run: dict, k: int, q: float = 0.99) -> dict:
     true_w = [safe_power_w(w, tr) for tr, _, _ in rows]
     out = {"n": len(rows)}
     rr = []
-    for (tr, p0, _), tw in zip(rows, true_w):
+    for (_, p0, _), tw in zip(rows, true_w):
         dist = np.linalg.norm(w[:, None] - p0[None], axis=-1)  # (N, L)
         dh = np.maximum(dist[:, :, None] - vmax[None, :, 2, None] * steps, 0.0).min(axis=1)
         tx = power_from_distance_w(dh)
