@@ -300,3 +300,199 @@ def test_the_cu_drops_a_margin_files_swarm_kinematics_unless_told(tmp_path, caps
     assert "kinematic bound" in capsys.readouterr().err
     assert np.all(plans[False] <= true_w + 1e-12)  # dropped: never louder than the hovering UAV allows
     assert np.any(plans[True][0] > true_w[0])  # kept: the node below the hovering UAV is told too much
+
+
+# --- rate-aware freshness: a slow stream is not a lost stream -------------------------------------
+
+def slow_heard(T: int, L: int, seed: int, mean_ticks: float = 3.7, sigma: float = 0.35):
+    """(T, L) bool: each UAV reports on its own jittered schedule, about 2.7 Hz (a ground-station
+    tlog's rate) at 10 Hz ticks: gaps of mean_ticks x lognormal(0, sigma) ticks."""
+    rng = np.random.default_rng(seed)
+    m = np.zeros((T, L), bool)
+    for k in range(L):
+        i = int(rng.integers(0, 4))
+        while i < T:
+            m[i, k] = True
+            i += max(1, int(round(mean_ticks * rng.lognormal(0.0, sigma))))
+    return m
+
+
+def _feed(fs, uav_times, t_end_ns, status="confirmed", node=None):
+    """Tick fs at 10 Hz up to t_end_ns; uav_times: {uav: report times (ns)}; each UAV's track says
+    its last report (as the tracker does), coasting 0.25 s after it. Returns the last tick's stats."""
+    node = Nodes((1,), np.array([[5000.0, 0.0, 0.0]])) if node is None else node
+    for t in range(T0_NS, t_end_ns + 1, 10**8):
+        trs = []
+        for u, times in sorted(uav_times.items()):
+            past = [x for x in times if x <= t]
+            if past:
+                st = "coasting" if (t - past[-1]) * 1e-9 > 0.25 else status
+                trs.append(_track(u, (0, 0, 100), v=(5, 0, 0), t_ns=t, status=st, last=past[-1]))
+        fs.allocate_tick(t, TrackSet(t, tuple(trs)), None, node)
+    return fs.tick_stats
+
+
+def test_a_slow_stream_is_fresh_between_reports_and_its_stall_is_still_caught():
+    """Four UAVs at about 2.7 Hz with jitter (slow_heard), telemetry stopping at 20 s for 10 s.
+    With fixed limits (gap_factor None, as before) most ticks are in reach mode although nothing is
+    lost; with each UAV's own rate almost none are, none is blind before the stall, and the stall
+    is still caught: every UAV a ball within its rate limit of its last report, blind within its
+    blind limit, no plan issued then detected against the true paths."""
+    truth_p, truth_v = swarm_truth(2_000_456, 32.0)
+    T = truth_p.shape[0] - H
+    heard = slow_heard(T, 4, seed=11)
+    heard[200:300] = False  # the stall: 20 s to 30 s
+    last_report = max(np.flatnonzero(heard[:200, k]).max() for k in range(4)) * DT
+    runs = {gf: run_stream(truth_p, truth_v, FailSafeAllocator(FixedLambdaAllocator(0.5), expect_uavs=4,
+                                                               gap_factor=gf), heard)
+            for gf in (None, 1.5)}
+    before = {gf: [r[4]["mode"] for r in out if 5.0 <= r[0] < 20.0] for gf, out in runs.items()}
+    assert before[None].count("reach") > 0.4 * len(before[None])  # fixed limits: a third+ of ticks
+    assert before[1.5].count("reach") < 0.05 * len(before[1.5])
+    assert "blind" not in before[1.5]
+    out = runs[1.5]
+    st = next(r[4] for r in out if r[0] >= 19.95)
+    assert all(0.3 <= v <= 0.8 for v in st["interval_s"].values()), st["interval_s"]
+    limits = st["stale_limit_s"]
+    assert all(0.5 <= v <= 1.2 for v in limits.values()), limits
+    all_reach = [r[0] for r in out if r[0] >= 20.0 and r[4]["mode"] == "reach" and not r[4]["unheard"] == []
+                 and len(r[4]["unheard"]) == r[4]["known"]]
+    blind = [r for r in out if r[4]["mode"] == "blind"]
+    assert all_reach and min(all_reach) <= last_report + max(limits.values()) + 0.15
+    assert blind and blind[0][0] <= last_report + max(limits.values()) + 0.5 + 0.15
+    assert all(b[0] < 30.5 for b in blind)  # heard again: not blind
+    during = [r for r in out if 20.0 <= r[0] < 30.0 and (r[4]["mode"] == "blind" or r[0] in all_reach)]
+    assert len(during) > 80 and not any(r[2] for r in during), [r[0] for r in during if r[2]]
+    assert all(np.all(r[1].power_w == 0.0) for r in blind)
+
+
+def test_rate_limits_are_per_uav_robust_and_capped():
+    """UAV 1 reports at 1 Hz, UAV 2 at 10 Hz, UAV 3 at 0.2 Hz, UAV 4 at 1 Hz with one 15 s gap in its
+    history. Each UAV's limit is its own: 1's slow rate never makes 2 fresh; a stall is not normal
+    (one long gap of 20 does not stretch the limit); and no rate stretches it past max_stale_s."""
+    s = 10**9
+    times = {1: [T0_NS + k * s for k in range(31)],
+             2: [T0_NS + k * s // 10 for k in range(301)],
+             3: [T0_NS + k * 5 * s for k in range(7)],
+             4: [T0_NS + k * s for k in range(10)] + [T0_NS + (24 + k) * s for k in range(7)]}
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5), blind_after_s=60.0)
+    st = _feed(fs, times, T0_NS + 30 * s)
+    assert fs.interval_s(1) == pytest.approx(1.0) and fs.rate_limit_s(1) == pytest.approx(1.5)
+    assert fs.interval_s(2) == pytest.approx(0.1) and fs.stale_limit_s(2) == 0.5  # stale_after_s floor
+    assert fs.rate_limit_s(3) == fs.max_stale_s == 2.0  # 0.2 Hz: capped, not "normal"
+    assert fs.interval_s(4) == pytest.approx(1.0)  # the 15 s gap is among the ignored longest
+    assert st["stale_limit_s"]["2"] == 0.5 and st["interval_s"]["3"] == pytest.approx(5.0)
+    # 0.6 s after their last reports (UAV 2 coasting): 1 and 4 are fresh (rate limit 1.5 s), 2 is not
+    t = T0_NS + 30 * s + 6 * 10**8
+    trs = tuple(_track(u, (0, 0, 100), t_ns=t, status="coasting", last=T0_NS + 30 * s) for u in (1, 2, 4))
+    fs.allocate_tick(t, TrackSet(t, trs), None, Nodes((1,), np.array([[5000.0, 0.0, 0.0]])))
+    assert 2 in fs.tick_stats["unheard"] and 1 not in fs.tick_stats["unheard"] and 4 not in fs.tick_stats["unheard"]
+    assert fs.tick_stats["stale_limit_s"]["2"] == pytest.approx(0.15)  # coasting: its rate limit R
+    # UAV 3 at 2.5 s after its last report (its next would be at 5 s): stale, capped at 2 s
+    t3 = T0_NS + 32 * s + 5 * 10**8
+    fs.allocate_tick(t3, TrackSet(t3, (_track(3, (0, 0, 100), t_ns=t3, status="coasting", last=T0_NS + 30 * s),)),
+                     None, Nodes((1,), np.array([[5000.0, 0.0, 0.0]])))
+    assert 3 in fs.tick_stats["unheard"]
+
+
+def test_without_a_rate_history_the_fixed_limits_hold():
+    """A UAV with fewer than rate_min_intervals intervals: coasting is stale, and so is a track older
+    than stale_after_s (fail safe: a new UAV is not given a slow stream's patience). With the same
+    1 Hz schedule and enough history the same track is fresh."""
+    s = 10**9
+    node = Nodes((1,), np.array([[5000.0, 0.0, 0.0]]))
+    for n_reports, fresh in ((4, False), (7, True)):  # 3 intervals < 5; 6 intervals >= 5
+        fs = FailSafeAllocator(FixedLambdaAllocator(0.5), blind_after_s=60.0)
+        _feed(fs, {5: [T0_NS + k * s for k in range(n_reports)]}, T0_NS + (n_reports - 1) * s)
+        last = T0_NS + (n_reports - 1) * s
+        # age 0.3 s: coasting is stale without a history; 0.7 s > stale_after_s: stale either way
+        for age, status, want in ((0.3, "coasting", fresh), (0.3, "confirmed", True),
+                                  (0.7, "coasting", fresh), (0.7, "confirmed", fresh)):
+            t = last + int(age * 1e9)
+            fs.allocate_tick(t, TrackSet(t, (_track(5, (0, 0, 100), t_ns=t, status=status, last=last),)), None, node)
+            assert (fs.tick_stats["unheard"] == []) == want, (n_reports, age, status, fs.tick_stats)
+    fs = FailSafeAllocator(FixedLambdaAllocator(0.5), gap_factor=None, blind_after_s=60.0)
+    _feed(fs, {5: [T0_NS + k * s for k in range(30)]}, T0_NS + 29 * s)
+    assert fs.rate_limit_s(5) is None and fs.stale_limit_s(5) == 0.5  # off: the fixed limits
+
+
+def test_a_coasting_track_is_trusted_only_if_confirmed_at_its_last_report():
+    """Fresh at its own rate is not trusted at start-up: a UAV whose last report left its track
+    tentative (velocity not known yet) is a ball between reports too, not its forecast."""
+    s = 10**9
+    node = Nodes((1,), np.array([[5000.0, 0.0, 0.0]]))
+    for status, reach in (("tentative", [6]), ("confirmed", [])):
+        fs = FailSafeAllocator(FixedLambdaAllocator(0.5), blind_after_s=60.0)
+        _feed(fs, {6: [T0_NS + k * s for k in range(8)]}, T0_NS + 7 * s + 2 * 10**8, status=status)
+        from predict.types import Forecast
+        t = T0_NS + 7 * s + 6 * 10**8
+        fc = Forecast(t, "ct", DT, (6,), np.full((1, H, 3), 100.0))
+        fs.allocate_tick(t, TrackSet(t, (_track(6, (0, 0, 100), t_ns=t, status="coasting", last=T0_NS + 7 * s),)),
+                         fc, node)
+        assert fs.tick_stats["unheard"] == [] and fs.tick_stats["reach"] == reach, fs.tick_stats
+
+
+def test_blind_is_measured_from_each_uavs_last_report_against_its_own_limit():
+    """A 1 Hz UAV that stops: blind once B = L + 0.5 s = 2.0 s pass after its last report (not 1 s);
+    a 10 Hz UAV that stops: 1 s after its last report, as blind_after_s says."""
+    s = 10**9
+    for period_ns, blind_after in ((s, 2.0), (s // 10, 1.0)):
+        fs = FailSafeAllocator(FixedLambdaAllocator(0.5))
+        times = [T0_NS + k * period_ns for k in range(int(20 * s // period_ns) + 1)]
+        last = times[-1]
+        node = Nodes((1,), np.array([[5000.0, 0.0, 0.0]]))
+        _feed(fs, {1: times}, last)
+        assert fs.blind_limit_s(1) == pytest.approx(blind_after)
+        modes = {}
+        for k in range(1, 31):
+            t = last + k * 10**8
+            st = "coasting" if k > 2 else "confirmed"
+            fs.allocate_tick(t, TrackSet(t, (_track(1, (0, 0, 100), t_ns=t, status=st, last=last),)), None, node)
+            modes[round(k * 0.1, 1)] = fs.tick_stats["mode"]
+        first_blind = min(k for k, m in modes.items() if m == "blind")
+        assert first_blind == pytest.approx(blind_after + 0.1), modes
+
+
+def test_the_per_uav_limits_reach_an_inner_learner_that_judges_freshness():
+    """covert.online's learner is given the same per-UAV limits (stale_s) and so learns from a 1 Hz
+    UAV's plans between its reports; an inner allocator without `observes_staleness` is called as
+    before (no stale_s)."""
+    from covert.online import OnlineAdaptiveAllocator
+
+    s = 10**9
+    node = Nodes((1,), np.array([[5000.0, 0.0, 0.0]]))
+
+    class Plain(FixedLambdaAllocator):
+        def __init__(self):
+            super().__init__(0.5)
+            self.seen = []
+
+        def observe(self, t_ns, tracks):  # would raise TypeError if given stale_s
+            self.seen.append(t_ns)
+
+    trusted = {}
+    for gf in (None, 1.5):
+        inner = OnlineAdaptiveAllocator(Margin.linear())
+        assert inner.observes_staleness
+        fs = FailSafeAllocator(inner, blind_after_s=60.0, gap_factor=gf)
+        times = [T0_NS + k * s for k in range(11)]
+        for t in range(T0_NS, T0_NS + 10 * s + 1, 10**8):
+            last = max(x for x in times if x <= t)
+            tr = TrackSet(t, (_track(1, (0, 0, 100), t_ns=t, status="confirmed", last=last),))
+            tick_allocator(fs, t, tr, None, node)
+        t = T0_NS + 10 * s + 8 * 10**8  # 0.8 s after the last report: fresh at 1 Hz (R = 1.5 s)
+        tick_allocator(fs, t, TrackSet(t, (_track(1, (0, 0, 100), t_ns=t, last=T0_NS + 10 * s),)), None, node)
+        trusted[gf] = set(inner._learner()._trusted)
+    assert trusted == {None: set(), 1.5: {1}}
+    plain = Plain()
+    fs = FailSafeAllocator(plain)
+    tick_allocator(fs, T0_NS, TrackSet(T0_NS, (_track(1, (0, 0, 100)),)), None, node)
+    assert plain.seen == [T0_NS]
+
+
+def test_the_rate_parameters_are_checked_by_name():
+    for kw, word in (({"gap_factor": 0.5}, "gap_factor"), ({"gap_quantile": 0.0}, "gap_quantile"),
+                     ({"rate_min_intervals": 1}, "rate_min_intervals"),
+                     ({"rate_min_intervals": 30}, "rate_min_intervals"), ({"max_stale_s": 0.1}, "max_stale_s")):
+        with pytest.raises(ValueError, match=word):
+            FailSafeAllocator(FixedLambdaAllocator(), **kw)
