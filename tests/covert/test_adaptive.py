@@ -7,6 +7,7 @@ import jsonschema
 import numpy as np
 import pytest
 
+from covert import adaptive
 from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, worst_case_distance_m
 from covert.calibration import Calibrator, allowed_detections, calibrate, choose_alpha, run_scores
 from covert.detection import detected, detected_run, pdet, power_fraction
@@ -191,3 +192,143 @@ def test_calibrated_margins_hold_target_on_held_out_runs_with_more_power(runs):
     hat = safe_power_w(nt, pt)
     lam_safe = [lam for lam in np.arange(0.05, 1.0, 0.05) if pdet(detected_run(true_w, lam * hat, grid_s=0.1)).p <= r.p]
     assert frac > 0.5 and frac > 1.5 * max(lam_safe)  # fixed λ as safe as it keeps far less power
+
+
+# --- pruning: the same nearest worst case from fewer (node, UAV) pairs --------------------------
+
+PRUNE_OPTIONS = {
+    "cylinders": {},
+    "reach": {"v_max_m_s": 20.0},
+    "reach 3D": {"v_max_m_s": 30.0, "vz_max_m_s": 30.0},
+    "kinematic grow": {"v_max_m_s": 20.0, "vz_max_m_s": 2.0, "turn_rad_s": 0.6, "heading_rad": 0.1},
+    "kinematic rotate": {"v_max_m_s": 20.0, "turn_rad_s": 0.6, "heading_rad": 0.2, "heading_mode": "rotate"},
+}
+
+
+def swarm_scene(rng, B, N, L, H, area=500.0, spread=None, offset=0.0):
+    """Uniform ground nodes over the area; UAVs at 50-120 m flying near-straight at up to 20 m/s,
+    starting uniform over the area (or within `spread` m of its centre); everything shifted by offset."""
+    nodes = np.concatenate([rng.uniform(0, area, (B, N, 2)), rng.uniform(0, 3, (B, N, 1))], -1)
+    xy0 = (rng.uniform(0, area, (B, L, 1, 2)) if spread is None
+           else area / 2 + rng.uniform(-spread, spread, (B, L, 1, 2)))
+    start = np.concatenate([xy0, rng.uniform(50, 120, (B, L, 1, 1))], -1)
+    heading = rng.uniform(-np.pi, np.pi, (B, L, 1)) + np.cumsum(rng.uniform(-0.05, 0.05, (B, L, H)), -1)
+    speed = rng.uniform(0, 20, (B, L, 1)) * 0.1
+    step = np.stack([speed * np.cos(heading), speed * np.sin(heading), rng.normal(0, 0.1, (B, L, H))], -1)
+    return nodes + offset, start + np.cumsum(step, 2) + offset
+
+
+def radii(rng, kind, B, L, H):
+    shape = {"shared": (H,), "per UAV": (L, H), "per run": (B, L, H)}[kind]
+    grow = np.linspace(1, 30, H)
+    return (rng.uniform(0.5, 1.5, shape) * grow, rng.uniform(0.5, 1.5, shape) * np.linspace(2, 8, H))
+
+
+class Counting:
+    """Wraps a covert.adaptive function (the real one runs) and counts its calls and rows."""
+
+    def __init__(self, fn):
+        self.fn, self.calls, self.rows = fn, 0, 0
+
+    def __call__(self, *a, **kw):
+        self.calls += 1
+        self.rows += len(a[0])
+        return self.fn(*a, **kw)
+
+
+@pytest.mark.parametrize("option", list(PRUNE_OPTIONS))
+@pytest.mark.parametrize("kind", ["shared", "per UAV", "per run"])
+def test_pruned_nearest_is_the_dense_one_bit_for_bit(rng, option, kind):
+    """Random swarms over the area, every bound and radius shape, batched and single: the pruned path
+    gives exactly the dense path's distances (and the default, which prunes at this size, too)."""
+    opts = PRUNE_OPTIONS[option]
+    for B, N, L, H in ((3, 120, 12, 37), (1, 300, 24, 100), (2, 1, 9, 25), (2, 40, 2, 1)):
+        nodes, uav = swarm_scene(rng, B, N, L, H)
+        rh, rz = radii(rng, kind, B, L, H)
+        dense = worst_case_distance_m(nodes, uav, rh, rz, prune=False, **opts)
+        np.testing.assert_array_equal(worst_case_distance_m(nodes, uav, rh, rz, prune=True, **opts), dense)
+        np.testing.assert_array_equal(worst_case_distance_m(nodes, uav, rh, rz, **opts), dense)
+        if kind != "per run":  # one run, (N, 3) and (L, H, 3)
+            one = worst_case_distance_m(nodes[0], uav[0], rh, rz, prune=True, **opts)
+            np.testing.assert_array_equal(one, dense[0])
+
+
+@pytest.mark.parametrize("layout,most,none", [
+    ("spread", True, False),  # the CU's geometry: most pairs skipped
+    ("wide area", True, False),  # UAVs over 5 km, nodes in 500 m
+    ("far away", True, False),  # every UAV 5 km off
+    ("one spot", False, True),  # every UAV in one place: nothing to skip
+])
+@pytest.mark.parametrize("option", ["cylinders", "reach 3D", "kinematic rotate"])
+def test_pruning_skips_most_pairs_or_none_and_stays_exact(rng, monkeypatch, layout, most, none, option):
+    B, N, L, H = 1, 400, 48, 100
+    nodes, uav = swarm_scene(rng, B, N, L, H)
+    if layout == "wide area":
+        uav[..., :2] = uav[..., :2] * 10 - 2250
+    elif layout == "far away":
+        uav[..., 0] += 5000
+    elif layout == "one spot":
+        uav[:] = uav[:, :1]  # every UAV on the first one's path
+    rh, rz = radii(rng, "shared", B, L, H)
+    opts = PRUNE_OPTIONS[option]
+    pairs, dense = Counting(adaptive._pair_d2), Counting(adaptive._nearest_dense)
+    monkeypatch.setattr(adaptive, "_pair_d2", pairs)
+    monkeypatch.setattr(adaptive, "_nearest_dense", dense)
+    got = worst_case_distance_m(nodes, uav, rh, rz, prune=True, **opts)
+    C = -(-H // adaptive.PRUNE_CHUNK_STEPS)
+    share = pairs.rows / (N * L * C)  # (node, UAV, chunk) triplets computed exactly, candidates included
+    if most:
+        assert share < 0.15 and dense.calls == 0
+    if none:  # every pair ties: the nodes go to the dense path
+        assert dense.calls >= 1
+    monkeypatch.undo()
+    np.testing.assert_array_equal(got, worst_case_distance_m(nodes, uav, rh, rz, prune=False, **opts))
+
+
+def test_chunk_bound_is_below_every_exact_distance_of_its_chunk(rng):
+    """The float32 lower bound never exceeds the exact squared distance at any step of its chunk,
+    also far from the origin (ENU 100 km off) and with UAVs passing right over nodes."""
+    for offset in (0.0, 1e5):
+        nodes, uav = swarm_scene(rng, 1, 200, 16, 40, offset=offset)
+        uav[0, :4, :, :2] = nodes[0, :4, None, :2]  # hovering-over cases: zero horizontal distance
+        rh, rz = radii(rng, "per UAV", 1, 16, 40)
+        gh, gz = adaptive.reach_m(40, 0.1, 20.0, 5.0)
+        rh2, rz2 = rh[:, :1] + gh, rz[:, :1] + gz
+        d2 = adaptive._nearest_dense(nodes, uav, rh[None], rz[None], rh2[None], rz2[None], None)  # min over UAVs
+        one = [slice(j, j + 1) for j in range(16)]
+        per_uav = np.stack([adaptive._nearest_dense(nodes, uav[:, j], rh[None, j], rz[None, j], rh2[None, j],
+                                                    rz2[None, j], None)[0] for j in one], -1)  # (N, H, L)
+        S = adaptive.PRUNE_CHUNK_STEPS
+        C = -(-40 // S)
+        idx = np.minimum(np.arange(C * S), 39).reshape(C, S)
+        f = np.stack([a[:, idx] for a in (uav[0, ..., 0], uav[0, ..., 1], uav[0, ..., 2], rh, rz, rh2, rz2)], 2)
+        lb = adaptive._ChunkBounds(f, uav[0, :, 0], nodes[0])(nodes[0])  # (N, C, L)
+        exact_min = per_uav[:, idx].min(axis=2)  # (N, C, L): each UAV's least exact distance over the chunk
+        assert np.all(lb <= exact_min) and np.all(per_uav.min(-1) == d2[0])
+        assert np.mean(lb > 0) > 0.5  # and it is a bound that bites
+
+
+def test_default_prunes_from_the_threshold_and_the_allocator_plan_is_unchanged(rng, monkeypatch):
+    """The CU's allocators go through the default: at L = 64, N = 1 000 the plan is the dense one's."""
+    nodes, uav = swarm_scene(rng, 1, 1000, 64, 100)
+    calls = Counting(adaptive._nearest_pruned)
+    monkeypatch.setattr(adaptive, "_nearest_pruned", calls)
+    m = Margin(0.1, np.linspace(5, 260, 100), np.linspace(3, 11, 100), v_max_m_s=30.0, vz_max_m_s=30.0)
+    fast = AdaptiveAllocator(m).transmit_w(uav, nodes)
+    assert calls.calls == 1
+    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", 10 ** 9)  # the dense path
+    np.testing.assert_array_equal(AdaptiveAllocator(m).transmit_w(uav, nodes), fast)
+    assert calls.calls == 1
+    small_nodes, small_uav = swarm_scene(rng, 1, 10, 4, 100)  # 40 pairs: below the default threshold
+    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", 100)
+    worst_case_distance_m(small_nodes[0], small_uav[0], 5.0, 3.0)
+    assert calls.calls == 1
+
+
+def test_pruned_path_refuses_what_the_dense_one_refuses(rng):
+    nodes, uav = swarm_scene(rng, 1, 50, 8, 10)
+    with pytest.raises(ValueError, match="rotate_rad"):
+        worst_case_distance_m(nodes, uav, 5.0, 3.0, 20.0, 0.0, 0.1, 0.6, 4.0, "rotate", prune=True)
+    with pytest.raises(ValueError, match="radii"):
+        worst_case_distance_m(nodes, uav, -1.0, 3.0, prune=True)
+    assert np.isinf(worst_case_distance_m(nodes, uav[:, :0], 5.0, 3.0, prune=True)).all()
