@@ -58,7 +58,7 @@ from covert.power import ETA, P_DET_W, P_MAX_W, check_power_params, power_from_d
 from covert.types import Nodes, PowerPlan, check_positions
 
 _BLOCK_ELEMS = 1 << 19
-PRUNE_MIN_PAIRS = 100  # nodes x UAVs from which worst_case_distance_m prunes by default
+PRUNE_MIN_PAIRS = 256  # nodes x UAVs from which worst_case_distance_m prunes by default (below, dense is faster)
 PRUNE_CHUNK_STEPS = 10  # steps per chunk of the pruning bounds
 BOUND_SLACK = 1e-5  # the bounds' distances are lowered by this times the scene's scale (float32 rounding)
 PRUNE_DENSE_SHARE = 0.3  # above this share of pairs left, a block of nodes is computed densely (cheaper)

@@ -311,6 +311,7 @@ def test_chunk_bound_is_below_every_exact_distance_of_its_chunk(rng):
 def test_default_prunes_from_the_threshold_and_the_allocator_plan_is_unchanged(rng, monkeypatch):
     """The CU's allocators go through the default: at L = 64, N = 1 000 the plan is the dense one's."""
     nodes, uav = swarm_scene(rng, 1, 1000, 64, 100)
+    default = adaptive.PRUNE_MIN_PAIRS
     calls = Counting(adaptive._nearest_pruned)
     monkeypatch.setattr(adaptive, "_nearest_pruned", calls)
     m = Margin(0.1, np.linspace(5, 260, 100), np.linspace(3, 11, 100), v_max_m_s=30.0, vz_max_m_s=30.0)
@@ -320,7 +321,8 @@ def test_default_prunes_from_the_threshold_and_the_allocator_plan_is_unchanged(r
     np.testing.assert_array_equal(AdaptiveAllocator(m).transmit_w(uav, nodes), fast)
     assert calls.calls == 1
     small_nodes, small_uav = swarm_scene(rng, 1, 10, 4, 100)  # 40 pairs: below the default threshold
-    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", 100)
+    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", default)
+    assert 40 < default <= 1000
     worst_case_distance_m(small_nodes[0], small_uav[0], 5.0, 3.0)
     assert calls.calls == 1
 
