@@ -334,3 +334,21 @@ def test_pruned_path_refuses_what_the_dense_one_refuses(rng):
     with pytest.raises(ValueError, match="radii"):
         worst_case_distance_m(nodes, uav, -1.0, 3.0, prune=True)
     assert np.isinf(worst_case_distance_m(nodes, uav[:, :0], 5.0, 3.0, prune=True)).all()
+
+
+def test_allocation_bench_runs_and_finds_the_same_plans(capsys):
+    """bench/allocation_scale.py at a small size: both paths, every allocator, identical plans."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "allocation_scale.py"
+    spec = importlib.util.spec_from_file_location("allocation_scale", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    before = adaptive.PRUNE_MIN_PAIRS
+    assert bench.main(["--sizes", "8x50", "--ticks", "2"]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| 8 × 50 |")]
+    assert len(rows) == 3 and all("| yes |" in r for r in rows)
+    assert adaptive.PRUNE_MIN_PAIRS == before  # put back
+    with pytest.raises(SystemExit, match="LxN"):
+        bench.main(["--sizes", "64"])
