@@ -2,7 +2,8 @@
 
 `FailSafeAllocator(inner).allocate_tick(t_ns, tracks, forecast, nodes) -> PowerPlan` is called
 every tick, also when there is no forecast. It remembers every UAV it has seen tracked: the last
-position heard (the track's estimate while the track is fresh), its time, its position spread
+position heard (the track's estimate while the track is fresh and not coasting: between a slow
+stream's reports the ball would grow from the last report, not from an extrapolation), its time, its position spread
 and the highest speed seen for it. A UAV whose track is no longer fresh (coasting, silent longer
 than `stale_after_s`, or deleted by the tracker) is still there, somewhere in a ball that grows at
 its top speed v = max(vmax_m_s, speed_margin · highest speed seen) from where it was last heard:
@@ -25,8 +26,9 @@ order statistic, so the 2 longest of 20 are ignored: one stall does not stretch 
 its rate limit R = min(max_stale_s, gap_factor · g). Its track is then stale once older than
 L = max(stale_after_s, R), and a track the tracker calls coasting (silent for its own fixed
 coast_after_s) stays fresh only while no older than R. Without that history (a new UAV) the
-rule is the fixed one: coasting or older than stale_after_s is stale. So a 10 Hz stream is judged
-exactly as before (R = 0.15 s at gap_factor 1.5), a 2.7 Hz one is fresh between its reports, and a
+rule is the fixed one: coasting or older than stale_after_s is stale. So a 10 Hz stream's tracks
+are judged as before (R = 0.15 s at gap_factor 1.5; only blind is now counted from the last report,
+not from the last fresh tick: about 0.2 s sooner), a 2.7 Hz one is fresh between its reports, and a
 stall is caught about one long gap and a half after the last report (at most max_stale_s). The
 limit is per UAV: one slow sender never makes another UAV fresh. A sender slow on purpose (a
 spoofer) only delays its own stall detection, to at most max_stale_s (2 s), and each interval
@@ -340,8 +342,8 @@ class FailSafeAllocator:
         quiet = {u: (t_ns - self.heard_ns.get(u, s.t_ns)) * 1e-9 for u, s in self.seen.items()}
         if all(q > self.blind_limit_s(u) for u, q in quiet.items()):
             u = min(quiet, key=quiet.get)
-            return "blind", (f"no fresh report of any UAV for {quiet[u]:.1f} s "
-                             f"(> {self.blind_limit_s(u):.3g} s for the latest heard, {u})")
+            return "blind", (f"no fresh report of any UAV for {quiet[u]:.2f} s "
+                             f"(> {self.blind_limit_s(u):.2f} s, the blind limit of the latest heard, {u})")
         return "normal", ""
 
     # --- limits -------------------------------------------------------------------------------
