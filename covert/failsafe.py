@@ -233,7 +233,9 @@ class FailSafeAllocator:
     def rate_limit_s(self, uav: int) -> float | None:
         """R = min(max_stale_s, gap_factor · interval_s): how old the UAV's coasting track may be
         and still be fresh; None without a rate history (or gap_factor None)."""
-        g = None if self.gap_factor is None else self.interval_s(uav)
+        if self.gap_factor is None:
+            return None
+        g = self.interval_s(uav)
         return None if g is None else min(self.max_stale_s, self.gap_factor * g)
 
     def stale_limit_s(self, uav: int) -> float:
@@ -337,11 +339,10 @@ class FailSafeAllocator:
         if tracks is None:
             return "blind", "no tracks this tick"
         if not self.seen:
-            quiet = (t_ns - self.last_fresh_ns) * 1e-9
-            return "blind", f"no UAV known, no fresh report for {quiet:.1f} s"
+            return "blind", f"no UAV known, no fresh report for {(t_ns - self.last_fresh_ns) * 1e-9:.1f} s"
         quiet = {u: (t_ns - self.heard_ns.get(u, s.t_ns)) * 1e-9 for u, s in self.seen.items()}
         if all(q > self.blind_limit_s(u) for u, q in quiet.items()):
-            u = min(quiet, key=quiet.get)
+            u = min(quiet, key=lambda k: quiet[k])
             return "blind", (f"no fresh report of any UAV for {quiet[u]:.2f} s "
                              f"(> {self.blind_limit_s(u):.2f} s, the blind limit of the latest heard, {u})")
         return "normal", ""
