@@ -62,6 +62,7 @@ PRUNE_MIN_PAIRS = 256  # nodes x UAVs from which worst_case_distance_m prunes by
 PRUNE_CHUNK_STEPS = 10  # steps per chunk of the pruning bounds
 BOUND_SLACK = 1e-5  # the bounds' distances are lowered by this times the scene's scale (float32 rounding)
 PRUNE_DENSE_SHARE = 0.3  # above this share of pairs left, a block of nodes is computed densely (cheaper)
+FLOAT32_SAFE_M = 1e12  # coordinates beyond this (m) are not pruned: the float32 bounds' squares would overflow
 PRUNE_BLOCK_ELEMS = 1 << 17  # (node, chunk, UAV) bounds per block: a block's few arrays stay in cache
 HEADING_MODES = ("grow", "rotate")
 
@@ -298,12 +299,17 @@ def _nearest_pruned(w, u, rh, rz, rh2, rz2, kin) -> np.ndarray:
     the pairs that can be a node's nearest: (N, H).
 
     The steps are cut into chunks of S (PRUNE_CHUNK_STEPS). Per (node, chunk, UAV), a lower bound on
-    the UAV's squared worst-case distance at every step of the chunk (`_lower_bound`); per (node,
+    the UAV's squared worst-case distance at every step of the chunk (`_ChunkBounds`); per (node,
     chunk), an upper bound on the nearest: the exact distance of the UAV with the least lower bound,
     its largest over the chunk. A UAV whose lower bound exceeds that is farther than this candidate
     at every step of the chunk, so it is nobody's nearest there and is skipped; the rest are computed
-    exactly (`_pair_d2`, in blocks of _BLOCK_ELEMS distances), so the minimum is the dense one's."""
+    exactly (`_pair_d2`, in blocks of _BLOCK_ELEMS distances), so the minimum is the dense one's.
+    A block of nodes with more than PRUNE_DENSE_SHARE of its pairs left (UAVs bunched in one spot)
+    is computed densely, and so is a scene beyond FLOAT32_SAFE_M (the bounds are float32)."""
     N, (L, H) = w.shape[0], u.shape[:2]
+    if not max(float(np.abs(w).max()), float(np.abs(u).max())) < FLOAT32_SAFE_M:
+        return _nearest_dense(w[None], u[None], rh[None], rz[None], None if rh2 is None else rh2[None],
+                              None if rz2 is None else rz2[None], kin)[0]
     S = int(PRUNE_CHUNK_STEPS)
     C = -(-H // S)
     idx = np.minimum(np.arange(C * S), H - 1).reshape(C, S)  # steps of each chunk, the last one repeated
@@ -355,9 +361,12 @@ class _ChunkBounds:
     the chunk's bounding box less the path's largest distance R from that centre and the chunk's
     largest r_h (triangle inequality), and its vertical distance to the box less the largest r_z;
     with the reach bound, also the grown step-1 cylinder's at the chunk's largest r_h, r_z (computed
-    as `_pair_d2` does, so never above it). The kinematic bound only adds to a distance, so leaving
-    it out keeps this a lower bound. The horizontal part is lowered by a billionth of the scene's
-    scale for rounding. f (L, C, 5 or 7, S) as `_pair_d2`'s, p1 (L, 3) the step-1 positions, w the nodes."""
+    as `_pair_d2` does). The kinematic bound only adds to a distance, so leaving it out keeps this a
+    lower bound. Computed in float32 (half the memory traffic of the costliest pass), every distance
+    lowered by BOUND_SLACK × the scene's scale (1 m + its largest coordinate and r_h), some 100 times
+    float32's rounding over these few operations, so it stays below the float64 distances
+    (tests/covert/test_adaptive.py). f (L, C, 5 or 7, S) as `_pair_d2`'s, p1 (L, 3) the step-1
+    positions, w the nodes."""
 
     def __init__(self, f, p1, w):
         lo, hi = f[:, :, :3].min(axis=3), f[:, :, :3].max(axis=3)  # (L, C, 3) the chunk's bounding box
@@ -366,15 +375,18 @@ class _ChunkBounds:
         top = f.max(axis=3)  # (L, C, F) the largest radii
         scale = 1.0 + max(float(np.abs(w).max()), float(np.abs(f[:, :, :3]).max())) + float(top[..., 3].max())
         slack = BOUND_SLACK * scale
-        f32 = np.float32
-        self.shrink = ((reach + top[..., 3]).T + slack).astype(f32)  # (C, L), as the bounds
-        self.cx, self.cy = ctr[..., 0].T.astype(f32), ctr[..., 1].T.astype(f32)
-        self.zlo, self.zhi = lo[..., 2].T.astype(f32), hi[..., 2].T.astype(f32)
-        self.rz = (top[..., 4].T + slack).astype(f32)
+
+        def less(r):  # what a distance is lowered by, (C, L) float32: a radius past float32's range stays past any distance
+            return np.minimum(r.T + slack, np.finfo(np.float32).max).astype(np.float32)
+
+        self.shrink = less(reach + top[..., 3])
+        self.cx, self.cy = ctr[..., 0].T.astype(np.float32), ctr[..., 1].T.astype(np.float32)
+        self.zlo, self.zhi = lo[..., 2].T.astype(np.float32), hi[..., 2].T.astype(np.float32)
+        self.rz = less(top[..., 4])
         self.reach = f.shape[2] > 5
-        self.p1 = p1.astype(f32)
+        self.p1 = p1.astype(np.float32)
         if self.reach:
-            self.rh2, self.rz2 = (top[..., 5].T + slack).astype(f32), (top[..., 6].T + slack).astype(f32)
+            self.rh2, self.rz2 = less(top[..., 5]), less(top[..., 6])
 
     def __call__(self, wb) -> np.ndarray:
         """(n, C, L) squared metres (float32) for nodes wb (n, 3) (in place: a few passes over one block)."""

@@ -327,6 +327,16 @@ def test_default_prunes_from_the_threshold_and_the_allocator_plan_is_unchanged(r
     assert calls.calls == 1
 
 
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("offset,r_h", [(3e11, 5.0), (1e13, 5.0), (0.0, 1e300), (0.0, np.inf)])
+def test_pruning_at_the_float32_edges_is_still_exact(rng, offset, r_h):
+    """Far-off ENU coordinates (past FLOAT32_SAFE_M: the dense path) and radii past float32's range
+    (nothing skipped on them): the same distances, no overflow warnings."""
+    nodes, uav = swarm_scene(rng, 1, 100, 8, 30, offset=offset)
+    got = worst_case_distance_m(nodes, uav, r_h, 3.0, 20.0, prune=True)
+    np.testing.assert_array_equal(got, worst_case_distance_m(nodes, uav, r_h, 3.0, 20.0, prune=False))
+
+
 def test_pruned_path_refuses_what_the_dense_one_refuses(rng):
     nodes, uav = swarm_scene(rng, 1, 50, 8, 10)
     with pytest.raises(ValueError, match="rotate_rad"):
