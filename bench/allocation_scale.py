@@ -2,10 +2,13 @@
 
     python bench/allocation_scale.py                      # (L, N) = 4x25, 8x200, 16x1000, 64x1000
     python bench/allocation_scale.py --sizes 64x1000 --ticks 40
+    python bench/allocation_scale.py --layout one-spot     # pruning's worst case: every UAV on one path
 
 Per (L UAVs, N nodes): the simulated swarm (link.swarm, Algorithm 1, 3D, 50-150 m altitude over
 the 500 m area), stepped 10 s before the first tick and one 10 Hz step per tick; constant-velocity
 forecasts over H = 100 steps; N ground nodes uniform over the area (covert.types.uniform_nodes_p).
+--layout one-spot forecasts every UAV on UAV 1's path (ties everywhere: nothing can be skipped, the
+pruned path falls back to the dense one after its bounds; its overhead is what that row shows).
 Each tick times `allocate` of
 
 - fixed: FixedLambdaAllocator at the CU's λ (no worst case: the reference cost of a plan),
@@ -87,7 +90,8 @@ def true_tracks(t_ns: int, p: np.ndarray, v: np.ndarray, age_s: float) -> TrackS
                                 for i in range(p.shape[0])))
 
 
-def bench_size(L: int, N: int, names, cfg: CUConfig, margin, ticks: int, seed: int) -> list[dict]:
+def bench_size(L: int, N: int, names, cfg: CUConfig, margin, ticks: int, seed: int,
+               layout: str = "swarm") -> list[dict]:
     H, dt = cfg.horizon_steps, cfg.dt_s
     sw = Swarm(SwarmConfig(n_uavs=L, dims=3), seed=seed)
     for _ in range(int(round(10.0 / dt))):
@@ -104,6 +108,8 @@ def bench_size(L: int, N: int, names, cfg: CUConfig, margin, ticks: int, seed: i
         for k in range(ticks + 2):  # two warm-up ticks, not counted
             sw.step()
             p = sw.p_m[:, None] + sw.v_m_s[:, None] * lead[None, :, None]  # (L, H, 3) cv forecast
+            if layout == "one-spot":
+                p = np.repeat(p[:1], L, axis=0)
             t_ns = k * int(round(dt * 1e9))
             fc = Forecast(t_ns, "cv", dt, tuple(range(1, L + 1)), p)
             tracks = true_tracks(t_ns, sw.p_m, sw.v_m_s, 10.0 + k * dt)
@@ -139,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ticks", type=int, default=30, help="timed ticks per size (default 30)")
     ap.add_argument("--allocators", default="fixed,adaptive,adaptive-online")
     ap.add_argument("--vmax", type=float, default=CUConfig().vmax_m_s, help="the CU's --vmax (m/s)")
+    ap.add_argument("--layout", default="swarm", choices=("swarm", "one-spot"),
+                    help="swarm (default): the simulated swarm; one-spot: every UAV forecast on UAV 1's path")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
     names = [s.strip() for s in args.allocators.split(",") if s.strip()]
@@ -152,14 +160,14 @@ def main(argv=None) -> int:
                          swarm_kinematics=cfg.swarm_kinematics, warn=lambda line: None)
     if margin is None:
         raise SystemExit(f"the CU's margin {cfg.margin_file!r} did not load")
-    print(f"allocation per tick, ms (p50 / p90 over {args.ticks} ticks; H = {cfg.horizon_steps}, "
+    print(f"allocation per tick, ms (p50 / p90 over {args.ticks} ticks, layout {args.layout}; H = {cfg.horizon_steps}, "
           f"{1 / cfg.dt_s:g} Hz; margin {cfg.margin_file}, reach {margin.v_max_m_s:g} m/s); "
           f"before = pruning off, after = default (PRUNE_MIN_PAIRS {adaptive.PRUNE_MIN_PAIRS})\n")
     print("| L × N | allocator | before p50 / p90 | after p50 / p90 | p50 before/after | after, µs per UAV × node "
           "| same plans | learner observe p50 |")
     print("|---|---|---|---|---|---|---|---|")
     for L, N in parse_sizes(args.sizes):
-        for r in bench_size(L, N, names, cfg, margin, args.ticks, args.seed):
+        for r in bench_size(L, N, names, cfg, margin, args.ticks, args.seed, args.layout):
             (b50, b90), (a50, a90) = r["before"], r["after"]
             print(f"| {L} × {N} | {r['allocator']} | {b50:.2f} / {b90:.2f} | {a50:.2f} / {a90:.2f} | "
                   f"{b50 / a50:.1f}× | {a50 * 1e3 / (L * N):.2f} | {'yes' if r['identical'] else 'NO'} | "
