@@ -189,13 +189,12 @@ def main(argv=None) -> int:
     ap.add_argument("--replay-only", action="store_true", help="only the replay speed")
     ap.add_argument("--allocator", default="fixed", choices=("fixed", "adaptive", "adaptive-online"),
                     help="the tick-latency runs' allocator (default fixed, as the README's rows were measured; "
-                         "the CU's default is adaptive-online, measured at L=4 only here: ~3.5 µs per UAV x node, 0.22 s per tick at L=64, N=1000)")
+                         "the CU's default is adaptive-online; its allocation alone: bench/allocation_scale.py)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if not args.replay_only:
         rows = []
-        for L, N, goal in [(L, N, g) for L, N, g in ((4, 25, 20.0), (64, 1000, 100.0))
-                           if args.allocator == "fixed" or L * N <= 1000]:  # adaptive: ~3.5 µs per UAV x node per tick
+        for L, N, goal in ((4, 25, 20.0), (64, 1000, 100.0)):
             lat, lat_all, label = bench_ticks(L, N, args.ticks, allocator=args.allocator)
             _, lat_rec, _ = bench_ticks(L, N, args.ticks, record=True, allocator=args.allocator)
             rows.append((f"L={L:<3} N={N:<5}", label, np.percentile(lat, 50), np.percentile(lat, 99),

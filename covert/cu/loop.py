@@ -418,7 +418,8 @@ class CentralUnit:
             self._slow_said = True
             notices = (*notices, f"warning: --allocator {self.cfg.allocator} took {lat['allocate_ms']:.0f} ms for "
                        f"{len(tr.tracks.tracks)} UAVs x {len(plan.node)} nodes (more than half a tick): the adaptive "
-                       "allocators cost about 3.5 us per UAV x node per tick on one core; live, ticks will run late: "
+                       "allocators cost about 0.15-0.5 us per UAV x node per tick on one core for a spread-out swarm, up to "
+                       "about 3 us when the UAVs bunch; live, ticks will run late: "
                        "use fewer nodes or --allocator fixed (said once)")
         out: tuple[bytes, ...] = ()
         stop = None

@@ -143,8 +143,9 @@ def test_default_cu_is_covert_on_a_held_out_swarm_stream():
 
 
 def test_an_allocation_slower_than_half_a_tick_is_said_once():
-    """The adaptive allocators cost ~3.5 µs per UAV x node per tick: 20 000 nodes under 4 UAVs take
-    more than half a 10 Hz tick; the CU says so once, in a tick notice."""
+    """The adaptive allocators' cost grows with UAVs x nodes: 20 000 nodes under 4 UAVs take more than
+    half a 10 Hz tick (about 120 ms with the pruning of covert.adaptive, 270 ms without); the CU says
+    so once, in a tick notice."""
     from covert.cu.config import CUConfig as Cfg
     cfg = Cfg(origin="-35.363261,149.16523,584.0", nodes_n=20000, predictor="cv")
     cu = CentralUnit.from_config(cfg, nodes=Nodes(tuple(range(1, 20001)), uniform_nodes_p(20000, 500.0, np.random.default_rng(3))))
