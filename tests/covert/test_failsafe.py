@@ -237,8 +237,14 @@ def test_the_cu_wires_the_fail_safe_and_the_online_margin():
         true_w = safe_power_w(NODES.p_enu_m, np.swapaxes(p[k + 1:k + 1 + H], 0, 1))
         assert not detected_run(true_w, tk.plan.power_w, DT, 0.1)
     assert ticks[-1].stats["counters"]["failsafe_blind"] == len(blind)
+    fs_stats = ticks[99].stats["failsafe"]  # 10 Hz: each UAV's measured gap and its limits, per sysid
+    assert fs_stats["interval_s"] == {"1": 0.1, "2": 0.1, "3": 0.1} and fs_stats["stale_limit_s"] == {
+        "1": 0.5, "2": 0.5, "3": 0.5}
     rec = {r.topic: r for r in ticks[-1].records}
     assert "/margin" in rec and rec["/margin"].payload["alpha"] > 0 and "margin" not in rec["/cu/stats"].payload
+    import json
+    recorded = json.loads(json.dumps(rec["/cu/stats"].payload))["failsafe"]  # as /cu/stats is written
+    assert set(recorded["stale_limit_s"]) == {"1", "2", "3"} and recorded["interval_s"]["1"] == 0.1
     assert rec["/margin"].payload["scored"] > 0  # it has learned from the plans before the stall
     # the summary counts the ticks per mode from /cu/stats alone, and prints them
     from covert.cu.sinks import nodes_record
