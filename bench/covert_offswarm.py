@@ -26,7 +26,9 @@ the CU's default, uncalibrated linear margin (Margin.linear: what `--allocator a
 without --margin). The stall case also runs the bare adaptive allocator (no fail-safe).
 --online-variants adds rows of the online learner from the default margin with other
 OnlineMargin settings (e.g. 'shape=track,cold_alpha=1,noise_sigmas=0': the fourth session's learner,
-lr 0.05 and jump 0.25; add 'lr=0.03,jump=0' for the third's); --only keeps the allocators
+lr 0.05 and jump 0.25; add 'lr=0.03,jump=0' for the third's); --offline-variants adds the same
+from the offline margin (e.g. 'floor=calibrated': the learner before the evidence floor, whose
+shape never fell below the calibrated one); --only keeps the allocators
 whose names contain one of its ';'-separated substrings; --seed-offset moves every case's runs.
 Columns: plans scored, P_det (Wilson 95%), used power fraction (mean min(P_tx, P_true)/P_true,
 start-up and blind ticks included, where the nodes are told 0 W), plans issued while blind and
@@ -127,19 +129,23 @@ def score(ticks, nodes, allocator, reports: bool = True):
 
 def _kwargs(spec: str) -> dict:
     """'lr=0.1,jump=0.2,shape=track' -> {'lr': 0.1, 'jump': 0.2, 'shape': 'track'} (OnlineMargin's keyword
-    arguments; count and shape are words, the rest numbers)."""
+    arguments; count, shape and floor are words, the rest numbers)."""
     out = {}
     for item in filter(None, (x.strip() for x in spec.split(","))):
         k, sep, v = item.partition("=")
         if not sep:
             raise SystemExit(f"--online-variants: expected KEY=VALUE items, got {item!r}")
-        out[k.strip()] = v.strip() if k.strip() in ("count", "shape") else float(v)
+        out[k.strip()] = v.strip() if k.strip() in ("count", "shape", "floor") else float(v)
     return out
 
 
-def allocators(margin: Margin, case: str, variants=(), only: str = ""):
+def allocators(margin: Margin, case: str, variants=(), only: str = "", offline_variants=()):
     wrap = lambda a: FailSafeAllocator(a, expect_uavs=L)
     out = _allocators(margin, case, wrap)
+    for spec in offline_variants:  # the online learner from the offline margin with other settings
+        kw = _kwargs(spec)
+        out[f"adaptive-online, offline margin, {spec}"] = (
+            lambda kw=kw: wrap(OnlineAdaptiveAllocator(margin, online=OnlineMargin(margin, target=0.01, **kw))))
     for spec in variants:  # the online learner from the default margin with other settings
         kw = _kwargs(spec)
         out[f"adaptive-online, default margin, {spec}"] = (
@@ -199,6 +205,8 @@ def main() -> int:
                     help="first run of each case's held-out seeds (default 500: the table; tune elsewhere)")
     ap.add_argument("--online-variants", default="",
                     help="';'-separated OnlineMargin settings to add, e.g. 'lr=0.1,jump=0.2;lr=0.05'")
+    ap.add_argument("--offline-variants", default="",
+                    help="';'-separated OnlineMargin settings from the offline margin, e.g. 'floor=calibrated'")
     ap.add_argument("--only", default="", help="';'-separated substrings: run only the allocators naming one")
     args = ap.parse_args()
     if args.runs < 1 or args.seconds < 20:
@@ -230,7 +238,8 @@ def main() -> int:
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
             ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"))
             variants = [x for x in args.online_variants.split(";") if x.strip()]
-            for name, make in allocators(margin, case, variants, args.only).items():
+            offline = [x for x in args.offline_variants.split(";") if x.strip()]
+            for name, make in allocators(margin, case, variants, args.only, offline).items():
                 rows = score(ticks, nodes, make(), reports="tracks only" not in name)
                 res.setdefault(name, []).extend(rows)
                 alphas.setdefault(name, []).append(rows[-1][3])

@@ -10,12 +10,23 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   offline calibration's shape, covert.calibration.error_scales, on the stream's own errors), once
   there are `min_samples`; a step not yet seen enough keeps its prior, widened to the learned step
   below it times the prior's growth from there (the earliest evidence: a step-j error bounds the
-  later steps, whose errors are known only later), and the shape never falls with k; from a
-  calibrated warm start it never falls below the calibrated shape either (that shape was
-  calibrated with its α and reach bound: a narrower one is not covered by them). The old
+  later steps, whose errors are known only later), and the shape never falls with k. The old
   learner, shape="track", moves s_k by online quantile tracking (the P part of a conformal PID
   controller, Angelopoulos et al. 2023): log s_k += η_s · (1{e_k > s_k} − (1 − q)); at q = 0.99 it
   moves too slowly for a 10 s horizon, so α took up the shape's errors and overshot;
+- from a calibrated warm start (floor="evidence", the default) the horizontal shape at step k
+  stays above c_k × the calibrated one (that shape was calibrated with its α and reach bound: a
+  narrower one is covered only by evidence). c_k starts at 1 and stays there until floor_plans
+  (100) plans have been scored in full; then it is the smallest factor at which no plan of the
+  evidence (the last floor_window plans scored in full against position reports, and the steps
+  scored so far of the pending ones, a just-known detection included) would have scored above α / (1 + floor_margin)
+  at step k: each step is also scored at FLOOR_FACTORS times its plan's shape, so a narrower
+  shape's score is bounded from above (fail safe). c_k falls at most floor_rate per refresh and
+  rises at once; step 1 (the reach ball's anchor) and the vertical shape keep the calibrated
+  floor. α too, where it stands above (1 + floor_margin) × the evidence's largest score (a
+  start-up burst's jumps), falls towards it at floor_rate per refresh rather than ACI's
+  lr × target per plan. floor="calibrated" is the old rule (the shape never below the calibrated
+  one: the recorded copters, 12-20 m RMS at 10 s against its 217 m, never got that power back);
 - the truth's own noise is not forecast error (noise_sigmas > 0; off by default): with the
   reports, the truth is the track corrected by the running mean of (report − track), whose noise
   the learner estimates from the mean square of that difference's successive differences over
@@ -49,8 +60,9 @@ cold_alpha × its α: with no evidence yet about the late steps, the first burst
 record of the tick. The learner's truth is what the CU sees (reports with their noise, tracks
 with their lag, both corrected as `_truth` says), not the vehicles' true positions; the bench
 (bench/covert_offswarm.py) scores against the true paths. The guarantee is on the learner's own
-count; against the truth it holds as far as what the CU sees is right. (A little over 400 lines:
-the scoring, the shape and α share the pending plans' state, so they stay in one class.)
+count; against the truth it holds as far as what the CU sees is right. (About 570 lines: the
+scoring, the shape, the evidence floor and α share the pending plans' state, so they stay in one
+class.)
 """
 from __future__ import annotations
 
@@ -69,12 +81,15 @@ MARGIN_SCHEMA = {
                    "radius_h_m": {"type": "array"}, "radius_z_m": {"type": "array"},
                    "scored": {"type": "integer"}, "missed": {"type": "integer"},
                    "miss_rate": {"type": ["number", "null"]}, "pending": {"type": "integer"},
-                   "skipped": {"type": "integer"}},
+                   "skipped": {"type": "integer"},
+                   "floor": {"type": ["number", "null"]}},  # floor="evidence": c at the last step (else null)
     "required": ["t_ns", "alpha", "radius_h_m"],
 }
 
 
 JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outlier score must not silence a run)
+FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
+EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
@@ -90,6 +105,8 @@ class _Pending:
     alpha: float = 0.0  # the α the plan was made with
     counted: bool = False  # its detection has been counted (it stays to the end for the shape)
     done: set = field(default_factory=set)
+    steps: np.ndarray | None = None  # (H, G) its score at each step scored so far (0: not yet), per h factor
+    reported: bool = True  # every step scored against position reports (not the tracks alone)
 
 
 def _fresh_positions(tracks, t_ns: int, stale_after_s: float,
@@ -144,16 +161,22 @@ class OnlineMargin:
     many of the truth's estimated noise σ an error is shrunk by before it enters the shape (0, the
     default: none; 2 keeps radar noise out of a narrow margin, but from a calibrated warm start the
     shape then stays at the calibrated one and the noise-driven scores push α up instead: α 36 and
-    half the power on tuning circles runs). lr = 0.05 and jump = 0.25 (last session), window = 800
-    and cold_alpha = 1.5 were chosen on tuning runs (bench/covert_offswarm.py --seed-offset 700),
-    not on the table's runs."""
+    half the power on tuning circles runs); floor ("evidence" or "calibrated"), floor_plans,
+    floor_window, floor_margin, floor_rate, floor_min, alpha_floor: the evidence floor from a
+    calibrated warm start (module docstring; no effect from an uncalibrated one). lr = 0.05 and
+    jump = 0.25 (fourth session), window = 800 and cold_alpha = 1.5 (fifth), floor_plans = 100
+    and floor_margin = 0.25 (sixth) were chosen on tuning runs (bench/covert_offswarm.py
+    --seed-offset 700), not on the table's runs. The evidence floor scores each step at the 6
+    FLOOR_FACTORS and re-checks the evidence every 5 scoring ticks: about twice the learner's cost."""
 
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.05, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
                  stale_after_s: float = 0.5, bias_ewma: float = 0.2, count: str = "issued",
                  jump: float = 0.25, p_max_w: float = 20.0, p_det_w: float = 1e-6, eta: float = 1.0,
                  shape: str = "window", window: int = 800, min_samples: int = 50, cold_alpha: float = 1.5,
-                 noise_sigmas: float = 0.0, exact_limit: int = 1000):
+                 noise_sigmas: float = 0.0, exact_limit: int = 1000, floor: str = "evidence",
+                 floor_plans: int = 100, floor_window: int = 600, floor_margin: float = 0.25,
+                 floor_rate: float = 0.95, floor_min: float = 0.02, alpha_floor: bool = True):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -169,7 +192,13 @@ class OnlineMargin:
                   (shape in ("window", "track"), f"shape must be 'window' or 'track', got {shape!r}"),
                   (window >= 1 and min_samples >= 1, f"window and min_samples must be >= 1, got {window}, {min_samples}"),
                   (cold_alpha >= 1, f"cold_alpha must be >= 1, got {cold_alpha}"),
-                  (np.isfinite(noise_sigmas) and noise_sigmas >= 0, f"noise_sigmas must be >= 0, got {noise_sigmas}")]
+                  (np.isfinite(noise_sigmas) and noise_sigmas >= 0, f"noise_sigmas must be >= 0, got {noise_sigmas}"),
+                  (floor in ("calibrated", "evidence"), f"floor must be 'calibrated' or 'evidence', got {floor!r}"),
+                  (1 <= floor_plans <= floor_window, f"floor_plans must be in [1, floor_window], got {floor_plans}, "
+                                                     f"{floor_window}"),
+                  (np.isfinite(floor_margin) and floor_margin >= 0, f"floor_margin must be >= 0, got {floor_margin}"),
+                  (0 < floor_rate <= 1 and 0 < floor_min <= 1,
+                   f"floor_rate and floor_min must be in (0, 1], got {floor_rate}, {floor_min}")]
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -188,6 +217,17 @@ class OnlineMargin:
         self.noise_sigmas = float(noise_sigmas)
         self.exact_limit = int(exact_limit)  # nodes x UAVs above which a plan's score is the O(L) bound
         H = self.s_h.shape[0]
+        self.floor = floor
+        self.floor_plans, self.floor_margin = int(floor_plans), float(floor_margin)
+        self.floor_rate, self.floor_min = float(floor_rate), float(floor_min)
+        self.alpha_floor = bool(alpha_floor)
+        self.c = np.ones(H)  # floor="evidence": per step, the factor on the calibrated shape the shape stays above
+        # the horizontal factors on a plan's own shape its steps are also scored at (evidence floor only)
+        self._g = FLOOR_FACTORS if self.calibrated and floor == "evidence" else FLOOR_FACTORS[:1]
+        self._fw = int(floor_window)  # ring of the last floor_window fully scored plans: step scores, shapes
+        self._ra = np.zeros((self._fw, H, len(self._g)))
+        self._rsh, self._rsz = np.zeros((self._fw, H)), np.zeros((self._fw, H))
+        self._rn = 0
         self._eh = np.full((H, self.window), -np.inf)  # per step, the last `window` errors seen (ring buffers)
         self._ez = np.full((H, self.window), -np.inf)
         self._since = 0  # scoring ticks since the shape was last refreshed
@@ -229,11 +269,12 @@ class OnlineMargin:
             return
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
                                      np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy(),
-                                     alpha=self.alpha))
+                                     alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g)))))
 
     def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
         """Per plan (all with the same UAVs and nodes), the smallest α of its shape at which none of
-        its nodes is detected at its step ks (0-based) against the fresh tracks; None if none of
+        its nodes is detected at its step ks (0-based) against the fresh tracks, (B, G): column j
+        with the plan's horizontal shape times self._g[j] (column 0: its own shape); None if none of
         their UAVs is seen. Also moves the per-step shape by the errors seen."""
         uav = ps[0].uav
         seen = [i for i, u in enumerate(uav) if u in truth]
@@ -264,37 +305,42 @@ class OnlineMargin:
         cylinder), so the largest of these over the seen UAVs bounds every node's score: fail safe
         (never fewer misses), but looser where no node lines up with the error (ground nodes under
         UAVs at altitude: a median 0.23-0.37 of the bound in tests/covert/test_online.py), so at
-        this scale the learner widens more than it must."""
+        this scale the learner widens more than it must. (B, G): per horizontal factor self._g."""
+        gs = self._g[None, None, :]  # (1, 1, G)
         e = pk[:, seen] - y[None]  # (B, l, 3)
-        bound = np.maximum(np.hypot(e[..., 0], e[..., 1]) / sh[:, :, 0], np.abs(e[..., 2]) / sz[:, :, 0])
+        bound = np.maximum(np.hypot(e[..., 0], e[..., 1])[..., None] / (gs * sh), (np.abs(e[..., 2]) / sz[:, :, 0])[..., None])
         m = self.base
         if m.v_max_m_s is not None:
             e1 = pred[:, seen, 0] - y[None]  # from the step-1 forecast
-            g = (ks * m.dt_s)[:, None]
-            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None]
+            lead = (ks * m.dt_s)[:, None]
+            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None] * gs
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None]
-            reach = np.maximum(np.maximum(np.hypot(e1[..., 0], e1[..., 1]) - m.v_max_m_s * g, 0.0) / sh1,
-                               np.maximum(np.abs(e1[..., 2]) - m.vz_max_m_s * g, 0.0) / sz1)
+            reach = np.maximum(np.maximum(np.hypot(e1[..., 0], e1[..., 1]) - m.v_max_m_s * lead, 0.0)[..., None] / sh1,
+                               (np.maximum(np.abs(e1[..., 2]) - m.vz_max_m_s * lead, 0.0) / sz1)[..., None])
             bound = np.maximum(bound, reach)
         return bound.max(axis=1)
 
     def _score_exact(self, ps, ks, pred, pk, w, d_true, capped, sh, sz) -> np.ndarray:
         """Each plan's exact score: the largest over its nodes of the α at which it stops being
-        detected (covert.calibration._alpha_bound)."""
+        detected (covert.calibration._alpha_bound). (B, G): its horizontal shape times self._g[j]."""
         diff = pk[:, None] - w[None, :, None]  # (B, N, L, 3)
         rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
         dt = d_true[None, :, None]
-        al = _alpha_bound(rho, zz, sh, sz, dt)  # (B, N, L)
         m = self.base
         if m.v_max_m_s is not None:
             d1 = pred[:, None, :, 0] - w[None, :, None]  # (B, N, L, 3)
-            g = (ks * m.dt_s)[:, None, None]
-            rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * g, 0.0)
-            z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * g, 0.0)
+            lead = (ks * m.dt_s)[:, None, None]
+            rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * lead, 0.0)
+            z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
-            al = np.maximum(al, _alpha_bound(rho1, z1, sh1, sz1, dt))
-        return np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)  # (B,)
+        out = np.empty((len(ps), len(self._g)))
+        for j, g in enumerate(self._g):
+            al = _alpha_bound(rho, zz, g * sh, sz, dt)  # (B, N, L)
+            if m.v_max_m_s is not None:
+                al = np.maximum(al, _alpha_bound(rho1, z1, g * sh1, sz1, dt))
+            out[:, j] = np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)
+        return out
 
     def _learn_shape(self, ks, e, nh, nz, scores):
         """Move the per-step shape by the seen UAVs' errors e (B, l, 3); returns `scores`."""
@@ -317,7 +363,8 @@ class OnlineMargin:
         `min_samples`; a step without enough yet keeps its prior, widened to the learned step below it
         times the prior's growth from there (evidence only widens the steps not yet seen); then
         non-decreasing in k (an error seen at step j bounds the later steps from below). From a
-        calibrated base the learned shape never falls below the calibrated one (α may still narrow)."""
+        calibrated base the learned shape then stays above the calibrated one (floor="calibrated")
+        or above the evidence floor (floor="evidence", `_floor_evidence`)."""
         H = self._n.shape[0]
         n = np.minimum(self._n, self.window)
         ok = n >= self.min_samples
@@ -332,9 +379,77 @@ class OnlineMargin:
             last = np.maximum.accumulate(np.where(ok, np.arange(H), -1))  # the learned step at or below k
             below = np.maximum(last, 0)
             extra = np.where(last >= 0, learned[below] * prior / prior[below], prior)
-            if self.calibrated:  # a calibrated shape goes with its α (and reach bound): the stream only widens it
+            if self.calibrated and self.floor == "calibrated":  # a calibrated shape goes with its α: only widened
                 learned = np.maximum(learned, prior)
             s[:] = np.maximum.accumulate(np.maximum(0.01, np.where(ok, learned, np.maximum(prior, extra))))
+        if self.calibrated and self.floor == "evidence":
+            self._floor_evidence()
+
+    def _floor_evidence(self) -> None:
+        """floor="evidence": the horizontal shape (learned above, without the calibrated floor) is
+        held at step k at or above c_k × the calibrated one (`self.c`; step 1, which the reach ball
+        grows from, and the vertical shape keep the calibrated floor). Every c_k stays 1 until
+        `floor_plans` plans have been scored in full; then c_k is the smallest factor (at most
+        floor_rate below the last; any higher at once) at which no plan of the evidence (the last
+        floor_window plans scored in full and the pending plans' steps scored so far, detected ones
+        included) would have scored more than α / (1 + floor_margin) at step k where the narrowing
+        changes it: narrowing adds no detection to the evidence, with room to spare, so it is coupled
+        to α and to the plans' own scores. Only plans scored at every step against position reports
+        count towards floor_plans and the ring: scored against the tracks alone, a tracker's lag is
+        invisible (on tuning waypoints runs that learner went to 2.1 % against the truth). The shape is then made non-decreasing in k (which only
+        widens it), and α, where it is above (1 + floor_margin) × the largest score of the evidence
+        under that shape (a start-up burst's jump the stream no longer needs), falls towards it, at
+        most floor_rate per refresh (faster than ACI's lr × target per plan; a detection is in the
+        evidence as soon as it is known, so it lifts both at once)."""
+        free_h = self.s_h.copy()
+        ph, pz = self._prior
+        self.s_z[:] = np.maximum.accumulate(np.maximum(self.s_z, pz))
+        free_h[0] = max(free_h[0], ph[0])
+        c = np.ones(ph.shape[0])
+        ev = None
+        if self._rn >= self.floor_plans:
+            n = min(self._rn, self._fw)
+            pend = [p for p in self.pending if p.done]
+            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend]),  # (M, H, G)
+                  np.concatenate([self._rsh[:n]] + [p.s_h[None] for p in pend]),  # (M, H)
+                  np.concatenate([self._rsz[:n]] + [p.s_z[None] for p in pend]))
+            if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
+                pad = -len(ev[0]) % EVIDENCE_BLOCK  # (an upper bound on each plan's rescaled score: fail safe)
+                ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(-1, EVIDENCE_BLOCK, *x.shape[1:])
+                           .max(axis=1) for x in ev)
+            grid = np.geomspace(self.floor_min, 1.0, 16)  # (C,) ascending
+            ch = np.maximum(free_h[None], grid[:, None] * ph[None])  # (C, H)
+            sc, fh = self._rescaled(*ev, ch)  # (C, M, H)
+            narrower = fh < fh[-1:] * (1 - 1e-9)  # the steps each c narrows
+            worst = np.where(narrower, sc, 0.0).max(axis=1)  # (C, H)
+            fits = worst <= self.alpha / (1.0 + self.floor_margin)
+            c = np.where(fits.any(axis=0), grid[np.argmax(fits, axis=0)], 1.0)
+            c = np.maximum(c, self.c * self.floor_rate)
+            c[0] = 1.0
+        self.c = c
+        self.s_h[:] = np.maximum.accumulate(np.maximum(free_h, c * ph))
+        if ev is not None and self.alpha_floor:
+            need = float(self._rescaled(*ev, self.s_h[None])[0].max()) * (1.0 + self.floor_margin)
+            if need < self.alpha:
+                la = max(self.log_alpha + np.log(self.floor_rate), np.log(max(need, 1e-12)))
+                self.log_alpha = float(np.clip(la, *self.log_range))
+
+    def _rescaled(self, a, sh, sz, ch):
+        """Upper bounds on the evidence's step scores a (M, H, G; issued shapes sh, sz (M, H)) under
+        the horizontal shapes ch (C, H) and the vertical shape in force: (C, M, H), and the
+        horizontal ratios new / issued (C, M, H). A ratio f between two FLOOR_FACTORS takes the
+        smaller of the narrower one's score and the wider one's (g) times g / f; a narrower vertical
+        shape scales it up by its ratio (the α bound is homogeneous and falls as either radius grows:
+        each is an upper bound, fail safe); with a reach bound, step 1's ratios bound every step's."""
+        fh = ch[:, None] / np.maximum(sh[None], 1e-9)  # (C, M, H)
+        fz = np.minimum(self.s_z[None] / np.maximum(sz, 1e-9), 1.0)  # (M, H)
+        if self.base.v_max_m_s is not None:  # the reach ball scales with step 1's shape
+            fh, fz = np.minimum(fh, fh[..., :1]), np.minimum(fz, fz[:, :1])
+        g, f = self._g, np.minimum(fh, 1.0)
+        j = np.clip((g[None, None, None] > f[..., None]).sum(-1), 1, len(g) - 1)  # g[j - 1] >= f > g[j], or the ends
+        wide = np.take_along_axis(a[None], (j - 1)[..., None], axis=-1)[..., 0] * g[j - 1] / f
+        narrow = np.take_along_axis(a[None], j[..., None], axis=-1)[..., 0] * np.maximum(g[j] / f, 1.0)
+        return np.minimum(wide, narrow) / fz, fh
 
     def _update(self, err: bool, score: float = 0.0) -> None:
         self.scored += 1
@@ -386,7 +501,8 @@ class OnlineMargin:
                     raise ValueError(f"stale_s[{u}] must be a finite limit > 0 s, got {v}")
         fresh = _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s)
         self._trusted = set(fresh)
-        truth = self._truth(fresh, _report_positions(reports, t_ns, self.base.dt_s))
+        reported = _report_positions(reports, t_ns, self.base.dt_s)
+        truth = self._truth(fresh, reported)
         dt_ns = self.base.dt_s * 1e9
         groups: dict[tuple, list] = {}
         for p in self.pending:
@@ -398,8 +514,10 @@ class OnlineMargin:
         for members in groups.values():
             ps = [m[0] for m in members]
             scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
-            for p, s in zip(ps, () if scores is None else scores):
-                p.score = max(p.score, float(s))
+            for (p, k), s in zip(members, () if scores is None else scores):
+                p.score = max(p.score, float(s[0]))
+                p.steps[k] = s
+                p.reported = p.reported and all(u in reported for u in p.uav if u in truth)
         self._since += bool(groups)
         if self._since >= 5 and self.lr_shape > 0 and self.shape == "window":  # every 5 scoring ticks
             self._since = 0
@@ -414,6 +532,10 @@ class OnlineMargin:
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
                 if p.done and not p.counted:  # came due in full without a detection
                     self._update(False)
+                if p.reported and len(p.done) == p.pred.shape[1] and p.steps.shape[0] == self._ra.shape[1]:  # evidence
+                    j = self._rn % self._fw
+                    self._ra[j], self._rsh[j], self._rsz[j] = p.steps, p.s_h, p.s_z
+                    self._rn += 1
                 continue
             keep.append(p)  # a detected plan too: its later errors are the shape's largest
         self.pending = keep
@@ -424,7 +546,8 @@ class OnlineMargin:
         return {"t_ns": int(t_ns), "alpha": self.alpha, "target": self.target,
                 "radius_h_m": np.round(m.radius_h_m, 3).tolist(), "radius_z_m": np.round(m.radius_z_m, 3).tolist(),
                 "scored": self.scored, "missed": self.missed, "miss_rate": self.miss_rate,
-                "pending": len(self.pending), "skipped": self.skipped}
+                "pending": len(self.pending), "skipped": self.skipped,
+                "floor": float(self.c[-1]) if self.calibrated and self.floor == "evidence" else None}
 
 
 @dataclass(frozen=True, eq=False)

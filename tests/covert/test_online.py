@@ -279,3 +279,131 @@ def test_many_nodes_score_by_a_conservative_bound_that_is_nearly_exact(reach):
     assert np.all(bound >= exact - 1e-9)
     assert np.median(exact / bound) > 0.15 and np.mean(exact > 0) > 0.5
     assert OnlineMargin(base).exact_limit == 1000  # the CU's 25 nodes x 4 UAVs stay exact
+
+
+def _calibrated(r_h, r_z, v_max=20.0):
+    """A margin as a calibration writes it (n_runs > 0: a calibrated warm start)."""
+    return Margin(DT, np.asarray(r_h, float), np.asarray(r_z, float), alpha=1.0, target=0.01, quantile=0.99,
+                  n_runs=500, v_max_m_s=v_max, vz_max_m_s=v_max)
+
+
+def _one_plan(ol, rng, L=3, step_sd=1.5):
+    """Feed one plan and its truth step by step; returns the plan (scored in full) and (pred, true)."""
+    pred = rng.uniform(0, 500, (L, 1, 3)) + np.cumsum(rng.normal(0, 2, (L, H, 3)), axis=1)
+    pred[..., 2] = 100.0
+    true = pred + np.cumsum(rng.normal(0, step_sd, (L, H, 3)), axis=1)
+    ol.observe(T0_NS, _tracks(T0_NS, pred[:, 0]))
+    ol.remember(Forecast(T0_NS, "x", DT, tuple(range(1, L + 1)), pred), NODES)
+    p = ol.pending[-1]
+    for k in range(1, H + 1):
+        t = T0_NS + k * 10**8
+        ol.observe(t, _tracks(t, true[:, k - 1]))
+    return p, pred, true
+
+
+@pytest.mark.parametrize("v_max", [None, 20.0])
+def test_the_evidence_floor_scores_each_step_at_its_factors_exactly_and_bounds_the_rest(v_max):
+    """floor="evidence": a plan's steps are scored at FLOOR_FACTORS times its horizontal shape, each
+    exactly covert.calibration's score of that shape; the bound it uses for a shape in between (and
+    a narrower vertical one) is never below the exact score of that shape (fail safe)."""
+    from covert.online import FLOOR_FACTORS
+    rng = np.random.default_rng(5)
+    base = _calibrated(np.linspace(3, 60, H), np.full(H, 8.0), v_max)
+    ol = OnlineMargin(base, lr_shape=0.0, floor="evidence")
+    ol.log_alpha = np.log(49.0)  # never a detection: the plan stays to the end
+    p, pred, true = _one_plan(ol, rng)
+    assert p.steps.shape == (H, len(FLOOR_FACTORS))
+    for j, g in enumerate(FLOOR_FACTORS):
+        want = run_scores(pred[None], true[None], NODES.p_enu_m, g * p.s_h, p.s_z, DT, 0.1, v_max_m_s=v_max,
+                          vz_max_m_s=0.0 if v_max is None else v_max)[0]
+        assert want > 0 and p.steps[:, j].max() == pytest.approx(want, rel=1e-6)
+    for fh, fz in ((0.7, 1.0), (0.33, 1.0), (0.02, 1.0), (0.5, 0.8)):
+        ol.s_z[:] = fz * p.s_z
+        bound = ol._rescaled(p.steps[None], p.s_h[None], p.s_z[None], fh * p.s_h[None])[0]
+        ol.s_z[:] = p.s_z
+        want = run_scores(pred[None], true[None], NODES.p_enu_m, fh * p.s_h, fz * p.s_z, DT, 0.1,
+                          v_max_m_s=v_max, vz_max_m_s=0.0 if v_max is None else v_max)[0]
+        assert bound.max() >= want * (1 - 1e-9) and bound.max() <= 2.0 * want, (fh, fz, bound.max(), want)
+
+
+def test_the_evidence_floor_narrows_a_calibrated_margin_only_on_evidence_and_gives_power_back():
+    """From a calibrated warm start far wider than the stream needs (the swarm with ct), floor="calibrated"
+    (the old rule) never narrows the shape below the calibrated one; floor="evidence" keeps it there
+    until floor_plans plans have been scored in full, then narrows it (and α) where the plans' own
+    scores allow: more power, and the true paths still undetected. Scored on the tracks alone (no
+    reports: a tracker's lag unseen), it never narrows."""
+    _, p, v = family_runs("swarm", n_uavs=4, duration_s=60 + H * DT, dt_s=DT, seed=20004, dims=3)
+    wide = _calibrated(np.linspace(40.0, 800.0, H), np.full(H, 60.0))
+    runs = {}
+    for floor in ("calibrated", "evidence"):
+        ol = OnlineMargin(wide, floor=floor, floor_plans=100)
+        seen = []  # (scored in full so far, the smallest floor factor) per tick
+        al = OnlineAdaptiveAllocator(wide, online=ol)
+        fs = FailSafeAllocator(al)
+        orig = al.allocate
+        object.__setattr__(al, "allocate", lambda fc, nodes: (seen.append((ol._rn, float(ol.c.min()))), orig(fc, nodes))[1])
+        runs[floor] = (ol, run_stream(p, v, fs, predictor="ct", nodes=NODES, reports=True), seen)
+    ol_c, rows_c, _ = runs["calibrated"]
+    ol_e, rows_e, seen = runs["evidence"]
+    assert np.all(ol_c.s_h >= ol_c._prior[0] - 1e-9)
+    assert all(c == 1.0 for n, c in seen if n < 100)  # no narrowing before the evidence is in
+    r_c, r_e = ol_c.margin().radius_h_m, ol_e.margin().radius_h_m
+    assert np.all(r_e[1:] < 0.8 * r_c[1:]) and r_e.mean() < 0.7 * r_c.mean(), (r_c[[1, 49, 99]], r_e[[1, 49, 99]])
+    late = slice(450, None)
+    used_c, used_e = (np.mean([r[3] for r in rows[late]]) for rows in (rows_c, rows_e))
+    assert used_e > used_c + 0.05, (used_c, used_e)
+    assert np.mean([r[2] for r in rows_e]) <= 0.01
+    rec = ol_e.record(T0_NS)
+    assert rec["floor"] == pytest.approx(ol_e.c[-1]) and ol_c.record(T0_NS)["floor"] is None
+    blind = OnlineMargin(wide, floor="evidence", floor_plans=100)  # scored on the tracks alone: no evidence
+    run_stream(p, v, FailSafeAllocator(OnlineAdaptiveAllocator(wide, online=blind)), predictor="ct", nodes=NODES)
+    assert blind.scored > 400 and blind._rn == 0 and np.all(blind.c == 1.0)
+    assert np.all(blind.s_h >= blind._prior[0] - 1e-9)
+
+
+def test_a_detection_in_the_evidence_widens_the_floor_at_once():
+    """The evidence floor goes back up as soon as a detection is known: a pending plan whose step k
+    scored above α pulls c_k (and the steps after it) up at the next refresh, whatever the rate."""
+    base = _calibrated(np.linspace(3, 60, H), np.full(H, 8.0))
+    ol = OnlineMargin(base, floor="evidence", floor_plans=10, alpha_floor=False)  # c alone
+    G = len(ol._g)
+    ol._rn = 20  # 20 plans scored in full, all far inside their margins
+    ol._ra[:20] = 0.01 * ol._g[None, None, :] ** -1.0
+    ol._rsh[:20], ol._rsz[:20] = ol._prior
+    ol._n[:] = ol.min_samples
+    ol._eh[:, -ol.min_samples:] = 0.05 * ol._prior[0][:, None]  # the stream's errors: 5 % of the shape
+    ol._ez[:, -ol.min_samples:] = 0.05 * ol._prior[1][:, None]
+    for _ in range(200):
+        ol._refresh_shape()
+    assert ol.c[1:].max() < 0.1 and ol.c[0] == 1.0
+    k = 40
+    steps = np.zeros((H, G))
+    steps[k] = ol.alpha * 0.9 / ol._g  # a step that needed 0.9 α at the plan's own shape
+    ol.pending.append(type("P", (), {})())  # a minimal pending plan: what _floor_evidence reads
+    ol.pending[-1].__dict__.update(done={k + 1}, steps=steps, s_h=ol._prior[0].copy(), s_z=ol._prior[1].copy())
+    ol._refresh_shape()
+    assert ol.c[k] > 0.5 and np.all(ol.s_h[k:] >= 0.7 * ol._prior[0][k])
+    assert ol.c[k - 10] < 0.1  # the steps it did not touch stay narrow
+
+
+def test_alpha_inflated_beyond_the_evidence_falls_at_the_floor_rate_not_below_it():
+    """floor="evidence": α above (1 + floor_margin) × the evidence's largest score falls at most
+    floor_rate per refresh, and stops there; without the evidence (too few plans) it stays."""
+    base = _calibrated(np.linspace(3, 60, H), np.full(H, 8.0))
+    ol = OnlineMargin(base, floor="evidence", floor_plans=10, floor_rate=0.9)
+    ol._n[:] = ol.min_samples
+    ol._eh[:, -ol.min_samples:] = ol._prior[0][:, None]  # errors as wide as the shape: no narrowing
+    ol._ez[:, -ol.min_samples:] = ol._prior[1][:, None]
+    ol.log_alpha = np.log(4.0)  # a start-up burst's jump
+    ol._rn = 9
+    ol._refresh_shape()
+    assert ol.alpha == pytest.approx(4.0)  # 9 plans: not yet evidence
+    ol._rn = 20
+    ol._ra[:20] = 0.8 / ol._g[None, None, :]  # every step needed 0.8 at its shape
+    ol._rsh[:20], ol._rsz[:20] = ol._prior
+    ol._refresh_shape()
+    assert ol.alpha == pytest.approx(3.6)  # one step of floor_rate
+    for _ in range(50):
+        ol._refresh_shape()
+    assert ol.alpha == pytest.approx(0.8 * 1.25, rel=1e-6)
+    assert np.allclose(ol.s_h, ol._prior[0])  # the errors' quantile is the calibrated shape: no narrowing
