@@ -17,10 +17,10 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
 - from a calibrated warm start (floor="evidence", the default) the horizontal shape at step k
   stays above c_k × the calibrated one (that shape was calibrated with its α and reach bound: a
   narrower one is covered only by evidence). c_k starts at 1 and stays there until floor_plans
-  (100) plans have been scored in full; then it is the smallest factor at which no plan of the
-  evidence (the last floor_window plans scored in full against position reports, and the steps
-  scored so far of the pending ones, a just-known detection included) would have scored above α / (1 + floor_margin)
-  at step k: each step is also scored at FLOOR_FACTORS times its plan's shape, so a narrower
+  (100) plans of the evidence have been scored at step k against position reports (the tracks
+  alone hide a tracker's lag); then it is the smallest factor at which no plan of the evidence
+  (the last floor_window plans come due, and the steps scored so far of the pending ones, a
+  just-known detection included) would have scored above α / (1 + floor_margin) at step k: each step is also scored at FLOOR_FACTORS times its plan's shape, so a narrower
   shape's score is bounded from above (fail safe). c_k falls at most floor_rate per refresh and
   rises at once; step 1 (the reach ball's anchor) and the vertical shape keep the calibrated
   floor. α too, where it stands above (1 + floor_margin) × the evidence's largest score (a
@@ -89,6 +89,7 @@ MARGIN_SCHEMA = {
 
 JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outlier score must not silence a run)
 FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
+LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
 EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
@@ -106,7 +107,7 @@ class _Pending:
     counted: bool = False  # its detection has been counted (it stays to the end for the shape)
     done: set = field(default_factory=set)
     steps: np.ndarray | None = None  # (H, G) its score at each step scored so far (0: not yet), per h factor
-    reported: bool = True  # every step scored against position reports (not the tracks alone)
+    seen: np.ndarray | None = None  # (H,) bool: step scored against position reports (not the tracks alone)
 
 
 def _fresh_positions(tracks, t_ns: int, stale_after_s: float,
@@ -227,6 +228,7 @@ class OnlineMargin:
         self._fw = int(floor_window)  # ring of the last floor_window fully scored plans: step scores, shapes
         self._ra = np.zeros((self._fw, H, len(self._g)))
         self._rsh, self._rsz = np.zeros((self._fw, H)), np.zeros((self._fw, H))
+        self._rseen = np.zeros((self._fw, H), bool)  # which of their steps were scored against reports
         self._rn = 0
         self._eh = np.full((H, self.window), -np.inf)  # per step, the last `window` errors seen (ring buffers)
         self._ez = np.full((H, self.window), -np.inf)
@@ -269,7 +271,8 @@ class OnlineMargin:
             return
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
                                      np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy(),
-                                     alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g)))))
+                                     alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g))),
+                                     seen=np.zeros(pred.shape[1], bool)))
 
     def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
         """Per plan (all with the same UAVs and nodes), the smallest α of its shape at which none of
@@ -389,15 +392,15 @@ class OnlineMargin:
         """floor="evidence": the horizontal shape (learned above, without the calibrated floor) is
         held at step k at or above c_k × the calibrated one (`self.c`; step 1, which the reach ball
         grows from, and the vertical shape keep the calibrated floor). Every c_k stays 1 until
-        `floor_plans` plans have been scored in full; then c_k is the smallest factor (at most
-        floor_rate below the last; any higher at once) at which no plan of the evidence (the last
-        floor_window plans scored in full and the pending plans' steps scored so far, detected ones
-        included) would have scored more than α / (1 + floor_margin) at step k where the narrowing
-        changes it: narrowing adds no detection to the evidence, with room to spare, so it is coupled
-        to α and to the plans' own scores. Only plans scored at every step against position reports
-        count towards floor_plans and the ring: scored against the tracks alone, a tracker's lag is
-        invisible (on tuning waypoints runs that learner went to 2.1 % against the truth). The shape is then made non-decreasing in k (which only
-        widens it), and α, where it is above (1 + floor_margin) × the largest score of the evidence
+        `floor_plans` plans of the ring have been scored at step k against position reports (not
+        the tracks alone, where a tracker's lag is invisible: on tuning waypoints runs that learner
+        went to 2.1 % against the truth); then c_k is the smallest factor (at most floor_rate below
+        the last; any higher at once) at which no plan of the evidence (the last floor_window plans
+        come due and the pending plans' steps scored so far, detected ones included; a step not
+        scored, e.g. on a tick without a fresh track, counts 0) would have scored more than
+        α / (1 + floor_margin) at step k where the narrowing changes it: narrowing adds no detection to the evidence, with room to spare, so it is coupled
+        to α and to the plans' own scores. The shape is then made non-decreasing in k (which only
+        widens it), and α (once every step has its evidence), where it is above (1 + floor_margin) × the largest score of the evidence
         under that shape (a start-up burst's jump the stream no longer needs), falls towards it, at
         most floor_rate per refresh (faster than ACI's lr × target per plan; a detection is in the
         evidence as soon as it is known, so it lifts both at once)."""
@@ -407,8 +410,9 @@ class OnlineMargin:
         free_h[0] = max(free_h[0], ph[0])
         c = np.ones(ph.shape[0])
         ev = None
-        if self._rn >= self.floor_plans:
-            n = min(self._rn, self._fw)
+        n = min(self._rn, self._fw)
+        known = self._rseen[:n].sum(axis=0) >= self.floor_plans  # (H,) steps with enough evidence
+        if known[1:].any():
             pend = [p for p in self.pending if p.done]
             ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend]),  # (M, H, G)
                   np.concatenate([self._rsh[:n]] + [p.s_h[None] for p in pend]),  # (M, H)
@@ -424,15 +428,36 @@ class OnlineMargin:
             worst = np.where(narrower, sc, 0.0).max(axis=1)  # (C, H)
             fits = worst <= self.alpha / (1.0 + self.floor_margin)
             c = np.where(fits.any(axis=0), grid[np.argmax(fits, axis=0)], 1.0)
-            c = np.maximum(c, self.c * self.floor_rate)
+            c = np.where(known, np.maximum(c, self.c * self.floor_rate), 1.0)
             c[0] = 1.0
+            c = np.maximum(c, self._lead(pend, free_h, c))
         self.c = c
         self.s_h[:] = np.maximum.accumulate(np.maximum(free_h, c * ph))
-        if ev is not None and self.alpha_floor:
+        if ev is not None and self.alpha_floor and known.all():
             need = float(self._rescaled(*ev, self.s_h[None])[0].max()) * (1.0 + self.floor_margin)
             if need < self.alpha:
                 la = max(self.log_alpha + np.log(self.floor_rate), np.log(max(need, 1e-12)))
                 self.log_alpha = float(np.clip(la, *self.log_range))
+
+    def _lead(self, pend, free_h, c) -> np.ndarray:
+        """The floor the pending plans' latest scored steps put on their later, not yet scored ones
+        (a regime change, e.g. a copter leaving its hover, shows first in the early steps of the newest
+        plans, and at step k only k ticks later): a plan whose step j (from LEAD_FROM_S on) scores x
+        under the shape s_j in force is taken to err at k > j as the calibrated shape grows from j,
+        so at k it needs c_k ≥ (s_j / prior_j) · x · (1 + floor_margin) / α. (H,)"""
+        ph = self._prior[0]
+        j0 = max(1, int(round(LEAD_FROM_S / self.base.dt_s)) - 1)
+        out = np.zeros(ph.shape[0])
+        s = np.maximum.accumulate(np.maximum(free_h, c * ph))
+        pend = [p for p in pend if j0 <= max(p.done) - 1 < ph.shape[0] - 1]
+        if not pend:
+            return out
+        js = np.array([max(p.done) - 1 for p in pend])  # 0-based, each plan's latest step scored
+        sc, _ = self._rescaled(np.stack([p.steps for p in pend]), np.stack([p.s_h for p in pend]),
+                               np.stack([p.s_z for p in pend]), s[None])  # (1, P, H)
+        need = (s[js] / ph[js]) * sc[0, np.arange(len(pend)), js] * (1.0 + self.floor_margin) / self.alpha
+        np.maximum.at(out, js + 1, need)
+        return np.minimum(np.maximum.accumulate(out), 1.0)
 
     def _rescaled(self, a, sh, sz, ch):
         """Upper bounds on the evidence's step scores a (M, H, G; issued shapes sh, sz (M, H)) under
@@ -517,7 +542,7 @@ class OnlineMargin:
             for (p, k), s in zip(members, () if scores is None else scores):
                 p.score = max(p.score, float(s[0]))
                 p.steps[k] = s
-                p.reported = p.reported and all(u in reported for u in p.uav if u in truth)
+                p.seen[k] = all(u in reported for u in p.uav if u in truth)
         self._since += bool(groups)
         if self._since >= 5 and self.lr_shape > 0 and self.shape == "window":  # every 5 scoring ticks
             self._since = 0
@@ -532,9 +557,9 @@ class OnlineMargin:
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
                 if p.done and not p.counted:  # came due in full without a detection
                     self._update(False)
-                if p.reported and len(p.done) == p.pred.shape[1] and p.steps.shape[0] == self._ra.shape[1]:  # evidence
+                if p.done and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
                     j = self._rn % self._fw
-                    self._ra[j], self._rsh[j], self._rsz[j] = p.steps, p.s_h, p.s_z
+                    self._ra[j], self._rsh[j], self._rsz[j], self._rseen[j] = p.steps, p.s_h, p.s_z, p.seen
                     self._rn += 1
                 continue
             keep.append(p)  # a detected plan too: its later errors are the shape's largest

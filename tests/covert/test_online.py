@@ -357,7 +357,7 @@ def test_the_evidence_floor_narrows_a_calibrated_margin_only_on_evidence_and_giv
     assert rec["floor"] == pytest.approx(ol_e.c[-1]) and ol_c.record(T0_NS)["floor"] is None
     blind = OnlineMargin(wide, floor="evidence", floor_plans=100)  # scored on the tracks alone: no evidence
     run_stream(p, v, FailSafeAllocator(OnlineAdaptiveAllocator(wide, online=blind)), predictor="ct", nodes=NODES)
-    assert blind.scored > 400 and blind._rn == 0 and np.all(blind.c == 1.0)
+    assert blind.scored > 400 and blind._rn > 400 and not blind._rseen.any() and np.all(blind.c == 1.0)
     assert np.all(blind.s_h >= blind._prior[0] - 1e-9)
 
 
@@ -370,6 +370,7 @@ def test_a_detection_in_the_evidence_widens_the_floor_at_once():
     ol._rn = 20  # 20 plans scored in full, all far inside their margins
     ol._ra[:20] = 0.01 * ol._g[None, None, :] ** -1.0
     ol._rsh[:20], ol._rsz[:20] = ol._prior
+    ol._rseen[:20] = True  # scored against reports
     ol._n[:] = ol.min_samples
     ol._eh[:, -ol.min_samples:] = 0.05 * ol._prior[0][:, None]  # the stream's errors: 5 % of the shape
     ol._ez[:, -ol.min_samples:] = 0.05 * ol._prior[1][:, None]
@@ -396,9 +397,11 @@ def test_alpha_inflated_beyond_the_evidence_falls_at_the_floor_rate_not_below_it
     ol._ez[:, -ol.min_samples:] = ol._prior[1][:, None]
     ol.log_alpha = np.log(4.0)  # a start-up burst's jump
     ol._rn = 9
+    ol._rseen[:9] = True
     ol._refresh_shape()
     assert ol.alpha == pytest.approx(4.0)  # 9 plans: not yet evidence
     ol._rn = 20
+    ol._rseen[:20] = True
     ol._ra[:20] = 0.8 / ol._g[None, None, :]  # every step needed 0.8 at its shape
     ol._rsh[:20], ol._rsz[:20] = ol._prior
     ol._refresh_shape()
