@@ -422,7 +422,8 @@ class OnlineMargin:
                 ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(-1, EVIDENCE_BLOCK, *x.shape[1:])
                            .max(axis=1) for x in ev)
             grid = np.geomspace(self.floor_min, 1.0, 16)  # (C,) ascending
-            ch = np.maximum(free_h[None], grid[:, None] * ph[None])  # (C, H)
+            ch = np.maximum(np.maximum.accumulate(free_h)[None], grid[:, None] * ph[None])  # (C, H): at step k
+            # with c = c_k at most the final shape, max over j <= k of max(free_j, c_j prior_j)
             sc, fh = self._rescaled(*ev, ch)  # (C, M, H)
             narrower = fh < fh[-1:] * (1 - 1e-9)  # the steps each c narrows
             worst = np.where(narrower, sc, 0.0).max(axis=1)  # (C, H)

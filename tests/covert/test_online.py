@@ -410,3 +410,40 @@ def test_alpha_inflated_beyond_the_evidence_falls_at_the_floor_rate_not_below_it
         ol._refresh_shape()
     assert ol.alpha == pytest.approx(0.8 * 1.25, rel=1e-6)
     assert np.allclose(ol.s_h, ol._prior[0])  # the errors' quantile is the calibrated shape: no narrowing
+
+
+def test_the_newest_plans_early_steps_lift_the_floor_of_their_later_steps():
+    """_lead: a pending plan whose latest scored step j (from 1 s on) is near the limit lifts the
+    floor of the steps after j at once (its later steps come due only later); the steps up to j
+    keep theirs; a plan scored only below 1 s (report noise dominates there) lifts nothing."""
+    base = _calibrated(np.linspace(3, 60, H), np.full(H, 8.0))
+    ol = OnlineMargin(base, floor="evidence", floor_plans=10, alpha_floor=False)
+    G = len(ol._g)
+    ol._rn = 20
+    ol._ra[:20] = 0.01 / ol._g[None, None, :]
+    ol._rsh[:20], ol._rsz[:20] = ol._prior
+    ol._rseen[:20] = True
+    ol._n[:] = ol.min_samples
+    ol._eh[:, -ol.min_samples:] = 0.05 * ol._prior[0][:, None]
+    ol._ez[:, -ol.min_samples:] = 0.05 * ol._prior[1][:, None]
+    for _ in range(200):
+        ol._refresh_shape()
+    narrow = ol.c.copy()
+    assert narrow[1:].max() < 0.1
+    ol._rsh[:20], ol._rsz[:20] = ol.s_h, ol.s_z  # the ring's plans were made with the narrowed shape
+
+    def pending(j, x):
+        steps = np.zeros((H, G))
+        steps[:j] = 0.01 / ol._g
+        steps[j - 1] = x * ol.alpha / ol._g  # the latest scored step (1-based j) needed x α at its shape
+        P = type("P", (), {})()
+        P.__dict__.update(done=set(range(1, j + 1)), steps=steps, s_h=ol.s_h.copy(), s_z=ol.s_z.copy())
+        return P
+
+    ol.pending = [pending(5, 0.7)]  # 0.5 s: not a lead
+    ol._refresh_shape()
+    assert ol.c[1:].max() < 0.1
+    ol.pending = [pending(30, 0.7)]  # 3 s, at 0.7 α: the steps after it need c ≥ (s_30 / prior_30) · 0.7 · 1.25
+    ol._refresh_shape()
+    assert np.all(ol.c[30:] >= 0.7 * 1.25 * ol.s_h[29] / ol._prior[0][29] - 1e-9) and ol.c[30:].min() > ol.c[28]
+    assert ol.c[1:29].max() < 0.1
