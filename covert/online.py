@@ -337,13 +337,11 @@ class OnlineMargin:
             z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
-        out = np.empty((len(ps), len(self._g)))
-        for j, g in enumerate(self._g):
-            al = _alpha_bound(rho, zz, g * sh, sz, dt)  # (B, N, L)
-            if m.v_max_m_s is not None:
-                al = np.maximum(al, _alpha_bound(rho1, z1, g * sh1, sz1, dt))
-            out[:, j] = np.where(capped[None], 0.0, al.min(axis=2)).max(axis=1)
-        return out
+        g = self._g[:, None, None, None]  # (G, 1, 1, 1): every factor in one call
+        al = _alpha_bound(rho[None], zz[None], g * sh[None], sz[None], dt[None])  # (G, B, N, L)
+        if m.v_max_m_s is not None:
+            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], sz1[None], dt[None]))
+        return np.where(capped[None, None], 0.0, al.min(axis=3)).max(axis=2).T  # (B, G)
 
     def _learn_shape(self, ks, e, nh, nz, scores):
         """Move the per-step shape by the seen UAVs' errors e (B, l, 3); returns `scores`."""
@@ -536,7 +534,7 @@ class OnlineMargin:
             if (truth and 1 <= k <= p.pred.shape[1] and k not in p.done
                     and abs(t_ns - p.t_ns - k * dt_ns) <= dt_ns / 2):
                 p.done.add(k)
-                groups.setdefault((p.uav, id(p.nodes_p), p.pred.shape[1]), []).append((p, k - 1))
+                groups.setdefault((p.uav, p.nodes_p.tobytes(), p.pred.shape[1]), []).append((p, k - 1))
         for members in groups.values():
             ps = [m[0] for m in members]
             scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
