@@ -411,8 +411,8 @@ class OnlineMargin:
         n = min(self._rn, self._fw)
         known = self._rseen[:n].sum(axis=0) >= self.floor_plans  # (H,) steps with enough evidence
         if known[1:].any():
-            pend = [p for p in self.pending if p.done]
-            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend]),  # (M, H, G)
+            pend = [p for p in self.pending if p.done and p.steps is not None]
+            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend if p.steps is not None]),  # (M, H, G)
                   np.concatenate([self._rsh[:n]] + [p.s_h[None] for p in pend]),  # (M, H)
                   np.concatenate([self._rsz[:n]] + [p.s_z[None] for p in pend]))
             if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
@@ -556,7 +556,7 @@ class OnlineMargin:
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
                 if p.done and not p.counted:  # came due in full without a detection
                     self._update(False)
-                if p.done and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
+                if p.done and p.steps is not None and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
                     j = self._rn % self._fw
                     self._ra[j], self._rsh[j], self._rsz[j], self._rseen[j] = p.steps, p.s_h, p.s_z, p.seen
                     self._rn += 1
@@ -586,13 +586,14 @@ class OnlineAdaptiveAllocator(AdaptiveAllocator):
     lr: float = 0.05
     lr_shape: float = 0.02
     jump: float = 0.25
+    floor: str = "evidence"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.online is None:
             object.__setattr__(self, "online", OnlineMargin(self._margin(), self.target, self.lr, self.lr_shape,
                                                             jump=self.jump, p_max_w=self.p_max_w,
-                                                            p_det_w=self.p_det_w, eta=self.eta))
+                                                            p_det_w=self.p_det_w, eta=self.eta, floor=self.floor))
 
     @classmethod
     def from_file(cls, path, **kw) -> OnlineAdaptiveAllocator:

@@ -18,6 +18,7 @@ from link.signing import key_file_warning, key_from_passphrase, load_key_file
 
 ALLOCATORS = ("fixed", "adaptive", "adaptive-online")
 ON_ERROR = ("continue", "stop")
+MARGIN_FLOORS = ("evidence", "calibrated")  # covert.online.OnlineMargin's floor
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,9 @@ class CUConfig:
     for the shipped GKAE on the simulated swarm) or "linear"/None (the uncalibrated linear margin).
     allocator (default adaptive-online): "fixed" is the paper's Algorithm 2 (one λ, no margin). fallback_predictor serves any number of UAVs for
     which `predictor` has no checkpoint. adaptive-online: the adaptive allocator whose margin learns
-    online (covert.online), warm-started from margin_file. swarm_kinematics: use a margin file's kinematic bound
+    online (covert.online), warm-started from margin_file; margin_floor: how far its shape may fall below a
+    calibrated margin's ("evidence", default: as far as the stream's own scored plans allow; "calibrated":
+    never, the fifth session's learner). swarm_kinematics: use a margin file's kinematic bound
     (covert.adaptive: vehicles at exactly V_max turning at most θ_max, the simulated swarm only); off, the
     bound is dropped with a warning (fail safe: a hovering or slower vehicle breaks it). failsafe (default on): covert.failsafe
     wraps the allocator (UAVs no longer heard are balls growing at >= vmax_m_s, dropped after
@@ -73,6 +76,7 @@ class CUConfig:
     lambda_: float = 0.5
     margin_file: str | None = "shipped"
     swarm_kinematics: bool = False
+    margin_floor: str = "evidence"
     failsafe: bool = True
     vmax_m_s: float = 30.0
     forget_s: float = 300.0
@@ -124,6 +128,8 @@ class CUConfig:
             (self.vmax_m_s > 0 and self.forget_s > 0, f"vmax and forget_s must be > 0, got {self.vmax_m_s}, "
                                                       f"{self.forget_s}"),
             (self.expect_uavs is None or self.expect_uavs >= 1, f"expect_uavs must be >= 1, got {self.expect_uavs}"),
+            (self.margin_floor in MARGIN_FLOORS,
+             f"margin_floor {self.margin_floor!r}: expected one of {', '.join(MARGIN_FLOORS)}"),
         ]
         for ok, msg in checks:
             if not ok:

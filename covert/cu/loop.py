@@ -220,8 +220,11 @@ class CentralUnit:
             else:
                 margin = load_margin(cfg.margin_file, dt_s=cfg.dt_s, horizon_steps=cfg.horizon_steps,
                                      vmax_m_s=cfg.vmax_m_s, swarm_kinematics=cfg.swarm_kinematics)
-                kind = OnlineAdaptiveAllocator if cfg.allocator == "adaptive-online" else AdaptiveAllocator
-                allocator = kind(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
+                if cfg.allocator == "adaptive-online":
+                    allocator = OnlineAdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w,
+                                                        eta=cfg.eta, floor=cfg.margin_floor)
+                else:
+                    allocator = AdaptiveAllocator(margin=margin, p_max_w=cfg.p_max_w, p_det_w=cfg.p_det_w, eta=cfg.eta)
             if cfg.failsafe:
                 allocator = FailSafeAllocator(allocator, vmax_m_s=cfg.vmax_m_s, forget_s=cfg.forget_s,
                                               expect_uavs=cfg.expect_uavs, horizon_steps=cfg.horizon_steps,

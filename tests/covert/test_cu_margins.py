@@ -116,6 +116,19 @@ def test_another_rate_resamples_by_lead_time(capsys):
     assert np.allclose(same.radius_h_m, m.radius_h_m) and np.allclose(same.radius_z_m, m.radius_z_m)
 
 
+def test_margin_floor_reaches_the_learner():
+    """--margin-floor picks how far the learned shape may fall below the calibrated one (covert.online)."""
+    nodes = Nodes((1, 2), np.array([[0.0, 0, 0], [100.0, 0, 0]]))
+    assert CentralUnit.from_config(config_from_args(_args()), nodes=nodes).allocator.inner.online.floor == "evidence"
+    cfg = config_from_args(_args("--margin-floor", "calibrated"))
+    assert cfg.margin_floor == "calibrated"
+    assert CentralUnit.from_config(cfg, nodes=nodes).allocator.inner.online.floor == "calibrated"
+    with pytest.raises(ValueError, match="margin_floor 'never'"):
+        CUConfig(margin_floor="never")
+    with pytest.raises(SystemExit):
+        _args("--margin-floor", "never")
+
+
 def test_lambda_alone_asks_for_the_fixed_allocator():
     assert config_from_args(_args("--lambda", "0.3")).allocator == "fixed"
     assert config_from_args(_args()).allocator == "adaptive-online"

@@ -30,7 +30,7 @@ _FLAG_FIELDS = {
     "allocator": "allocator", "lambda_": "lambda_", "margin": "margin_file", "nodes": "nodes_n",
     "node_seed": "nodes_seed", "nodes_file": "nodes_file", "publish": "publish", "key": "key",
     "passphrase": "passphrase", "vehicle_key": "vehicle_key", "vehicle_passphrase": "vehicle_passphrase",
-    "swarm_kinematics": "swarm_kinematics", "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
+    "swarm_kinematics": "swarm_kinematics", "margin_floor": "margin_floor", "failsafe": "failsafe", "vmax": "vmax_m_s", "forget_s": "forget_s",
     "expect_uavs": "expect_uavs",
     "on_log_error": "on_sink_error", "on_publish_error": "publish_on_error",
 }
@@ -59,6 +59,9 @@ def add_cu_arguments(parser: argparse.ArgumentParser, publish_help: str | None =
                    help="margin of the adaptive allocators: a calibrated margin file (covert.adaptive.Margin JSON), "
                         "'shipped' (default: calibrated for the shipped GKAE on the simulated swarm) or 'linear' "
                         "(uncalibrated)")
+    g.add_argument("--margin-floor", choices=("evidence", "calibrated"), default=None,
+                   help="adaptive-online from a calibrated --margin: how far the learned shape may fall below the "
+                        "calibrated one (default evidence: as far as the stream's own scored plans allow; calibrated: never)")
     g.add_argument("--swarm-kinematics", action="store_const", const=True, default=None,
                    help="use the margin file's kinematic bound (vehicles at exactly V_max turning at most θ_max: "
                         "the simulated swarm only; default: dropped, with a warning)")
