@@ -196,7 +196,10 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=90.0, help="plans per run: this many seconds at 10 Hz")
     ap.add_argument("--predictor", default="gkae")
     ap.add_argument("--val-runs", type=int, default=600, help="validation swarm runs for the offline margin")
-    ap.add_argument("--margin", type=Path, default=None, help="use this offline margin (JSON) instead")
+    ap.add_argument("--margin", default=None,
+                    help="use this offline margin instead: a JSON file, or 'shipped' (the CU's default margin as the "
+                         "CU loads it: covert.cu.margins.load_margin, 3D reach at >= 30 m/s, no kinematic bound); "
+                         "needed for --predictor guard")
     ap.add_argument("--save-margin", type=Path, default=None, help="write the calibrated margin here")
     ap.add_argument("--cases", default="swarm,circles,figure_eights,circles_radar,figure_eights_radar,stall")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of the online margin (from the default margin) and running P_det "
@@ -214,7 +217,16 @@ def main() -> int:
     import torch
     torch.set_num_threads(1)
     c0 = time.perf_counter()
-    margin = Margin.load(args.margin) if args.margin else calibrated_margin(args.predictor, args.val_runs)
+    if args.margin == "shipped":
+        from covert.cu.margins import load_margin
+        margin = load_margin("shipped", dt_s=DT, horizon_steps=H, vmax_m_s=30.0, warn=lambda _line: None)
+    elif args.margin:
+        margin = Margin.load(args.margin)
+    elif args.predictor == "guard":
+        raise SystemExit("--predictor guard needs --margin (a JSON file or 'shipped'): the guard has no batch "
+                         "forecast for the bench to calibrate a margin on")
+    else:
+        margin = calibrated_margin(args.predictor, args.val_runs)
     if args.save_margin:
         margin.save(args.save_margin)
     print(f"offline margin: α {margin.alpha:.3g}, q {margin.quantile}, {margin.n_runs} runs, "
