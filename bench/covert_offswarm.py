@@ -17,7 +17,11 @@ scored against the vehicles' true positions over its 10 s horizon on the 0.1 s g
 - circles_radar, figure_eights_radar: the same runs seen by a radar only (no reported velocity,
   so the tracker must infer it: it lags the manoeuvres);
 - stall: a held-out swarm run whose telemetry stops for 15 s from a third of the run on (30 s to
-  45 s at --seconds 90) while the UAVs fly on.
+  45 s at --seconds 90) while the UAVs fly on;
+- slow (not in the default --cases): the same held-out swarm runs with each UAV reporting at about
+  2.7 Hz (log-normally jittered intervals around 3.7 ticks, each UAV at its own phase: the 2015
+  APM:Copter tlog's rate), with a row of the fail-safe's fixed freshness rules
+  (gap_factor=None) beside the rate-aware default.
 Allocators, each inside covert.failsafe.FailSafeAllocator (as the CU runs them; expect_uavs = 4,
 vmax 30 m/s): fixed λ = 0.6; adaptive with the offline margin (calibrated here on validation
 swarm runs, target 1%, unless --margin); adaptive-online warm-started from the same margin
@@ -56,6 +60,20 @@ DT, H, L = 0.1, 100, 4
 T0_NS = 1_700_000_000 * 10**9
 PLOT_ALLOCATOR = "adaptive-online, default margin"
 STALL_S = 15.0  # from a third of the run on
+SLOW_TICKS = 3.7  # slow: each UAV's mean report interval in ticks (2.7 Hz, as the 2015 APM:Copter tlog)
+
+
+def slow_heard(T: int, seed: int, mean_ticks: float = SLOW_TICKS, sigma: float = 0.35) -> np.ndarray:
+    """(T, L) which UAV is heard at which tick: each from its own random phase, at log-normally
+    jittered intervals around mean_ticks (at least one tick)."""
+    rng = np.random.default_rng([seed, 0x51])
+    m = np.zeros((T, L), bool)
+    for u in range(L):
+        i = int(rng.integers(0, 4))
+        while i < T:
+            m[i, u] = True
+            i += max(1, int(round(mean_ticks * rng.lognormal(0.0, sigma))))
+    return m
 
 
 def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Margin:
@@ -76,7 +94,7 @@ def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Ma
 def truth(case: str, i: int, seconds: float, offset: int = 500):
     n = int(round(seconds / DT)) + H
     case = case.removesuffix("_radar")
-    if case in ("swarm", "stall"):
+    if case in ("swarm", "stall", "slow"):
         from link.swarm import SwarmConfig, init_state, rollout
         from predict.data import split_seeds
 
@@ -103,7 +121,10 @@ def simulate(p, v, heard, predictor: str, seed: int, velocity: bool = True):
     out = []
     for i in range(p.shape[0] - H):
         t_ns = T0_NS + i * 10**8
-        reps = truth_reports(t_ns, p[i], v[i] if velocity else np.full_like(v[i], np.nan)) if heard[i] else []
+        on = np.broadcast_to(heard[i], (p.shape[1],))  # heard (T,) for every UAV, or (T, L) per UAV
+        ids = np.flatnonzero(on)
+        reps = truth_reports(t_ns, p[i, ids], v[i, ids] if velocity else np.full_like(v[i, ids], np.nan),
+                             sysids=ids + 1) if len(ids) else []
         observed = radar.observe(t_ns, reps)
         tracks = tracker.step(t_ns, observed)
         fc = pred.forecast(tracks, horizon_steps=H, dt_s=DT)
@@ -163,6 +184,9 @@ def _allocators(margin: Margin, case: str, wrap):
            "adaptive-online, default margin": lambda: wrap(OnlineAdaptiveAllocator(Margin.linear(), target=0.01))}
     if case == "stall":
         out["adaptive, no fail-safe"] = lambda: AdaptiveAllocator(margin)
+    if case == "slow":  # the fail-safe's fixed freshness rules (0.5 s stale, 1 s blind), as before rate-aware freshness
+        out["adaptive-online, fixed freshness"] = lambda: FailSafeAllocator(OnlineAdaptiveAllocator(margin, target=0.01),
+                                                                            expect_uavs=L, gap_factor=None)
     return out
 
 
@@ -248,6 +272,8 @@ def main() -> int:
             if case == "stall":
                 k0 = int(round(args.seconds / 3 / DT))
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
+            elif case == "slow":
+                heard = slow_heard(p.shape[0], seed)
             ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"))
             variants = [x for x in args.online_variants.split(";") if x.strip()]
             offline = [x for x in args.offline_variants.split(";") if x.strip()]
