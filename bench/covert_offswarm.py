@@ -63,17 +63,10 @@ STALL_S = 15.0  # from a third of the run on
 SLOW_TICKS = 3.7  # slow: each UAV's mean report interval in ticks (2.7 Hz, as the 2015 APM:Copter tlog)
 
 
-def slow_heard(T: int, seed: int, mean_ticks: float = SLOW_TICKS, sigma: float = 0.35) -> np.ndarray:
-    """(T, L) which UAV is heard at which tick: each from its own random phase, at log-normally
-    jittered intervals around mean_ticks (at least one tick)."""
-    rng = np.random.default_rng([seed, 0x51])
-    m = np.zeros((T, L), bool)
-    for u in range(L):
-        i = int(rng.integers(0, 4))
-        while i < T:
-            m[i, u] = True
-            i += max(1, int(round(mean_ticks * rng.lognormal(0.0, sigma))))
-    return m
+def slow_heard(T: int, seed: int) -> np.ndarray:
+    """(T, L) which UAV is heard at which tick (tracking.radar.slow_schedule at SLOW_TICKS)."""
+    from tracking.radar import slow_schedule
+    return slow_schedule(T, L, np.random.default_rng([seed, 0x51]), SLOW_TICKS)
 
 
 def calibrated_margin(predictor: str, val_runs: int, target: float = 0.01) -> Margin:

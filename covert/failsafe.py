@@ -67,7 +67,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -93,12 +93,13 @@ class _Seen:
 @dataclass
 class _Rate:
     """One UAV's report timing: its track's last update (ns), the intervals between its last
-    updates (s), and the tracker's status at that update (None: seen only coasting since)."""
+    updates (s), and the tracker's status at that update (None: seen only coasting since); gap_s:
+    their long gap (`FailSafeAllocator.interval_s`), kept as the intervals change."""
 
     last_ns: int
     intervals: deque
     status: str | None = None
-    n: int = field(default=0)  # intervals measured in all
+    gap_s: float | None = None
 
 
 def _last_update_ns(track) -> int:
@@ -217,7 +218,8 @@ class FailSafeAllocator:
                 self.rates[uav] = _Rate(last, deque(maxlen=self.rate_window), seen_status)
             elif last > r.last_ns:
                 r.intervals.append((last - r.last_ns) * 1e-9)
-                r.n += 1
+                if len(r.intervals) >= self.rate_min_intervals:  # once per new interval, not per question
+                    r.gap_s = float(np.quantile(np.fromiter(r.intervals, float), self.gap_quantile, method="lower"))
                 r.last_ns, r.status = last, seen_status
             elif seen_status is not None:
                 r.status = seen_status  # the status the tracker gave this update
@@ -226,9 +228,7 @@ class FailSafeAllocator:
         """The UAV's typical long gap between updates (s): the `gap_quantile` quantile (lower order
         statistic) of its last `rate_window` intervals; None with fewer than `rate_min_intervals`."""
         r = self.rates.get(int(uav))
-        if r is None or len(r.intervals) < self.rate_min_intervals:
-            return None
-        return float(np.quantile(np.fromiter(r.intervals, float), self.gap_quantile, method="lower"))
+        return None if r is None else r.gap_s
 
     def rate_limit_s(self, uav: int) -> float | None:
         """R = min(max_stale_s, gap_factor · interval_s): how old the UAV's coasting track may be

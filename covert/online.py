@@ -106,8 +106,10 @@ class _Pending:
     alpha: float = 0.0  # the α the plan was made with
     counted: bool = False  # its detection has been counted (it stays to the end for the shape)
     done: set = field(default_factory=set)
-    steps: np.ndarray | None = None  # (H, G) its score at each step scored so far (0: not yet), per h factor
-    seen: np.ndarray | None = None  # (H,) bool: step scored against position reports (not the tracks alone)
+    # (H, G) its score at each step scored so far (0: not yet), per h factor, and (H,) which steps were
+    # scored against position reports (not the tracks alone); `remember` sizes both
+    steps: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
 def _fresh_positions(tracks, t_ns: int, stale_after_s: float,
@@ -269,8 +271,11 @@ class OnlineMargin:
         if not set(int(u) for u in forecast.uav) <= self._trusted:
             self.skipped += 1
             return
+        w = np.asarray(nodes.p_enu_m, float)
+        if self.pending and np.array_equal(self.pending[-1].nodes_p, w):
+            w = self.pending[-1].nodes_p  # the same nodes, one array: `observe` groups plans by its identity
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
-                                     np.asarray(nodes.p_enu_m, float), self.s_h.copy(), self.s_z.copy(),
+                                     w, self.s_h.copy(), self.s_z.copy(),
                                      alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g))),
                                      seen=np.zeros(pred.shape[1], bool)))
 
@@ -411,8 +416,8 @@ class OnlineMargin:
         n = min(self._rn, self._fw)
         known = self._rseen[:n].sum(axis=0) >= self.floor_plans  # (H,) steps with enough evidence
         if known[1:].any():
-            pend = [p for p in self.pending if p.done and p.steps is not None]
-            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend if p.steps is not None]),  # (M, H, G)
+            pend = [p for p in self.pending if p.done]
+            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend]),  # (M, H, G)
                   np.concatenate([self._rsh[:n]] + [p.s_h[None] for p in pend]),  # (M, H)
                   np.concatenate([self._rsz[:n]] + [p.s_z[None] for p in pend]))
             if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
@@ -534,7 +539,7 @@ class OnlineMargin:
             if (truth and 1 <= k <= p.pred.shape[1] and k not in p.done
                     and abs(t_ns - p.t_ns - k * dt_ns) <= dt_ns / 2):
                 p.done.add(k)
-                groups.setdefault((p.uav, p.nodes_p.tobytes(), p.pred.shape[1]), []).append((p, k - 1))
+                groups.setdefault((p.uav, id(p.nodes_p), p.pred.shape[1]), []).append((p, k - 1))
         for members in groups.values():
             ps = [m[0] for m in members]
             scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
@@ -556,7 +561,7 @@ class OnlineMargin:
             if int(round((t_ns - p.t_ns) / dt_ns)) >= p.pred.shape[1]:
                 if p.done and not p.counted:  # came due in full without a detection
                     self._update(False)
-                if p.done and p.steps is not None and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
+                if p.done and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
                     j = self._rn % self._fw
                     self._ra[j], self._rsh[j], self._rsz[j], self._rseen[j] = p.steps, p.s_h, p.s_z, p.seen
                     self._rn += 1

@@ -141,3 +141,18 @@ def truth_reports(t_ns: int, p_enu_m, v_enu_m_s=None, sysids=None) -> list[Posit
                            lon_deg=nan, alt_m=nan, relative_alt_m=nan, p_enu_m=p[i].copy(),
                            v_enu_m_s=v[i].copy(), hdg_deg=None)
             for i, s in enumerate(ids)]
+
+
+def slow_schedule(T: int, L: int, rng: np.random.Generator, mean_ticks: float = 3.7,
+                  sigma: float = 0.35) -> np.ndarray:
+    """(T, L) bool: which of L vehicles reports at which of T ticks when telemetry is slower than
+    the tick: each from its own random phase (one of the first 4 ticks), at log-normally jittered
+    intervals of mean_ticks x lognormal(0, sigma) ticks (at least one). The default is about 2.7 Hz
+    at 10 Hz ticks, the rate of a 2015 APM:Copter ground-station tlog."""
+    m = np.zeros((T, L), bool)
+    for u in range(L):
+        i = int(rng.integers(0, 4))
+        while i < T:
+            m[i, u] = True
+            i += max(1, int(round(mean_ticks * rng.lognormal(0.0, sigma))))
+    return m

@@ -16,7 +16,7 @@ from covert.power import FixedLambdaAllocator, safe_power_w
 from covert.types import Nodes
 from link.swarm import SwarmConfig, init_state, rollout
 from predict.registry import get_predictor
-from tracking.radar import RadarConfig, RadarModel, truth_reports
+from tracking.radar import RadarConfig, RadarModel, slow_schedule, truth_reports
 from tracking.tracker import KalmanTracker, TrackerConfig
 from tracking.types import Track, TrackSet
 
@@ -310,17 +310,9 @@ def test_the_cu_drops_a_margin_files_swarm_kinematics_unless_told(tmp_path, caps
 
 # --- rate-aware freshness: a slow stream is not a lost stream -------------------------------------
 
-def slow_heard(T: int, L: int, seed: int, mean_ticks: float = 3.7, sigma: float = 0.35):
-    """(T, L) bool: each UAV reports on its own jittered schedule, about 2.7 Hz (a ground-station
-    tlog's rate) at 10 Hz ticks: gaps of mean_ticks x lognormal(0, sigma) ticks."""
-    rng = np.random.default_rng(seed)
-    m = np.zeros((T, L), bool)
-    for k in range(L):
-        i = int(rng.integers(0, 4))
-        while i < T:
-            m[i, k] = True
-            i += max(1, int(round(mean_ticks * rng.lognormal(0.0, sigma))))
-    return m
+def slow_heard(T: int, L: int, seed: int):
+    """(T, L) bool: each UAV on its own jittered schedule, about 2.7 Hz at 10 Hz ticks."""
+    return slow_schedule(T, L, np.random.default_rng(seed))
 
 
 def _feed(fs, uav_times, t_end_ns, status="confirmed", node=None):
