@@ -35,6 +35,15 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   the shape (without reports, 0). The score is left alone: granting the true distance the noise
   hid every detection near a calibrated margin's boundary (11 % of the plans against the truth on
   tuning circles runs);
+- asynchronous telemetry (each UAV at its own rate and phase, e.g. 2.7 Hz: its track coasts
+  between reports): the running mean of (report − track) lives as long as the track, so the
+  truth at a report is not that report's noise (`_truth`); the plans made from coasting tracks
+  the fail-safe still judges fresh (its stale_s) are learned from (LEARN_COASTING); and a step
+  where only some of a plan's UAVs are reported is scored at least at each reported UAV's own
+  score (`_score_alone`: the largest own score over the UAVs bounds the plan's), so it counts as
+  evidence for them. Before, on four UAVs at 2.7 Hz, three plans in four were skipped, a step
+  was evidence only where every UAV reported at once, and the truth at each report was the
+  report: used power 0.36-0.46 on tuning runs, 0.56-0.64 after;
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
@@ -91,6 +100,7 @@ JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outli
 FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
 LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
 EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
+LEARN_COASTING = True  # plans made from coasting tracks the fail-safe still judged fresh (stale_s) are learned from
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
@@ -113,12 +123,15 @@ class _Pending:
 
 
 def _fresh_positions(tracks, t_ns: int, stale_after_s: float,
-                     stale_s: dict[int, float] | None = None) -> dict[int, np.ndarray]:
+                     stale_s: dict[int, float] | None = None, coasting: bool = False) -> dict[int, np.ndarray]:
     """The confirmed tracks updated within their staleness limit: stale_s[uav] where given (a
-    rate-aware limit, e.g. covert.failsafe's), else stale_after_s."""
+    rate-aware limit, e.g. covert.failsafe's), else stale_after_s. coasting: also a coasting track
+    within a stale_s limit given for it (the fail-safe judged it fresh at that age)."""
     out = {}
     for tr in () if tracks is None else tracks.tracks:
-        if getattr(tr, "status", "confirmed") in ("coasting", "tentative"):
+        status = getattr(tr, "status", "confirmed")
+        if status == "tentative" or (status == "coasting"
+                                     and not (coasting and stale_s is not None and int(tr.uav) in stale_s)):
             continue
         last = int(getattr(tr, "last_update_ns", 0) or 0)
         limit = stale_after_s if stale_s is None else float(stale_s.get(int(tr.uav), stale_after_s))
@@ -241,8 +254,10 @@ class OnlineMargin:
         self.scored = 0
         self.missed = 0
         self.skipped = 0  # plans not learned from: made from tracks not yet confirmed, or coasting
-        self._trusted: set[int] = set()
+        self._trusted: set[int] = set()  # the UAVs whose plans are learned from (see `remember`)
+        self.learn_coasting = LEARN_COASTING
         self._bias: dict[int, tuple] = {}  # per UAV: running mean, noise variance, last (report − track)
+        self._bias_age: dict[int, float] = {}  # per UAV: its track's age at the last tick the mean was kept
         self.bias_ewma = float(bias_ewma)
         self.count = count
         self.jump = float(jump)
@@ -279,11 +294,15 @@ class OnlineMargin:
                                      alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g))),
                                      seen=np.zeros(pred.shape[1], bool)))
 
-    def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
+    def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray],
+                     reported=()) -> np.ndarray | None:
         """Per plan (all with the same UAVs and nodes), the smallest α of its shape at which none of
         its nodes is detected at its step ks (0-based) against the fresh tracks, (B, G): column j
         with the plan's horizontal shape times self._g[j] (column 0: its own shape); None if none of
-        their UAVs is seen. Also moves the per-step shape by the errors seen."""
+        their UAVs is seen. Where some but not all of the plan's UAVs are `reported` (asynchronous
+        telemetry: each vehicle at its own rate and phase), the score is at least each reported
+        UAV's own one (`_score_alone`), so the step is evidence for those UAVs. Also moves the
+        per-step shape by the errors seen."""
         uav = ps[0].uav
         seen = [i for i, u in enumerate(uav) if u in truth]
         if not seen:
@@ -302,6 +321,9 @@ class OnlineMargin:
             d_true = np.linalg.norm(w[:, None] - y[None], axis=-1).min(axis=1)  # (N,)
             capped = power_from_distance_w(d_true, *self.power) >= self.power[0]
             scores = self._score_exact(ps, ks, pred, pk, w, d_true, capped, sh, sz)
+            rep = [i for i in seen if uav[i] in reported]
+            if rep and len(rep) < len(uav):
+                scores = np.maximum(scores, self._score_alone(ps, ks, pred, pk, w, rep, truth, sh, sz))
         e = pk[:, seen] - y[None]  # (B, l, 3) the seen UAVs' errors, less what the truth's own noise explains
         return self._learn_shape(ks, e, nh, nz, scores)
 
@@ -347,6 +369,32 @@ class OnlineMargin:
         if m.v_max_m_s is not None:
             al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], sz1[None], dt[None]))
         return np.where(capped[None, None], 0.0, al.min(axis=3)).max(axis=2).T  # (B, G)
+
+    def _score_alone(self, ps, ks, pred, pk, w, rep, truth, sh, sz) -> np.ndarray:
+        """The largest over the UAVs `rep` (indices into the plan's UAVs) of each one's own score: the
+        smallest α at which its cylinder comes within its own true distance of every node (its own
+        cap: its own true safe power). At a node whose truly nearest UAV is l*, the plan's score is at
+        most l*'s own (l*'s cylinder alone already keeps it safe), so the largest over all UAVs bounds
+        the plan's: each UAV's own score, scored when it is reported, is a sample of that bound, while
+        a plan's score over some UAVs alone (the others' truth unknown) is not. (B, G)."""
+        uav = ps[0].uav
+        y = np.stack([truth[uav[i]] for i in rep])  # (r, 3)
+        d_own = np.linalg.norm(w[:, None] - y[None], axis=-1)  # (N, r)
+        capped = power_from_distance_w(d_own, *self.power) >= self.power[0]
+        diff = pk[:, None, rep] - w[None, :, None]  # (B, N, r, 3)
+        rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
+        g = self._g[:, None, None, None]
+        al = _alpha_bound(rho[None], zz[None], g * sh[None], sz[None], d_own[None, None])  # (G, B, N, r)
+        m = self.base
+        if m.v_max_m_s is not None:
+            d1 = pred[:, None, rep, 0] - w[None, :, None]
+            lead = (ks * m.dt_s)[:, None, None]
+            rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * lead, 0.0)
+            z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
+            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
+            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
+            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], sz1[None], d_own[None, None]))
+        return np.where(capped[None, None], 0.0, al).max(axis=(2, 3)).T  # (B, G)
 
     def _learn_shape(self, ks, e, nh, nz, scores):
         """Move the per-step shape by the seen UAVs' errors e (B, l, 3); returns `scores`."""
@@ -488,11 +536,24 @@ class OnlineMargin:
             la = max(la, min(float(np.log(score * (1.0 + self.jump))), self.log_alpha + JUMP_MAX_LOG))  # ≤ ×2
         self.log_alpha = float(np.clip(la, *self.log_range))
 
-    def _truth(self, fresh: dict, reported: dict) -> dict:
+    def _truth(self, fresh: dict, reported: dict, ages: dict | None = None) -> dict:
         """Where each UAV is now: its fresh track corrected by the running mean of (report −
-        track), which is the tracker's lag plus report noise averaged down (EWMA, `bias_ewma`);
-        the report alone for a UAV without a fresh track; the track alone without reports."""
+        track), which is the tracker's lag plus report noise averaged down (EWMA, `bias_ewma`;
+        between a slow stream's reports, the mean as it stood at the last one); the report alone
+        for a UAV without a fresh track; the track alone without reports. The running mean lives as
+        long as the UAV's track (ages: each track's age_s this tick; a track gone or younger than
+        at the last report is a new one, with its own lag), not only while the track is fresh: at
+        2.7 Hz a track coasts between reports, and a mean restarted at each report is the noisy
+        report itself (5 m σ: the plans scored against it read report noise as forecast error)."""
         out = dict(fresh)
+        if ages is not None:
+            for u in [u for u in self._bias if u not in ages or ages[u] < self._bias_age.get(u, -1.0)]:
+                del self._bias[u]  # a restarted track has its own lag
+                self._bias_age.pop(u, None)
+            self._bias_age.update({u: a for u, a in ages.items() if u in self._bias or u in reported})
+        for u in fresh:
+            if u not in reported and u in self._bias and self._bias[u][0] is not None:
+                out[u] = fresh[u] + self._bias[u][0]
         self._noise = {}
         g = self.bias_ewma
         for u, y in reported.items():
@@ -511,8 +572,9 @@ class OnlineMargin:
                 self._noise[u] = (float(np.hypot(sd[0], sd[1])), float(sd[2]))
             else:
                 out[u] = y
-        for u in [u for u in self._bias if u not in fresh]:
-            del self._bias[u]  # a restarted track has its own lag
+        if ages is None:
+            for u in [u for u in self._bias if u not in fresh]:
+                del self._bias[u]  # no track ages: a restarted track cannot be told apart
         return out
 
     def observe(self, t_ns: int, tracks, reports=None, stale_s: dict[int, float] | None = None) -> None:
@@ -529,9 +591,11 @@ class OnlineMargin:
                 if not (np.isfinite(v) and v > 0):
                     raise ValueError(f"stale_s[{u}] must be a finite limit > 0 s, got {v}")
         fresh = _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s)
-        self._trusted = set(fresh)
+        self._trusted = set(fresh) if not self.learn_coasting else set(
+            _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s, coasting=True))
         reported = _report_positions(reports, t_ns, self.base.dt_s)
-        truth = self._truth(fresh, reported)
+        ages = {int(tr.uav): float(getattr(tr, "age_s", 0.0) or 0.0) for tr in (() if tracks is None else tracks.tracks)}
+        truth = self._truth(fresh, reported, ages if tracks is not None else None)
         dt_ns = self.base.dt_s * 1e9
         groups: dict[tuple, list] = {}
         for p in self.pending:
@@ -542,11 +606,11 @@ class OnlineMargin:
                 groups.setdefault((p.uav, id(p.nodes_p), p.pred.shape[1]), []).append((p, k - 1))
         for members in groups.values():
             ps = [m[0] for m in members]
-            scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
+            scores = self._score_group(ps, np.array([m[1] for m in members]), truth, reported)
             for (p, k), s in zip(members, () if scores is None else scores):
                 p.score = max(p.score, float(s[0]))
                 p.steps[k] = s
-                p.seen[k] = all(u in reported for u in p.uav if u in truth)
+                p.seen[k] = any(u in reported for u in p.uav)
         self._since += bool(groups)
         if self._since >= 5 and self.lr_shape > 0 and self.shape == "window":  # every 5 scoring ticks
             self._since = 0
