@@ -3,7 +3,7 @@
     python bench/covert_offswarm.py [--runs 3] [--seconds 90] [--predictor gkae] [--val-runs 600]
                                     [--margin JSON] [--save-margin JSON] [--plot PNG]
 
-The CU's per-tick chain without the network: simulated truth -> radar model (σ = 5 m) ->
+The CU's per-tick chain without the network: simulated truth -> radar model (σ = 5 m, --radar-sigma) ->
 KalmanTracker -> predictor (the per-tick `forecast` the live loop uses) -> allocator, every plan
 scored against the vehicles' true positions over its 10 s horizon on the 0.1 s grid
 (covert.detection). Cases, L = 4 UAVs, 25 uniform nodes per run (drawn from the run's seed):
@@ -102,14 +102,14 @@ def truth(case: str, i: int, seconds: float, offset: int = 500):
     return seed, p, v
 
 
-def simulate(p, v, heard, predictor: str, seed: int, velocity: bool = True):
+def simulate(p, v, heard, predictor: str, seed: int, velocity: bool = True, sigma_m: float = 5.0):
     """Per tick (t_ns, tracks, forecast, true safe power (N, H), the radar's reports) and the nodes."""
     from predict.registry import get_predictor
     from tracking.radar import RadarConfig, RadarModel, truth_reports
     from tracking.tracker import KalmanTracker, TrackerConfig
 
     nodes = Nodes(tuple(range(1, 26)), uniform_nodes_p(25, 500.0, np.random.default_rng([seed, 0xC0FE])))
-    radar, tracker = RadarModel(RadarConfig(sigma_m=5.0, seed=seed)), KalmanTracker(TrackerConfig(sigma_m=5.0))
+    radar, tracker = RadarModel(RadarConfig(sigma_m=sigma_m, seed=seed)), KalmanTracker(TrackerConfig(sigma_m=max(sigma_m, 0.5)))
     pred = get_predictor(predictor, n_uavs=L, dims=3)
     out = []
     for i in range(p.shape[0] - H):
@@ -227,6 +227,9 @@ def main() -> int:
                     help="';'-separated OnlineMargin settings to add, e.g. 'lr=0.1,jump=0.2;lr=0.05'")
     ap.add_argument("--offline-variants", default="",
                     help="';'-separated OnlineMargin settings from the offline margin, e.g. 'floor=calibrated'")
+    ap.add_argument("--radar-sigma", type=float, default=5.0,
+                    help="the radar model's position noise σ (m; default 5, the CU's default stand-in; 0: the reports "
+                         "are the true positions, as `covert run --radar-sigma 0` passes an autopilot's)")
     ap.add_argument("--only", default="", help="';'-separated substrings: run only the allocators naming one")
     args = ap.parse_args()
     if args.runs < 1 or args.seconds < 20:
@@ -250,7 +253,8 @@ def main() -> int:
           f"v_max {margin.v_max_m_s}; r_h at 1/5/10 s {margin.radius_h_m[[9, 49, 99]].round(1).tolist()} m "
           f"({time.perf_counter() - c0:.0f} s)", flush=True)
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
-    print(f"\n{args.predictor}, L = {L}, N = 25, {args.runs} runs x {args.seconds:g} s per case; P_det vs true paths, "
+    print(f"\n{args.predictor}, L = {L}, N = 25, radar σ {args.radar_sigma:g} m, {args.runs} runs x {args.seconds:g} s per case; "
+          f"P_det vs true paths, "
           f"0.1 s grid\n")
     print("| case | allocator | plans | P_det [95% CI] | used power | blind plans | blind detections | online α |")
     print("|---|---|---|---|---|---|---|---|")
@@ -267,7 +271,8 @@ def main() -> int:
                 heard[k0:k0 + int(round(STALL_S / DT))] = False
             elif case == "slow":
                 heard = slow_heard(p.shape[0], seed)
-            ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"))
+            ticks, nodes = simulate(p, v, heard, args.predictor, seed, velocity=not case.endswith("_radar"),
+                                    sigma_m=args.radar_sigma)
             variants = [x for x in args.online_variants.split(";") if x.strip()]
             offline = [x for x in args.offline_variants.split(";") if x.strip()]
             for name, make in allocators(margin, case, variants, args.only, offline).items():

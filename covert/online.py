@@ -37,13 +37,17 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   tuning circles runs);
 - asynchronous telemetry (each UAV at its own rate and phase, e.g. 2.7 Hz: its track coasts
   between reports): the running mean of (report − track) lives as long as the track, so the
-  truth at a report is not that report's noise (`_truth`); the plans made from coasting tracks
-  the fail-safe still judges fresh (its stale_s) are learned from (LEARN_COASTING); and a step
-  where only some of a plan's UAVs are reported is scored at least at each reported UAV's own
-  score (`_score_alone`: the largest own score over the UAVs bounds the plan's), so it counts as
-  evidence for them. Before, on four UAVs at 2.7 Hz, three plans in four were skipped, a step
-  was evidence only where every UAV reported at once, and the truth at each report was the
-  report: used power 0.36-0.46 on tuning runs, 0.56-0.64 after;
+  truth at a report is not that report's noise (`_truth`), and its weight adapts to how much of
+  (report − track) is noise (`_gain`: 1 at σ = 0, where the report is the truth); a step where
+  only some of a plan's UAVs are reported is scored at least at each reported UAV's own score
+  (`_score_alone`: the largest own score over the UAVs bounds the plan's), so it counts as
+  evidence for them. Before, on four UAVs at 2.7 Hz a step was evidence only where every UAV
+  reported at once (the floor never moved), and the truth at each report was the report. The
+  plans made from coasting tracks (between a slow stream's reports) are still not learned from:
+  LEARN_COASTING = True learns from those the fail-safe judges fresh (its stale_s), three plans
+  in four on that stream, so the windows (in plans) span a third of the time and the learner
+  narrows faster (tuning runs: used power 0.52 -> 0.59 at P_det 0; APM:Copter b at σ 0:
+  P_det 0.9 % -> 1.7 %);
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
@@ -100,7 +104,9 @@ JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outli
 FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
 LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
 EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
-LEARN_COASTING = True  # plans made from coasting tracks the fail-safe still judged fresh (stale_s) are learned from
+LEARN_COASTING = False  # True: also learn from plans made from coasting tracks the fail-safe judged fresh (stale_s)
+# (off: on the 2.7 Hz APM:Copter b tlog at σ 0 it took P_det 0.9 % -> 1.7 %; see the module docstring)
+GAIN_MIN_N = 10  # successive differences of (report − track) before the running mean's gain adapts (_gain)
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
@@ -555,17 +561,22 @@ class OnlineMargin:
             if u not in reported and u in self._bias and self._bias[u][0] is not None:
                 out[u] = fresh[u] + self._bias[u][0]
         self._noise = {}
-        g = self.bias_ewma
         for u, y in reported.items():
             if u in fresh:
-                b, var, d0, n = self._bias.get(u, (None, np.zeros(3), None, 0))
+                b, var, d0, n, dd0, cov = self._bias.get(u, (None, np.zeros(3), None, 0, None, np.zeros(3)))
                 d = y - fresh[u]
+                g = self.bias_ewma
                 if b is None:
                     b = d  # no noise known until a second report
                 else:  # the noise from successive differences: a lag that drifts (a turn) is not noise
-                    var, n = var + NOISE_EWMA * ((d - d0) ** 2 / 2 - var), n + 1
+                    dd = d - d0
+                    var, n = var + NOISE_EWMA * (dd ** 2 / 2 - var), n + 1
+                    if dd0 is not None:
+                        cov = cov + NOISE_EWMA * (dd * dd0 - cov)
+                    g = self._gain(var, cov, n)
                     b = b + g * (d - b)
-                self._bias[u] = (b, var, d, n)
+                    dd0 = dd
+                self._bias[u] = (b, var, d, n, dd0, cov)
                 out[u] = fresh[u] + b
                 var_n = var / (1 - (1 - NOISE_EWMA) ** n) if n else var  # the EWMA's start-up bias undone
                 sd = np.sqrt(var_n * g / (2 - g))  # the running mean's own noise: the truth's noise here
@@ -576,6 +587,25 @@ class OnlineMargin:
             for u in [u for u in self._bias if u not in fresh]:
                 del self._bias[u]  # no track ages: a restarted track cannot be told apart
         return out
+
+    def _gain(self, var, cov, n: int):
+        """The running mean's weight per axis: at least bias_ewma, more where (report − track) d
+        moves more than noise explains. d as a local level (a drifting lag plus white noise of
+        variance r): its successive differences have variance q + 2r and lag-1 covariance −r, so
+        r = max(−cov, 0), q = max(2 var − 2r, 0) (var: their mean square / 2) and the steady Kalman
+        gain is P / (P + r), P = (q + sqrt(q² + 4qr)) / 2; 1 without noise (σ = 0: the report is
+        the truth, as it was when the mean restarted at each slow report), bias_ewma until GAIN_MIN_N
+        differences are in."""
+        g = np.full(3, self.bias_ewma)
+        if n < GAIN_MIN_N:
+            return g
+        w = 1 - (1 - NOISE_EWMA) ** n  # the EWMAs' start-up bias
+        r = np.maximum(-cov / w, 0.0)
+        q = np.maximum(2 * var / w - 2 * r, 0.0)
+        P = (q + np.sqrt(q * q + 4 * q * r)) / 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            k = np.where(r > 0, P / (P + r), 1.0)
+        return np.maximum(g, np.nan_to_num(k, nan=1.0))
 
     def observe(self, t_ns: int, tracks, reports=None, stale_s: dict[int, float] | None = None) -> None:
         """Score every pending plan's step that falls on t_ns against where the UAVs are seen now:

@@ -36,7 +36,7 @@ def _margin(v_max=20.0):
     return _calibrated(np.linspace(6.0, 250.0, H), np.linspace(3.0, 60.0, H), v_max=v_max)
 
 
-def _slow_run(seconds: float, n_uavs: int, seed: int, learn_coasting: bool = True):
+def _slow_run(seconds: float, n_uavs: int, seed: int, learn_coasting: bool = False):
     truth_p, truth_v = swarm_truth(seed, seconds, n_uavs)
     T = truth_p.shape[0] - H
     margin = _margin()
@@ -71,25 +71,26 @@ def test_between_slow_reports_the_truth_keeps_its_running_mean(slow3):
     assert np.mean(err_truth) < 0.6 * err_report
 
 
-def test_plans_made_from_tracks_the_fail_safe_trusts_between_reports_are_learned_from(slow3):
-    """Most ticks have some UAV coasting between its reports; the fail-safe still judges those tracks
-    fresh (its rate-aware limits, passed as stale_s), so the plans made from them are learned from:
-    only the start-up's are skipped. Without (LEARN_COASTING off) most plans are skipped."""
+def test_plans_made_from_coasting_tracks_are_learned_from_only_when_asked(slow3):
+    """Most ticks have some UAV coasting between its reports. By default (LEARN_COASTING off) the
+    plans made then are not learned from: most plans are skipped. With it on, those the fail-safe
+    still judges fresh (its rate-aware limits, passed as stale_s) are: only the start-up's are."""
     _, ol, rows = slow3
-    assert ol.skipped < 0.15 * len(rows)
-    _, off, rows_off = _slow_run(20.0, 3, 2_000_731, learn_coasting=False)
-    assert off.skipped > 0.5 * len(rows_off)
+    assert ol.skipped > 0.5 * len(rows)
+    _, on, rows_on = _slow_run(20.0, 3, 2_000_731, learn_coasting=True)
+    assert on.skipped < 0.25 * len(rows_on)  # the start-up (a fifth of a 20 s run)
 
 
 def test_asynchronous_reports_are_evidence_for_the_floor_and_no_plan_is_detected(slow3):
     """A step where only some of a plan's UAVs are reported is evidence for those UAVs (each one's
     own score, `_score_alone`): with three UAVs on their own schedules, every step gets the
-    evidence floor's floor_plans; before, a step counted only where every UAV was reported at once
-    (about 2 % of the ticks), and the floor never moved. No plan is detected against the truth."""
+    evidence floor's most of its plans' steps; before, a step counted only where every UAV was
+    reported at once (a few % of the ticks), and the floor never moved. No plan is detected
+    against the truth."""
     _, ol, rows = slow3
     n = min(ol._rn, ol._fw)
     seen = ol._rseen[:n].sum(axis=0)
-    assert seen.min() >= ol.floor_plans
+    assert n >= 50 and seen.min() >= 0.5 * n
     assert sum(r[2] for r in rows) == 0
 
 
