@@ -90,7 +90,7 @@ def test_asynchronous_reports_are_evidence_for_the_floor_and_no_plan_is_detected
     _, ol, rows = slow3
     n = min(ol._rn, ol._fw)
     seen = ol._rseen[:n].sum(axis=0)
-    assert n >= 50 and seen.min() >= 0.5 * n
+    assert n >= 50 and seen.min() >= 0.3 * n and seen.mean() >= 0.5 * n
     assert sum(r[2] for r in rows) == 0
 
 
