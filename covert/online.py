@@ -37,8 +37,8 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   tuning circles runs);
 - asynchronous telemetry (each UAV at its own rate and phase, e.g. 2.7 Hz: its track coasts
   between reports): the running mean of (report − track) lives as long as the track, so the
-  truth at a report is not that report's noise (`_truth`), and its weight adapts to how much of
-  (report − track) is noise (`_gain`: 1 at σ = 0, where the report is the truth); a step where
+  truth at a report is not that report's noise (`_truth`), and where (report − track) carries no
+  noise the report is the truth (`_gain`: σ = 0, e.g. an autopilot's own positions); a step where
   only some of a plan's UAVs are reported is scored at least at each reported UAV's own score
   (`_score_alone`: the largest own score over the UAVs bounds the plan's), so it counts as
   evidence for them. Before, on four UAVs at 2.7 Hz a step was evidence only where every UAV
@@ -46,8 +46,7 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   plans made from coasting tracks (between a slow stream's reports) are still not learned from:
   LEARN_COASTING = True learns from those the fail-safe judges fresh (its stale_s), three plans
   in four on that stream, so the windows (in plans) span a third of the time and the learner
-  narrows faster (tuning runs: used power 0.52 -> 0.59 at P_det 0; APM:Copter b at σ 0:
-  P_det 0.9 % -> 1.7 %);
+  narrows faster (with a gain rule since replaced, APM:Copter b at σ 0: P_det 0.9 % -> 1.7 %);
 - the scale α, one per swarm, tracks the target quantile of the plans' detection scores, as
   adaptive conformal inference does (Gibbs & Candès 2021): a plan's score α* is the smallest α at
   which none of its nodes is detected (covert.calibration's exact bound, here against the
@@ -105,8 +104,8 @@ FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps s
 LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
 EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
 LEARN_COASTING = False  # True: also learn from plans made from coasting tracks the fail-safe judged fresh (stale_s)
-# (off: on the 2.7 Hz APM:Copter b tlog at σ 0 it took P_det 0.9 % -> 1.7 %; see the module docstring)
 GAIN_MIN_N = 10  # successive differences of (report − track) before the running mean's gain adapts (_gain)
+EXACT_NOISE_FRAC = 0.25  # _gain: below this share of noise in (report − track) the reports are exact
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
 
@@ -588,24 +587,19 @@ class OnlineMargin:
                 del self._bias[u]  # no track ages: a restarted track cannot be told apart
         return out
 
-    def _gain(self, var, cov, n: int):
-        """The running mean's weight per axis: at least bias_ewma, more where (report − track) d
-        moves more than noise explains. d as a local level (a drifting lag plus white noise of
-        variance r): its successive differences have variance q + 2r and lag-1 covariance −r, so
-        r = max(−cov, 0), q = max(2 var − 2r, 0) (var: their mean square / 2) and the steady Kalman
-        gain is P / (P + r), P = (q + sqrt(q² + 4qr)) / 2; 1 without noise (σ = 0: the report is
-        the truth, as it was when the mean restarted at each slow report), bias_ewma until GAIN_MIN_N
-        differences are in."""
-        g = np.full(3, self.bias_ewma)
+    def _gain(self, var, cov, n: int) -> float:
+        """The running mean's weight: bias_ewma where (report − track) d carries report noise, 1 where
+        it does not (σ = 0: the report is the truth, and a mean would only lag it). d as a drifting
+        lag plus white noise of variance r: its successive differences have lag-1 covariance −r and
+        mean square q + 2r (var: half of it), so r / var is about 1 with noise (5 m σ: a median of
+        0.96-1.03 per axis on simulated streams, 10 Hz and 2.7 Hz) and about 0 without (a median
+        of 0.00); below EXACT_NOISE_FRAC the reports are taken as exact. bias_ewma until
+        GAIN_MIN_N differences are in. (A Kalman gain from the same estimates moved the mean
+        faster at 5 m σ too, 0.3 on average, and its noisier truth cost power on tuning runs.)"""
         if n < GAIN_MIN_N:
-            return g
-        w = 1 - (1 - NOISE_EWMA) ** n  # the EWMAs' start-up bias
-        r = np.maximum(-cov / w, 0.0)
-        q = np.maximum(2 * var / w - 2 * r, 0.0)
-        P = (q + np.sqrt(q * q + 4 * q * r)) / 2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            k = np.where(r > 0, P / (P + r), 1.0)
-        return np.maximum(g, np.nan_to_num(k, nan=1.0))
+            return self.bias_ewma
+        r = np.maximum(-np.asarray(cov, float), 0.0).sum()
+        return 1.0 if r < EXACT_NOISE_FRAC * max(float(np.sum(var)), 1e-12) else self.bias_ewma
 
     def observe(self, t_ns: int, tracks, reports=None, stale_s: dict[int, float] | None = None) -> None:
         """Score every pending plan's step that falls on t_ns against where the UAVs are seen now:

@@ -36,15 +36,25 @@ def _margin(v_max=20.0):
     return _calibrated(np.linspace(6.0, 250.0, H), np.linspace(3.0, 60.0, H), v_max=v_max)
 
 
-def _slow_run(seconds: float, n_uavs: int, seed: int, learn_coasting: bool = False):
+def _slow_run(seconds: float, n_uavs: int, seed: int, learn_coasting: bool = False, sigma_m: float = 5.0):
     truth_p, truth_v = swarm_truth(seed, seconds, n_uavs)
     T = truth_p.shape[0] - H
     margin = _margin()
     ol = _Recording(margin, target=0.01)
     ol.learn_coasting = learn_coasting
     fs = FailSafeAllocator(OnlineAdaptiveAllocator(margin, online=ol), expect_uavs=n_uavs)
-    rows = run_stream(truth_p, truth_v, fs, heard=slow_heard(T, n_uavs, seed), reports=True, seed=seed)
+    rows = run_stream(truth_p, truth_v, fs, heard=slow_heard(T, n_uavs, seed), reports=True, seed=seed,
+                      sigma_m=sigma_m)
     return truth_p, ol, rows
+
+
+def _truth_errors(truth_p, ol, from_tick=100):
+    """The learner's truth against the true positions (horizontal, m) at the ticks a UAV reported."""
+    out = []
+    for t_ns, pos, reported in ol.seen_truth:
+        i = int(round((t_ns - T0_NS) * 1e-9 / DT))
+        out += [np.linalg.norm(pos[u][:2] - truth_p[i, u - 1, :2]) for u in reported & set(pos) if i >= from_tick]
+    return np.array(out)
 
 
 @pytest.fixture(scope="module")
@@ -58,17 +68,20 @@ def test_between_slow_reports_the_truth_keeps_its_running_mean(slow3):
     its 5 m noise (the plans then read report noise as forecast error). Against the true positions,
     the learner's truth at the reported ticks is well inside the reports' own error."""
     truth_p, ol, _ = slow3
-    err_truth, err_report = [], []
-    for t_ns, out, reported in ol.seen_truth:
-        i = int(round((t_ns - T0_NS) * 1e-9 / DT))
-        if i < 100:  # once the running means have settled
-            continue
-        for u in reported & set(out):
-            err_truth.append(np.linalg.norm(out[u][:2] - truth_p[i, u - 1, :2]))
-    # the radar stand-in's horizontal error at σ = 5 m per axis: a Rayleigh(5) mean, 6.3 m
-    err_report = 5.0 * np.sqrt(np.pi / 2)
-    assert len(err_truth) > 200
-    assert np.mean(err_truth) < 0.6 * err_report
+    err = _truth_errors(truth_p, ol)
+    rayleigh = 5.0 * np.sqrt(np.pi / 2)  # the reports' own horizontal error at σ = 5 m per axis
+    assert len(err) > 200
+    assert np.mean(err) < 0.6 * rayleigh
+
+
+def test_exact_reports_are_the_truth():
+    """σ = 0 (an autopilot's positions passed straight): (report - track) carries no noise, so the
+    running mean would only lag the report; once GAIN_MIN_N differences are in, the learner's truth
+    at a report is that report, the true position."""
+    truth_p, ol, _ = _slow_run(20.0, 2, 2_000_733, sigma_m=0.0)
+    err = _truth_errors(truth_p, ol, from_tick=120)
+    assert len(err) > 40
+    assert np.mean(err < 1e-6) > 0.9 and np.max(err) < 0.5  # (a mean restarted with a track lags a little)
 
 
 def test_plans_made_from_coasting_tracks_are_learned_from_only_when_asked(slow3):
