@@ -164,8 +164,9 @@ def allocators(margin: Margin, case: str, variants=(), only: str = "", offline_v
         kw = _kwargs(spec)
         out[f"adaptive-online, default margin, {spec}"] = (
             lambda kw=kw: wrap(OnlineAdaptiveAllocator(Margin.linear(), online=OnlineMargin(Margin.linear(), **kw))))
-    keep = [x.strip() for x in only.split(";") if x.strip()]
-    return {k: v for k, v in out.items() if not keep or any(x in k for x in keep)}
+    keep = [x.strip() for x in only.split(";") if x.strip()]  # substrings, or '=NAME': that allocator alone
+    return {k: v for k, v in out.items()
+            if not keep or any(k == x[1:] if x.startswith("=") else x in k for x in keep)}
 
 
 def _allocators(margin: Margin, case: str, wrap):
@@ -230,7 +231,9 @@ def main() -> int:
     ap.add_argument("--radar-sigma", type=float, default=5.0,
                     help="the radar model's position noise σ (m; default 5, the CU's default stand-in; 0: the reports "
                          "are the true positions, as `covert run --radar-sigma 0` passes an autopilot's)")
-    ap.add_argument("--only", default="", help="';'-separated substrings: run only the allocators naming one")
+    ap.add_argument("--only", default="", help="';'-separated substrings: run only the allocators naming one "
+                                                "('=NAME': the allocator of exactly that name, e.g. '=adaptive-online', "
+                                                "the CU default)")
     args = ap.parse_args()
     if args.runs < 1 or args.seconds < 20:
         ap.error("--runs must be >= 1 and --seconds >= 20")
