@@ -20,7 +20,7 @@ Each tick times `allocate` of
   only in runs longer than --ticks 100); that `observe` is timed apart (its own column: pruning
   does not touch it) and is not in the allocation time,
 
-each twice, "before" with pruning off (covert.adaptive.PRUNE_MIN_PAIRS raised past L·N: the dense
+each twice, "before" with pruning off (covert.nearest.PRUNE_MIN_PAIRS raised past L·N: the dense
 path, the code before pruning) and "after" with the default, alternating the order tick by tick so
 that a shared machine's load falls on both alike. The table gives p50 / p90 in ms, the p50 ratio,
 the p50 per UAV × node, and whether the two plans were identical (bit for bit) on every tick (for
@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from covert import adaptive  # noqa: E402
+from covert import nearest  # noqa: E402
 from covert.adaptive import AdaptiveAllocator  # noqa: E402
 from covert.cu.config import CUConfig  # noqa: E402
 from covert.cu.margins import load_margin  # noqa: E402
@@ -78,7 +78,7 @@ def allocators(cfg: CUConfig, margin):
 
 
 def timed(alloc, forecast, nodes, min_pairs: int):
-    adaptive.PRUNE_MIN_PAIRS = min_pairs
+    nearest.PRUNE_MIN_PAIRS = min_pairs
     t0 = time.perf_counter()
     plan = alloc.allocate(forecast, nodes)
     return (time.perf_counter() - t0) * 1e3, plan.power_w
@@ -99,7 +99,7 @@ def bench_size(L: int, N: int, names, cfg: CUConfig, margin, ticks: int, seed: i
     nodes = Nodes(tuple(range(N)), uniform_nodes_p(N, cfg.area_m, np.random.default_rng(seed)))
     make = allocators(cfg, margin)
     pair = {n: (make[n](), make[n]()) for n in names}  # (before, after): the online ones learn apart
-    default = adaptive.PRUNE_MIN_PAIRS
+    default = nearest.PRUNE_MIN_PAIRS
     times: dict[str, tuple[list, list]] = {n: ([], []) for n in names}
     observe: dict[str, list] = {n: [] for n in names}
     same = dict.fromkeys(names, True)
@@ -129,7 +129,7 @@ def bench_size(L: int, N: int, names, cfg: CUConfig, margin, ticks: int, seed: i
                     for i in (0, 1):
                         times[n][i].append(res[i][0])
     finally:
-        adaptive.PRUNE_MIN_PAIRS = default
+        nearest.PRUNE_MIN_PAIRS = default
     rows = []
     for n in names:
         b, a = (np.asarray(times[n][i]) for i in (0, 1))
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"the CU's margin {cfg.margin_file!r} did not load")
     print(f"allocation per tick, ms (p50 / p90 over {args.ticks} ticks, layout {args.layout}; H = {cfg.horizon_steps}, "
           f"{1 / cfg.dt_s:g} Hz; margin {cfg.margin_file}, reach {margin.v_max_m_s:g} m/s); "
-          f"before = pruning off, after = default (PRUNE_MIN_PAIRS {adaptive.PRUNE_MIN_PAIRS})\n")
+          f"before = pruning off, after = default (PRUNE_MIN_PAIRS {nearest.PRUNE_MIN_PAIRS})\n")
     print("| L × N | allocator | before p50 / p90 | after p50 / p90 | p50 before/after | after, µs per UAV × node "
           "| same plans | learner observe p50 |")
     print("|---|---|---|---|---|---|---|---|")

@@ -15,7 +15,7 @@ overall and at 1 / 5 / 10 s. L = 4, N = 25, 3D, σ = 5 m tracked inputs. Rows:
   (heading_mode "rotate", what the Calibrator makes now);
 - with --spread NAME: kinematic grow ψ=0.1 with per-UAV scales (|forecast − NAME's| / its
   per-step median)^0.25 (tried in the fourth session, not better).
-Then the per-tick cost of covert.adaptive.worst_case_distance_m at the CU's size (N = 25, L = 4,
+Then the per-tick cost of covert.nearest.worst_case_distance_m at the CU's size (N = 25, L = 4,
 H = 100, one forecast), per bound. --cache keeps the simulated runs and forecasts (about 200 s to
 make) in an .npz for reruns. The test split is never touched: `covert reproduce covert --figures
 headline` reports on it.
@@ -59,7 +59,7 @@ def load_runs(args, names) -> dict:
 
 
 def timing(reps: int = 100) -> None:
-    from covert.adaptive import worst_case_distance_m
+    from covert.nearest import worst_case_distance_m
 
     rng = np.random.default_rng(0)
     uav = np.concatenate([rng.uniform(0, 500, (4, 100, 2)), np.full((4, 100, 1), 100.0)], axis=-1)
@@ -93,9 +93,9 @@ def main() -> int:
     if args.timing_only:
         timing()
         return 0
-    from covert.adaptive import worst_case_distance_m
     from covert.calibration import choose_alpha, error_scales, run_scores
     from covert.detection import detected_run, pdet, power_fraction
+    from covert.nearest import worst_case_distance_m
     from covert.power import power_from_distance_w, safe_power_w
 
     t0 = time.time()

@@ -7,7 +7,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from covert import adaptive
+from covert import nearest as adaptive  # the worst-case machinery (moved from covert.adaptive)
 from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, worst_case_distance_m
 from covert.calibration import Calibrator, allowed_detections, calibrate, choose_alpha, run_scores
 from covert.detection import detected, detected_run, pdet, power_fraction
