@@ -7,7 +7,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from covert import nearest as adaptive  # the worst-case machinery (moved from covert.adaptive)
+from covert import nearest
 from covert.adaptive import AdaptiveAllocator, Margin, kinematic_distance_m, worst_case_distance_m
 from covert.calibration import Calibrator, allowed_detections, calibrate, choose_alpha, run_scores
 from covert.detection import detected, detected_run, pdet, power_fraction
@@ -225,7 +225,7 @@ def radii(rng, kind, B, L, H):
 
 
 class Counting:
-    """Wraps a covert.adaptive function (the real one runs) and counts its calls and rows."""
+    """Wraps a covert.nearest function (the real one runs) and counts its calls and rows."""
 
     def __init__(self, fn):
         self.fn, self.calls, self.rows = fn, 0, 0
@@ -271,11 +271,11 @@ def test_pruning_skips_most_pairs_or_none_and_stays_exact(rng, monkeypatch, layo
         uav[:] = uav[:, :1]  # every UAV on the first one's path
     rh, rz = radii(rng, "shared", B, L, H)
     opts = PRUNE_OPTIONS[option]
-    pairs, dense = Counting(adaptive._pair_d2), Counting(adaptive._nearest_dense)
-    monkeypatch.setattr(adaptive, "_pair_d2", pairs)
-    monkeypatch.setattr(adaptive, "_nearest_dense", dense)
+    pairs, dense = Counting(nearest._pair_d2), Counting(nearest._nearest_dense)
+    monkeypatch.setattr(nearest, "_pair_d2", pairs)
+    monkeypatch.setattr(nearest, "_nearest_dense", dense)
     got = worst_case_distance_m(nodes, uav, rh, rz, prune=True, **opts)
-    C = -(-H // adaptive.PRUNE_CHUNK_STEPS)
+    C = -(-H // nearest.PRUNE_CHUNK_STEPS)
     share = pairs.rows / (N * L * C)  # (node, UAV, chunk) triplets computed exactly, candidates included
     if most:
         assert share < 0.15 and dense.calls == 0
@@ -292,17 +292,17 @@ def test_chunk_bound_is_below_every_exact_distance_of_its_chunk(rng):
         nodes, uav = swarm_scene(rng, 1, 200, 16, 40, offset=offset)
         uav[0, :4, :, :2] = nodes[0, :4, None, :2]  # hovering-over cases: zero horizontal distance
         rh, rz = radii(rng, "per UAV", 1, 16, 40)
-        gh, gz = adaptive.reach_m(40, 0.1, 20.0, 5.0)
+        gh, gz = nearest.reach_m(40, 0.1, 20.0, 5.0)
         rh2, rz2 = rh[:, :1] + gh, rz[:, :1] + gz
-        d2 = adaptive._nearest_dense(nodes, uav, rh[None], rz[None], rh2[None], rz2[None], None)  # min over UAVs
+        d2 = nearest._nearest_dense(nodes, uav, rh[None], rz[None], rh2[None], rz2[None], None)  # min over UAVs
         one = [slice(j, j + 1) for j in range(16)]
-        per_uav = np.stack([adaptive._nearest_dense(nodes, uav[:, j], rh[None, j], rz[None, j], rh2[None, j],
+        per_uav = np.stack([nearest._nearest_dense(nodes, uav[:, j], rh[None, j], rz[None, j], rh2[None, j],
                                                     rz2[None, j], None)[0] for j in one], -1)  # (N, H, L)
-        S = adaptive.PRUNE_CHUNK_STEPS
+        S = nearest.PRUNE_CHUNK_STEPS
         C = -(-40 // S)
         idx = np.minimum(np.arange(C * S), 39).reshape(C, S)
         f = np.stack([a[:, idx] for a in (uav[0, ..., 0], uav[0, ..., 1], uav[0, ..., 2], rh, rz, rh2, rz2)], 2)
-        lb = adaptive._ChunkBounds(f, uav[0, :, 0], nodes[0])(nodes[0])  # (N, C, L)
+        lb = nearest._ChunkBounds(f, uav[0, :, 0], nodes[0])(nodes[0])  # (N, C, L)
         exact_min = per_uav[:, idx].min(axis=2)  # (N, C, L): each UAV's least exact distance over the chunk
         assert np.all(lb <= exact_min) and np.all(per_uav.min(-1) == d2[0])
         assert np.mean(lb > 0) > 0.5  # and it is a bound that bites
@@ -311,17 +311,17 @@ def test_chunk_bound_is_below_every_exact_distance_of_its_chunk(rng):
 def test_default_prunes_from_the_threshold_and_the_allocator_plan_is_unchanged(rng, monkeypatch):
     """The CU's allocators go through the default: at L = 64, N = 1 000 the plan is the dense one's."""
     nodes, uav = swarm_scene(rng, 1, 1000, 64, 100)
-    default = adaptive.PRUNE_MIN_PAIRS
-    calls = Counting(adaptive._nearest_pruned)
-    monkeypatch.setattr(adaptive, "_nearest_pruned", calls)
+    default = nearest.PRUNE_MIN_PAIRS
+    calls = Counting(nearest._nearest_pruned)
+    monkeypatch.setattr(nearest, "_nearest_pruned", calls)
     m = Margin(0.1, np.linspace(5, 260, 100), np.linspace(3, 11, 100), v_max_m_s=30.0, vz_max_m_s=30.0)
     fast = AdaptiveAllocator(m).transmit_w(uav, nodes)
     assert calls.calls == 1
-    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", 10 ** 9)  # the dense path
+    monkeypatch.setattr(nearest, "PRUNE_MIN_PAIRS", 10 ** 9)  # the dense path
     np.testing.assert_array_equal(AdaptiveAllocator(m).transmit_w(uav, nodes), fast)
     assert calls.calls == 1
     small_nodes, small_uav = swarm_scene(rng, 1, 10, 4, 100)  # 40 pairs: below the default threshold
-    monkeypatch.setattr(adaptive, "PRUNE_MIN_PAIRS", default)
+    monkeypatch.setattr(nearest, "PRUNE_MIN_PAIRS", default)
     assert 40 < default <= 1000
     worst_case_distance_m(small_nodes[0], small_uav[0], 5.0, 3.0)
     assert calls.calls == 1
@@ -355,10 +355,10 @@ def test_allocation_bench_runs_and_finds_the_same_plans(capsys):
     spec = importlib.util.spec_from_file_location("allocation_scale", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    before = adaptive.PRUNE_MIN_PAIRS
+    before = nearest.PRUNE_MIN_PAIRS
     assert bench.main(["--sizes", "8x50", "--ticks", "2"]) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| 8 × 50 |")]
     assert len(rows) == 3 and all("| yes |" in r for r in rows)
-    assert adaptive.PRUNE_MIN_PAIRS == before  # put back
+    assert nearest.PRUNE_MIN_PAIRS == before  # put back
     with pytest.raises(SystemExit, match="LxN"):
         bench.main(["--sizes", "64"])
