@@ -20,12 +20,18 @@ margin shape it was made with; only plans made from confirmed, fresh tracks) and
   (100) plans of the evidence have been scored at step k against position reports (the tracks
   alone hide a tracker's lag); then it is the smallest factor at which no plan of the evidence
   (the last floor_window plans come due, and the steps scored so far of the pending ones, a
-  just-known detection included) would have scored above α / (1 + floor_margin) at step k: each step is also scored at FLOOR_FACTORS times its plan's shape, so a narrower
-  shape's score is bounded from above (fail safe). c_k falls at most floor_rate per refresh and
-  rises at once; step 1 (the reach ball's anchor) and the vertical shape keep the calibrated
-  floor. α too, where it stands above (1 + floor_margin) × the evidence's largest score (a
-  start-up burst's jumps), falls towards it at floor_rate per refresh rather than ACI's
-  lr × target per plan. floor="calibrated" is the old rule (the shape never below the calibrated
+  just-known detection included) would have scored above α / (1 + floor_margin) at step k: each
+  step is also scored at FLOOR_FACTORS times its plan's horizontal shape and at FLOOR_FACTORS_Z
+  times its vertical one, so a narrower shape's score is bounded from above (fail safe). c_k falls
+  at most floor_rate per refresh and rises at once; step 1 (the reach ball's anchor) and the
+  vertical shape keep the calibrated floor. α too, where it stands above (1 + floor_margin) × the
+  evidence's largest score (a start-up burst's jumps), falls towards it at floor_rate per refresh
+  rather than ACI's lr × target per plan. The evidence here is the ring less two kinds of plan
+  (`_kept`): those made while one of their UAVs' tracks was younger than STARTUP_S, once
+  floor_plans later plans have come due (a tracker's start-up errors do not recur on its track;
+  their detections lifted α at once and held it that long), and the floor(floor_share · n) that
+  score highest under the shape in force, detections never among them (one outlier plan no
+  longer holds α and the shape up for floor_window plans; floor_share defaults to target / 4). floor="calibrated" is the old rule (the shape never below the calibrated
   one: the recorded copters, 12-20 m RMS at 10 s against its 217 m, never got that power back);
 - the truth's own noise is not forecast error (noise_sigmas > 0; off by default): with the
   reports, the truth is the track corrected by the running mean of (report − track), whose noise
@@ -89,7 +95,11 @@ MARGIN_SCHEMA = {
 
 JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outlier score must not silence a run)
 FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
+FLOOR_FACTORS_Z = FLOOR_FACTORS[1:]  # floor="evidence": and at these on its s_z (its own s_h): a vertical shape
+# that narrowed since (a radar-only start-up's wide one) rescales by these, not by the ratio alone (_rescaled)
 LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
+FLOOR_SHARE = 0.25  # floor="evidence": the share of the ring (times target) the floor may leave above (_kept)
+STARTUP_S = 5.0  # floor="evidence": a track this young is in its start-up; its plans leave the evidence early (_kept)
 EVIDENCE_BLOCK = 5  # floor="evidence": consecutive plans of the evidence taken together (cost; never a lower bound)
 NOISE_EWMA = 0.02  # weight of the newest squared difference in the truth's noise estimate (about 5 s at 10 Hz)
 
@@ -109,6 +119,8 @@ class _Pending:
     # (H, G) its score at each step scored so far (0: not yet), per h factor, and (H,) which steps were
     # scored against position reports (not the tracks alone); `remember` sizes both
     steps: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
+    steps_z: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (H, Gz): per FLOOR_FACTORS_Z on s_z
+    young: bool = False  # made while one of its UAVs' tracks was younger than STARTUP_S (_kept)
     seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
@@ -149,6 +161,18 @@ def _report_positions(reports, t_ns: int, max_age_s: float) -> dict[int, np.ndar
     return {u: p for u, (_, p) in out.items()}
 
 
+def _between(a: np.ndarray, g: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """An upper bound on a score at factor f (<= 1) on one radius from its scores a (..., len(g)) at
+    the descending factors g (g[0] = 1): the smaller of the next wider factor's score times g / f
+    (homogeneity: the α bound scales as 1 / factor, and falls as the other radius grows) and the next
+    narrower one's (the bound falls as a radius grows); below g[-1], g[-1]'s times g[-1] / f."""
+    j = np.clip((g > f[..., None]).sum(-1), 1, len(g) - 1)  # g[j - 1] >= f > g[j], or the ends
+    a = np.broadcast_to(a, f.shape + a.shape[-1:])
+    wide = np.take_along_axis(a, (j - 1)[..., None], axis=-1)[..., 0] * g[j - 1] / f
+    narrow = np.take_along_axis(a, j[..., None], axis=-1)[..., 0] * np.maximum(g[j] / f, 1.0)
+    return np.minimum(wide, narrow)
+
+
 class OnlineMargin:
     """The online learner (module docstring). base: the warm start (Margin); target: the plans'
     detection rate to hold; lr: η of log α; lr_shape: η_s of the per-step shape (0: shape fixed);
@@ -165,8 +189,9 @@ class OnlineMargin:
     default: none; 2 keeps radar noise out of a narrow margin, but from a calibrated warm start the
     shape then stays at the calibrated one and the noise-driven scores push α up instead: α 36 and
     half the power on tuning circles runs); floor ("evidence" or "calibrated"), floor_plans,
-    floor_window, floor_margin, floor_rate, floor_min, alpha_floor: the evidence floor from a
-    calibrated warm start (module docstring; no effect from an uncalibrated one). lr = 0.05 and
+    floor_window, floor_margin, floor_rate, floor_min, alpha_floor, floor_share (None: FLOOR_SHARE ×
+    target): the evidence floor from a calibrated warm start (module docstring; no effect from an
+    uncalibrated one). lr = 0.05 and
     jump = 0.25 (fourth session), window = 800 and cold_alpha = 1.5 (fifth), floor_plans = 100
     and floor_margin = 0.25 (sixth) were chosen on tuning runs (bench/covert_offswarm.py
     --seed-offset 700), not on the table's runs. The evidence floor scores each step at the 6
@@ -179,7 +204,8 @@ class OnlineMargin:
                  shape: str = "window", window: int = 800, min_samples: int = 50, cold_alpha: float = 1.5,
                  noise_sigmas: float = 0.0, exact_limit: int = 1000, floor: str = "evidence",
                  floor_plans: int = 100, floor_window: int = 600, floor_margin: float = 0.25,
-                 floor_rate: float = 0.95, floor_min: float = 0.02, alpha_floor: bool = True):
+                 floor_rate: float = 0.95, floor_min: float = 0.02, alpha_floor: bool = True,
+                 floor_share: float | None = None):
         target = base.target if target is None else target
         target = 0.01 if target is None else float(target)
         q = quantile
@@ -202,6 +228,9 @@ class OnlineMargin:
                   (np.isfinite(floor_margin) and floor_margin >= 0, f"floor_margin must be >= 0, got {floor_margin}"),
                   (0 < floor_rate <= 1 and 0 < floor_min <= 1,
                    f"floor_rate and floor_min must be in (0, 1], got {floor_rate}, {floor_min}")]
+        floor_share = FLOOR_SHARE * target if floor_share is None else float(floor_share)
+        checks.append((np.isfinite(floor_share) and 0 <= floor_share < target,
+                       f"floor_share must be in [0, target), got {floor_share}"))
         for ok, msg in checks:
             if not ok:
                 raise ValueError(msg)
@@ -224,13 +253,20 @@ class OnlineMargin:
         self.floor_plans, self.floor_margin = int(floor_plans), float(floor_margin)
         self.floor_rate, self.floor_min = float(floor_rate), float(floor_min)
         self.alpha_floor = bool(alpha_floor)
+        self.floor_share = floor_share
         self.c = np.ones(H)  # floor="evidence": per step, the factor on the calibrated shape the shape stays above
         # the horizontal factors on a plan's own shape its steps are also scored at (evidence floor only)
         self._g = FLOOR_FACTORS if self.calibrated and floor == "evidence" else FLOOR_FACTORS[:1]
+        self._gz = FLOOR_FACTORS_Z if self.calibrated and floor == "evidence" else FLOOR_FACTORS_Z[:0]
         self._fw = int(floor_window)  # ring of the last floor_window fully scored plans: step scores, shapes
         self._ra = np.zeros((self._fw, H, len(self._g)))
+        self._raz = np.zeros((self._fw, H, len(self._gz)))
         self._rsh, self._rsz = np.zeros((self._fw, H)), np.zeros((self._fw, H))
         self._rseen = np.zeros((self._fw, H), bool)  # which of their steps were scored against reports
+        self._rdet = np.zeros(self._fw, bool)  # which of them were counted as detections
+        self._ryoung = np.zeros(self._fw, bool)  # which were made from tracks in their start-up
+        self._rseq = np.zeros(self._fw, np.int64)  # each one's place in the order they came due
+        self._young: set[int] = set()
         self._rn = 0
         self._eh = np.full((H, self.window), -np.inf)  # per step, the last `window` errors seen (ring buffers)
         self._ez = np.full((H, self.window), -np.inf)
@@ -277,6 +313,8 @@ class OnlineMargin:
         self.pending.append(_Pending(int(forecast.t_ns), tuple(int(u) for u in forecast.uav), pred,
                                      w, self.s_h.copy(), self.s_z.copy(),
                                      alpha=self.alpha, steps=np.zeros((pred.shape[1], len(self._g))),
+                                     steps_z=np.zeros((pred.shape[1], len(self._gz))),
+                                     young=bool(self._young & set(int(u) for u in forecast.uav)),
                                      seen=np.zeros(pred.shape[1], bool)))
 
     def _score_group(self, ps: list[_Pending], ks: np.ndarray, truth: dict[int, np.ndarray]) -> np.ndarray | None:
@@ -313,24 +351,26 @@ class OnlineMargin:
         cylinder), so the largest of these over the seen UAVs bounds every node's score: fail safe
         (never fewer misses), but looser where no node lines up with the error (ground nodes under
         UAVs at altitude: a median 0.23-0.37 of the bound in tests/covert/test_online.py), so at
-        this scale the learner widens more than it must. (B, G): per horizontal factor self._g."""
-        gs = self._g[None, None, :]  # (1, 1, G)
+        this scale the learner widens more than it must. (B, G + Gz): per factor pair (`_factors`)."""
+        fh, fz = self._factors()
+        gs, gz = fh[None, None, :], fz[None, None, :]  # (1, 1, G + Gz)
         e = pk[:, seen] - y[None]  # (B, l, 3)
-        bound = np.maximum(np.hypot(e[..., 0], e[..., 1])[..., None] / (gs * sh), (np.abs(e[..., 2]) / sz[:, :, 0])[..., None])
+        bound = np.maximum(np.hypot(e[..., 0], e[..., 1])[..., None] / (gs * sh), np.abs(e[..., 2])[..., None] / (gz * sz))
         m = self.base
         if m.v_max_m_s is not None:
             e1 = pred[:, seen, 0] - y[None]  # from the step-1 forecast
             lead = (ks * m.dt_s)[:, None]
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None] * gs
-            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None]
+            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None] * gz
             reach = np.maximum(np.maximum(np.hypot(e1[..., 0], e1[..., 1]) - m.v_max_m_s * lead, 0.0)[..., None] / sh1,
-                               (np.maximum(np.abs(e1[..., 2]) - m.vz_max_m_s * lead, 0.0) / sz1)[..., None])
+                               np.maximum(np.abs(e1[..., 2]) - m.vz_max_m_s * lead, 0.0)[..., None] / sz1)
             bound = np.maximum(bound, reach)
         return bound.max(axis=1)
 
     def _score_exact(self, ps, ks, pred, pk, w, d_true, capped, sh, sz) -> np.ndarray:
         """Each plan's exact score: the largest over its nodes of the α at which it stops being
-        detected (covert.calibration._alpha_bound). (B, G): its horizontal shape times self._g[j]."""
+        detected (covert.calibration._alpha_bound). (B, G + Gz): its shape times each factor pair
+        (`_factors`)."""
         diff = pk[:, None] - w[None, :, None]  # (B, N, L, 3)
         rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
         dt = d_true[None, :, None]
@@ -342,11 +382,17 @@ class OnlineMargin:
             z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
-        g = self._g[:, None, None, None]  # (G, 1, 1, 1): every factor in one call
-        al = _alpha_bound(rho[None], zz[None], g * sh[None], sz[None], dt[None])  # (G, B, N, L)
+        g, gz = (x[:, None, None, None] for x in self._factors())  # (G + Gz, 1, 1, 1): every factor in one call
+        al = _alpha_bound(rho[None], zz[None], g * sh[None], gz * sz[None], dt[None])  # (G + Gz, B, N, L)
         if m.v_max_m_s is not None:
-            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], sz1[None], dt[None]))
-        return np.where(capped[None, None], 0.0, al.min(axis=3)).max(axis=2).T  # (B, G)
+            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], gz * sz1[None], dt[None]))
+        return np.where(capped[None, None], 0.0, al.min(axis=3)).max(axis=2).T  # (B, G + Gz)
+
+    def _factors(self) -> tuple[np.ndarray, np.ndarray]:
+        """The (horizontal, vertical) factor pairs on a plan's own shape that its steps are scored at:
+        FLOOR_FACTORS on s_h (own s_z), then FLOOR_FACTORS_Z on s_z (own s_h). (G + Gz,) each."""
+        ones_h, ones_z = np.ones(len(self._gz)), np.ones(len(self._g))
+        return np.concatenate([self._g, ones_h]), np.concatenate([ones_z, self._gz])
 
     def _learn_shape(self, ks, e, nh, nz, scores):
         """Move the per-step shape by the seen UAVs' errors e (B, l, 3); returns `scores`."""
@@ -399,8 +445,9 @@ class OnlineMargin:
         the tracks alone, where a tracker's lag is invisible: on tuning waypoints runs that learner
         went to 2.1 % against the truth); then c_k is the smallest factor (at most floor_rate below
         the last; any higher at once) at which no plan of the evidence (the last floor_window plans
-        come due and the pending plans' steps scored so far, detected ones included; a step not
-        scored, e.g. on a tick without a fresh track, counts 0) would have scored more than
+        come due, less the start-up plans already covered and the few highest-scoring ones that
+        `_kept` leaves out, and the pending plans' steps scored so far, detected ones included; a
+        step not scored, e.g. on a tick without a fresh track, counts 0) would have scored more than
         α / (1 + floor_margin) at step k where the narrowing changes it: narrowing adds no detection to the evidence, with room to spare, so it is coupled
         to α and to the plans' own scores. The shape is then made non-decreasing in k (which only
         widens it), and α (once every step has its evidence), where it is above (1 + floor_margin) × the largest score of the evidence
@@ -417,17 +464,20 @@ class OnlineMargin:
         known = self._rseen[:n].sum(axis=0) >= self.floor_plans  # (H,) steps with enough evidence
         if known[1:].any():
             pend = [p for p in self.pending if p.done]
-            ev = (np.concatenate([self._ra[:n]] + [p.steps[None] for p in pend]),  # (M, H, G)
-                  np.concatenate([self._rsh[:n]] + [p.s_h[None] for p in pend]),  # (M, H)
-                  np.concatenate([self._rsz[:n]] + [p.s_z[None] for p in pend]))
+            r = self._kept(n, np.maximum.accumulate(np.maximum(free_h, self.c * ph)))  # the ring less its outliers
+            ev = (np.concatenate([self._ra[r]] + [p.steps[None] for p in pend]),  # (M, H, G)
+                  np.concatenate([self._rsh[r]] + [p.s_h[None] for p in pend]),  # (M, H)
+                  np.concatenate([self._rsz[r]] + [p.s_z[None] for p in pend]),
+                  np.concatenate([self._raz[r]] + [self._steps_z(p)[None] for p in pend]))  # (M, H, Gz)
             if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
                 pad = -len(ev[0]) % EVIDENCE_BLOCK  # (an upper bound on each plan's rescaled score: fail safe)
                 ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(-1, EVIDENCE_BLOCK, *x.shape[1:])
                            .max(axis=1) for x in ev)
+            ev, az = ev[:3], ev[3]
             grid = np.geomspace(self.floor_min, 1.0, 16)  # (C,) ascending
             ch = np.maximum(np.maximum.accumulate(free_h)[None], grid[:, None] * ph[None])  # (C, H): at step k
             # with c = c_k at most the final shape, max over j <= k of max(free_j, c_j prior_j)
-            sc, fh = self._rescaled(*ev, ch)  # (C, M, H)
+            sc, fh = self._rescaled(*ev, ch, az=az)  # (C, M, H)
             narrower = fh < fh[-1:] * (1 - 1e-9)  # the steps each c narrows
             worst = np.where(narrower, sc, 0.0).max(axis=1)  # (C, H)
             fits = worst <= self.alpha / (1.0 + self.floor_margin)
@@ -438,10 +488,32 @@ class OnlineMargin:
         self.c = c
         self.s_h[:] = np.maximum.accumulate(np.maximum(free_h, c * ph))
         if ev is not None and self.alpha_floor and known.all():
-            need = float(self._rescaled(*ev, self.s_h[None])[0].max()) * (1.0 + self.floor_margin)
+            need = float(self._rescaled(*ev, self.s_h[None], az=az)[0].max()) * (1.0 + self.floor_margin)
             if need < self.alpha:
                 la = max(self.log_alpha + np.log(self.floor_rate), np.log(max(need, 1e-12)))
                 self.log_alpha = float(np.clip(la, *self.log_range))
+
+    def _kept(self, n: int, s_h: np.ndarray) -> np.ndarray:
+        """The ring's plans (of the first n) the evidence floor holds to: all but the
+        floor(floor_share · n) that score highest under the shape s_h (H,) in force, never one counted
+        as a detection (which stays in until it leaves the ring). Indices, ascending."""
+        idx = np.arange(n)
+        idx = idx[~(self._ryoung[:n] & (self._rn - self._rseq[:n] > self.floor_plans))]  # start-ups, once covered
+        k = int(self.floor_share * len(idx))
+        if k == 0:
+            return idx
+        n = len(idx)
+        per = self._rescaled(self._ra[idx], self._rsh[idx], self._rsz[idx], s_h[None], az=self._raz[idx])[0][0].max(axis=1)
+        per = np.where(self._rdet[idx], -np.inf, per)  # detections are never dropped
+        drop = np.argpartition(per, n - k)[n - k:]
+        drop = drop[np.isfinite(per[drop])]
+        return np.setdiff1d(idx, idx[drop])
+
+    def _steps_z(self, p) -> np.ndarray:
+        """A pending plan's scores at FLOOR_FACTORS_Z (H, Gz); where it has none, inf (the bound by the
+        vertical ratio alone then stands: fail safe)."""
+        z = getattr(p, "steps_z", None)
+        return np.full((p.steps.shape[0], len(self._gz)), np.inf) if z is None or z.shape[-1] != len(self._gz) else z
 
     def _lead(self, pend, free_h, c) -> np.ndarray:
         """The floor the pending plans' latest scored steps put on their later, not yet scored ones
@@ -463,22 +535,29 @@ class OnlineMargin:
         np.maximum.at(out, js + 1, need)
         return np.minimum(np.maximum.accumulate(out), 1.0)
 
-    def _rescaled(self, a, sh, sz, ch):
+    def _rescaled(self, a, sh, sz, ch, az=None):
         """Upper bounds on the evidence's step scores a (M, H, G; issued shapes sh, sz (M, H)) under
         the horizontal shapes ch (C, H) and the vertical shape in force: (C, M, H), and the
         horizontal ratios new / issued (C, M, H). A ratio f between two FLOOR_FACTORS takes the
         smaller of the narrower one's score and the wider one's (g) times g / f; a narrower vertical
         shape scales it up by its ratio (the α bound is homogeneous and falls as either radius grows:
-        each is an upper bound, fail safe); with a reach bound, step 1's ratios bound every step's."""
+        each is an upper bound, fail safe); with a reach bound, step 1's ratios bound every step's.
+        az (M, H, Gz), the scores at FLOOR_FACTORS_Z on s_z (own s_h), given: the same bound the
+        other way round (the vertical ratio between two of those, then divided by the horizontal
+        ratio where it is below 1) and the smaller of the two, also an upper bound: without it a
+        vertical shape that fell 8-fold since a plan was made (radar-only start-ups) multiplied its
+        score by 8 and held α and the shape up."""
         fh = ch[:, None] / np.maximum(sh[None], 1e-9)  # (C, M, H)
         fz = np.minimum(self.s_z[None] / np.maximum(sz, 1e-9), 1.0)  # (M, H)
         if self.base.v_max_m_s is not None:  # the reach ball scales with step 1's shape
             fh, fz = np.minimum(fh, fh[..., :1]), np.minimum(fz, fz[:, :1])
-        g, f = self._g, np.minimum(fh, 1.0)
-        j = np.clip((g[None, None, None] > f[..., None]).sum(-1), 1, len(g) - 1)  # g[j - 1] >= f > g[j], or the ends
-        wide = np.take_along_axis(a[None], (j - 1)[..., None], axis=-1)[..., 0] * g[j - 1] / f
-        narrow = np.take_along_axis(a[None], j[..., None], axis=-1)[..., 0] * np.maximum(g[j] / f, 1.0)
-        return np.minimum(wide, narrow) / fz, fh
+        f = np.minimum(fh, 1.0)
+        out = _between(a[None], self._g, f) / fz
+        if az is not None and az.shape[-1]:
+            gz = np.concatenate([[1.0], self._gz])
+            a_z = np.maximum.accumulate(np.concatenate([a[..., :1], az], axis=-1), axis=-1)  # narrower never scores less
+            out = np.minimum(out, _between(a_z, gz, fz)[None] / f)
+        return out, fh
 
     def _update(self, err: bool, score: float = 0.0) -> None:
         self.scored += 1
@@ -530,6 +609,8 @@ class OnlineMargin:
                     raise ValueError(f"stale_s[{u}] must be a finite limit > 0 s, got {v}")
         fresh = _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s)
         self._trusted = set(fresh)
+        self._young = {int(tr.uav) for tr in (() if tracks is None else tracks.tracks)
+                       if float(getattr(tr, "age_s", np.inf)) < STARTUP_S}  # tracks in their start-up (_kept)
         reported = _report_positions(reports, t_ns, self.base.dt_s)
         truth = self._truth(fresh, reported)
         dt_ns = self.base.dt_s * 1e9
@@ -543,9 +624,10 @@ class OnlineMargin:
         for members in groups.values():
             ps = [m[0] for m in members]
             scores = self._score_group(ps, np.array([m[1] for m in members]), truth)
+            G = len(self._g)
             for (p, k), s in zip(members, () if scores is None else scores):
                 p.score = max(p.score, float(s[0]))
-                p.steps[k] = s
+                p.steps[k], p.steps_z[k] = s[:G], s[G:]
                 p.seen[k] = all(u in reported for u in p.uav if u in truth)
         self._since += bool(groups)
         if self._since >= 5 and self.lr_shape > 0 and self.shape == "window":  # every 5 scoring ticks
@@ -564,6 +646,7 @@ class OnlineMargin:
                 if p.done and p.steps.shape[0] == self._ra.shape[1]:  # came due: evidence
                     j = self._rn % self._fw
                     self._ra[j], self._rsh[j], self._rsz[j], self._rseen[j] = p.steps, p.s_h, p.s_z, p.seen
+                    self._raz[j], self._rdet[j], self._ryoung[j], self._rseq[j] = p.steps_z, p.counted, p.young, self._rn
                     self._rn += 1
                 continue
             keep.append(p)  # a detected plan too: its later errors are the shape's largest
