@@ -194,8 +194,11 @@ class OnlineMargin:
     uncalibrated one). lr = 0.05 and
     jump = 0.25 (fourth session), window = 800 and cold_alpha = 1.5 (fifth), floor_plans = 100
     and floor_margin = 0.25 (sixth) were chosen on tuning runs (bench/covert_offswarm.py
-    --seed-offset 700), not on the table's runs. The evidence floor scores each step at the 6
-    FLOOR_FACTORS and re-checks the evidence every 5 scoring ticks: about twice the learner's cost."""
+    --seed-offset 700), not on the table's runs; so were FLOOR_FACTORS_Z, STARTUP_S = 5 and
+    FLOOR_SHARE = 0.25 (seventh). The evidence floor scores each step at the 6 FLOOR_FACTORS and the
+    5 FLOOR_FACTORS_Z and re-checks the evidence every 5 scoring ticks: the learner and allocator
+    took 16-18 ms per tick on a tuning circles run (L = 4, N = 25; 7-9 ms with the 6 horizontal
+    factors alone, sixth session)."""
 
     def __init__(self, base: Margin, target: float | None = None, lr: float = 0.05, lr_shape: float = 0.02,
                  quantile: float | None = None, alpha_range=(0.05, 50.0),
@@ -471,7 +474,8 @@ class OnlineMargin:
                   np.concatenate([self._raz[r]] + [self._steps_z(p)[None] for p in pend]))  # (M, H, Gz)
             if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
                 pad = -len(ev[0]) % EVIDENCE_BLOCK  # (an upper bound on each plan's rescaled score: fail safe)
-                ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(-1, EVIDENCE_BLOCK, *x.shape[1:])
+                nb = (len(ev[0]) + pad) // EVIDENCE_BLOCK  # (not -1: FLOOR_FACTORS_Z may be empty)
+                ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(nb, EVIDENCE_BLOCK, *x.shape[1:])
                            .max(axis=1) for x in ev)
             ev, az = ev[:3], ev[3]
             grid = np.geomspace(self.floor_min, 1.0, 16)  # (C,) ascending
