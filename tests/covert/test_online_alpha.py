@@ -152,3 +152,15 @@ def test_a_burst_of_detections_lifts_alpha_at_once_and_the_evidence_holds_it():
     ol.observe(t0 + 4 * 10**8 + H * 10**8, None)  # all five come due in full
     assert not ol.pending and ol._rdet[[600 % ol._fw + i for i in range(5)]].all()
     assert _settle(ol) == pytest.approx(lifted, rel=1e-6)  # in the ring as detections: never left out
+
+
+def test_without_vertical_factors_the_floor_runs_on_the_ratio_bound(monkeypatch):
+    """FLOOR_FACTORS_Z empty (the sixth session's scoring): plans carry no vertical columns, the
+    evidence's blocks still form and α still falls to (1 + floor_margin) × the evidence's score."""
+    import covert.online as online
+    monkeypatch.setattr(online, "FLOOR_FACTORS_Z", online.FLOOR_FACTORS[1:1])
+    ol = _learner()
+    assert ol._raz.shape[-1] == 0
+    _ring(ol, 600, 0.5)
+    ol.log_alpha = np.log(4.0)
+    assert _settle(ol) == pytest.approx(0.625, rel=1e-6)
