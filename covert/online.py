@@ -498,9 +498,11 @@ class OnlineMargin:
                 self.log_alpha = float(np.clip(la, *self.log_range))
 
     def _kept(self, n: int, s_h: np.ndarray) -> np.ndarray:
-        """The ring's plans (of the first n) the evidence floor holds to: all but the
-        floor(floor_share · n) that score highest under the shape s_h (H,) in force, never one counted
-        as a detection (which stays in until it leaves the ring). Indices, ascending."""
+        """The ring's plans (of the first n) the evidence floor holds to: all but the start-up plans
+        (made while a track of theirs was younger than STARTUP_S, detections too) after which more
+        than floor_plans plans have come due, and of the rest the floor(floor_share · m) that score
+        highest under the shape s_h (H,) in force, never one counted as a detection (which stays in
+        until it leaves the ring). Indices, ascending."""
         idx = np.arange(n)
         idx = idx[~(self._ryoung[:n] & (self._rn - self._rseq[:n] > self.floor_plans))]  # start-ups, once covered
         k = int(self.floor_share * len(idx))
