@@ -518,22 +518,23 @@ class OnlineMargin:
         self.s_z[:] = np.maximum.accumulate(np.maximum(self.s_z, pz))
         free_h[0] = max(free_h[0], ph[0])
         c = np.ones(ph.shape[0])
-        ev = None
+        ev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        az = None
         n = min(self._rn, self._fw)
         known = self._rseen[:n].sum(axis=0) >= self.floor_plans  # (H,) steps with enough evidence
         if known[1:].any():
             pend = [p for p in self.pending if p.done]
             r = self._kept(n, np.maximum.accumulate(np.maximum(free_h, self.c * ph)))  # the ring less its outliers
-            ev = (np.concatenate([self._ra[r]] + [p.steps[None] for p in pend]),  # (M, H, G)
+            ev4 = (np.concatenate([self._ra[r]] + [p.steps[None] for p in pend]),  # (M, H, G)
                   np.concatenate([self._rsh[r]] + [p.s_h[None] for p in pend]),  # (M, H)
                   np.concatenate([self._rsz[r]] + [p.s_z[None] for p in pend]),
                   np.concatenate([self._raz[r]] + [self._steps_z(p)[None] for p in pend]))  # (M, H, Gz)
             if EVIDENCE_BLOCK > 1:  # runs of plans as one: the largest scores and the widest issued shapes
-                pad = -len(ev[0]) % EVIDENCE_BLOCK  # (an upper bound on each plan's rescaled score: fail safe)
-                nb = (len(ev[0]) + pad) // EVIDENCE_BLOCK  # (not -1: FLOOR_FACTORS_Z may be empty)
-                ev = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(nb, EVIDENCE_BLOCK, *x.shape[1:])
-                           .max(axis=1) for x in ev)
-            ev, az = ev[:3], ev[3]
+                pad = -len(ev4[0]) % EVIDENCE_BLOCK  # (an upper bound on each plan's rescaled score: fail safe)
+                nb = (len(ev4[0]) + pad) // EVIDENCE_BLOCK  # (not -1: FLOOR_FACTORS_Z may be empty)
+                ev4 = tuple(np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]).reshape(nb, EVIDENCE_BLOCK, *x.shape[1:])
+                           .max(axis=1) for x in ev4)
+            ev, az = (ev4[0], ev4[1], ev4[2]), ev4[3]
             grid = np.geomspace(self.floor_min, 1.0, 16)  # (C,) ascending
             ch = np.maximum(np.maximum.accumulate(free_h)[None], grid[:, None] * ph[None])  # (C, H): at step k
             # with c = c_k at most the final shape, max over j <= k of max(free_j, c_j prior_j)
