@@ -107,10 +107,10 @@ MARGIN_SCHEMA = {
 
 JUMP_MAX_LOG = float(np.log(2.0))  # one detection at most doubles α (one outlier score must not silence a run)
 FLOOR_FACTORS = np.geomspace(1.0, 0.05, 6)  # floor="evidence": a plan's steps scored at these factors on its s_h
-VERTICAL_FACTORS = FLOOR_FACTORS[1:]  # the vertical factors FLOOR_FACTORS_Z may be set to (off by default)
-FLOOR_FACTORS_Z = FLOOR_FACTORS[1:1]  # floor="evidence": and at these on its s_z (its own s_h): a vertical shape
+VERTICAL_FACTORS = FLOOR_FACTORS[1:]  # the vertical factors (FLOOR_FACTORS_Z; empty: off)
+FLOOR_FACTORS_Z = VERTICAL_FACTORS  # floor="evidence": and at these on its s_z (its own s_h): a vertical shape
 # that narrowed since (a radar-only start-up's wide one) rescales by these, not by the ratio alone (_rescaled).
-# Off by default (empty): VERTICAL_FACTORS gave +0.01 used power on the radar-only tuning runs for +55 % per tick
+# On tuning circles seen by radar only: used power 0.437 off, 0.489 on (P_det 0.18 % both); +55 % per tick
 LEAD_FROM_S = 1.0  # floor="evidence": the pending plans' steps from this lead on bound their later steps (_lead)
 FLOOR_SHARE = 0.25  # floor="evidence": the share of the ring (times target) the floor may leave above (_kept)
 STARTUP_S = 5.0  # floor="evidence": a track this young is in its start-up; its plans leave the evidence early (_kept)

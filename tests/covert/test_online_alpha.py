@@ -14,8 +14,8 @@ from tests.covert.test_online import NODES, _calibrated, _tracks
 
 @pytest.fixture(autouse=True)
 def vertical_factors(monkeypatch):
-    """The vertical factors on (off by default, covert.online.FLOOR_FACTORS_Z: their cost); the
-    test without them sets them off again."""
+    """The vertical factors on (the default, covert.online.FLOOR_FACTORS_Z); the test without them
+    sets them off again."""
     from covert import online
     monkeypatch.setattr(online, "FLOOR_FACTORS_Z", VERTICAL_FACTORS)
 
