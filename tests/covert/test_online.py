@@ -287,10 +287,11 @@ def _calibrated(r_h, r_z, v_max=20.0):
                   n_runs=500, v_max_m_s=v_max, vz_max_m_s=v_max)
 
 
-def _one_plan(ol, rng, L=3, step_sd=1.5):
-    """Feed one plan and its truth step by step; returns the plan (scored in full) and (pred, true)."""
+def _one_plan(ol, rng, L=3, step_sd=1.5, alt=100.0):
+    """Feed one plan (L UAVs at alt m) and its truth step by step; returns the plan (scored in full)
+    and (pred, true)."""
     pred = rng.uniform(0, 500, (L, 1, 3)) + np.cumsum(rng.normal(0, 2, (L, H, 3)), axis=1)
-    pred[..., 2] = 100.0
+    pred[..., 2] = alt
     true = pred + np.cumsum(rng.normal(0, step_sd, (L, H, 3)), axis=1)
     ol.observe(T0_NS, _tracks(T0_NS, pred[:, 0]))
     ol.remember(Forecast(T0_NS, "x", DT, tuple(range(1, L + 1)), pred), NODES)

@@ -7,9 +7,8 @@ import pytest
 
 from covert.calibration import run_scores
 from covert.online import VERTICAL_FACTORS, OnlineMargin, _Pending
-from predict.types import Forecast
 from tests.covert.test_failsafe import DT, T0_NS, H
-from tests.covert.test_online import NODES, _calibrated, _tracks
+from tests.covert.test_online import NODES, _calibrated, _one_plan
 
 
 @pytest.fixture(autouse=True)
@@ -50,16 +49,7 @@ def _settle(ol: OnlineMargin, n: int = 60) -> float:
 
 def _low_plan(ol: OnlineMargin, rng, alt: float = 30.0, L: int = 3):
     """One plan of L UAVs at alt m over the nodes, fed its truth step by step (scored in full)."""
-    pred = rng.uniform(0, 500, (L, 1, 3)) + np.cumsum(rng.normal(0, 2, (L, H, 3)), axis=1)
-    pred[..., 2] = alt
-    true = pred + np.cumsum(rng.normal(0, 1.5, (L, H, 3)), axis=1)
-    ol.observe(T0_NS, _tracks(T0_NS, pred[:, 0]))
-    ol.remember(Forecast(T0_NS, "x", DT, tuple(range(1, L + 1)), pred), NODES)
-    p = ol.pending[-1]
-    for k in range(1, H + 1):
-        t = T0_NS + k * 10**8
-        ol.observe(t, _tracks(t, true[:, k - 1]))
-    return p, pred, true
+    return _one_plan(ol, rng, L, alt=alt)
 
 
 @pytest.mark.parametrize("v_max", [None, 20.0])
