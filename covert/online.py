@@ -399,25 +399,31 @@ class OnlineMargin:
             bound = np.maximum(bound, reach)
         return bound.max(axis=1)
 
-    def _score_exact(self, ps, ks, pred, pk, w, d_true, capped, sh, sz) -> np.ndarray:
-        """Each plan's exact score: the largest over its nodes of the α at which it stops being
-        detected (covert.calibration._alpha_bound). (B, G + Gz): its shape times each factor pair
-        (`_factors`)."""
-        diff = pk[:, None] - w[None, :, None]  # (B, N, L, 3)
+    def _alphas(self, ps, ks, pred, pk, w, d, sh, sz) -> np.ndarray:
+        """Per factor pair (`_factors`), plan, node and UAV of pk (B, l, 3; pred (B, l, H, 3) its
+        forecasts), the α at which that UAV's cylinder (and, with a reach bound, its grown step-1
+        one) comes within the true distance d (N, 1) or (N, l) of the node
+        (covert.calibration._alpha_bound): (G + Gz, B, N, l)."""
+        diff = pk[:, None] - w[None, :, None]  # (B, N, l, 3)
         rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
-        dt = d_true[None, :, None]
+        g, gz = (x[:, None, None, None] for x in self._factors())  # (G + Gz, 1, 1, 1): every factor in one call
+        al = _alpha_bound(rho[None], zz[None], g * sh[None], gz * sz[None], d[None, None])
         m = self.base
         if m.v_max_m_s is not None:
-            d1 = pred[:, None, :, 0] - w[None, :, None]  # (B, N, L, 3)
+            d1 = pred[:, None, :, 0] - w[None, :, None]  # (B, N, l, 3)
             lead = (ks * m.dt_s)[:, None, None]
             rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * lead, 0.0)
             z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
             sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
             sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
-        g, gz = (x[:, None, None, None] for x in self._factors())  # (G + Gz, 1, 1, 1): every factor in one call
-        al = _alpha_bound(rho[None], zz[None], g * sh[None], gz * sz[None], dt[None])  # (G + Gz, B, N, L)
-        if m.v_max_m_s is not None:
-            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], gz * sz1[None], dt[None]))
+            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], gz * sz1[None], d[None, None]))
+        return al
+
+    def _score_exact(self, ps, ks, pred, pk, w, d_true, capped, sh, sz) -> np.ndarray:
+        """Each plan's exact score: the largest over its nodes of the α at which it stops being
+        detected (every UAV's cylinder beyond the true nearest distance d_true). (B, G + Gz): its
+        shape times each factor pair (`_factors`)."""
+        al = self._alphas(ps, ks, pred, pk, w, d_true[:, None], sh, sz)  # (G + Gz, B, N, L)
         return np.where(capped[None, None], 0.0, al.min(axis=3)).max(axis=2).T  # (B, G + Gz)
 
     def _factors(self) -> tuple[np.ndarray, np.ndarray]:
@@ -438,19 +444,7 @@ class OnlineMargin:
         y = np.stack([truth[uav[i]] for i in rep])  # (r, 3)
         d_own = np.linalg.norm(w[:, None] - y[None], axis=-1)  # (N, r)
         capped = power_from_distance_w(d_own, *self.power) >= self.power[0]
-        diff = pk[:, None, rep] - w[None, :, None]  # (B, N, r, 3)
-        rho, zz = np.hypot(diff[..., 0], diff[..., 1]), np.abs(diff[..., 2])
-        g, gz = (x[:, None, None, None] for x in self._factors())  # (G + Gz, 1, 1, 1), as _score_exact
-        al = _alpha_bound(rho[None], zz[None], g * sh[None], gz * sz[None], d_own[None, None])  # (G + Gz, B, N, r)
-        m = self.base
-        if m.v_max_m_s is not None:
-            d1 = pred[:, None, rep, 0] - w[None, :, None]
-            lead = (ks * m.dt_s)[:, None, None]
-            rho1 = np.maximum(np.hypot(d1[..., 0], d1[..., 1]) - m.v_max_m_s * lead, 0.0)
-            z1 = np.maximum(np.abs(d1[..., 2]) - m.vz_max_m_s * lead, 0.0)
-            sh1 = np.maximum(np.stack([p.s_h[0] for p in ps]), 1e-9)[:, None, None]
-            sz1 = np.maximum(np.stack([p.s_z[0] for p in ps]), 1e-9)[:, None, None]
-            al = np.maximum(al, _alpha_bound(rho1[None], z1[None], g * sh1[None], gz * sz1[None], d_own[None, None]))
+        al = self._alphas(ps, ks, pred[:, rep], pk[:, rep], w, d_own, sh, sz)  # (G + Gz, B, N, r)
         return np.where(capped[None, None], 0.0, al).max(axis=(2, 3)).T  # (B, G + Gz)
 
     def _learn_shape(self, ks, e, nh, nz, scores):
@@ -575,7 +569,7 @@ class OnlineMargin:
     def _steps_z(self, p) -> np.ndarray:
         """A pending plan's scores at FLOOR_FACTORS_Z (H, Gz); where it has none, inf (the bound by the
         vertical ratio alone then stands: fail safe)."""
-        z = getattr(p, "steps_z", None)
+        z = getattr(p, "steps_z", None)  # (a plan-like object of the steps alone has none)
         return np.full((p.steps.shape[0], len(self._gz)), np.inf) if z is None or z.shape[-1] != len(self._gz) else z
 
     def _lead(self, pend, free_h, c) -> np.ndarray:
@@ -706,10 +700,9 @@ class OnlineMargin:
         fresh = _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s)
         self._trusted = set(fresh) if not self.learn_coasting else set(
             _fresh_positions(tracks, t_ns, self.stale_after_s, stale_s, coasting=True))
-        self._young = {int(tr.uav) for tr in (() if tracks is None else tracks.tracks)
-                       if float(getattr(tr, "age_s", np.inf)) < STARTUP_S}  # tracks in their start-up (_kept)
+        ages = {int(tr.uav): float(getattr(tr, "age_s", np.inf)) for tr in (() if tracks is None else tracks.tracks)}
+        self._young = {u for u, a in ages.items() if a < STARTUP_S}  # tracks in their start-up (_kept)
         reported = _report_positions(reports, t_ns, self.base.dt_s)
-        ages = {int(tr.uav): float(getattr(tr, "age_s", 0.0) or 0.0) for tr in (() if tracks is None else tracks.tracks)}
         truth = self._truth(fresh, reported, ages if tracks is not None else None)
         dt_ns = self.base.dt_s * 1e9
         groups: dict[tuple, list] = {}
